@@ -1,0 +1,1 @@
+"""Data: readers for real datasets in their published layouts."""

@@ -1,0 +1,96 @@
+"""The self-supervised pretext task: shuffle the 4 quadrants of a sliced frame, predict the shuffle.
+
+The S slices form 4 quadrants of S/4 consecutive slices. Label ``l`` in [0, 24)
+names ``PERMUTATIONS[l]``, the l-th permutation of (0, 1, 2, 3) in lexicographic
+order (label 0 is the identity), and shuffling puts input quadrant
+``PERMUTATIONS[l][j]`` at position j.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NUM_QUADRANTS = 4
+PERMUTATIONS = np.array(list(itertools.permutations(range(NUM_QUADRANTS))), np.int32)  # (24, 4)
+NUM_PERMUTATIONS = len(PERMUTATIONS)
+# INVERSE_PERMUTATIONS[l] undoes PERMUTATIONS[l]; INVERSE_LABELS[l] is its label.
+INVERSE_PERMUTATIONS = np.argsort(PERMUTATIONS, axis=1).astype(np.int32)
+INVERSE_LABELS = np.array(
+    [int(np.flatnonzero((PERMUTATIONS == inv).all(axis=1))[0]) for inv in INVERSE_PERMUTATIONS],
+    np.int32)
+
+
+def _permute_quadrants(slices: jax.Array, label: jax.Array, table: np.ndarray) -> jax.Array:
+  label = jnp.asarray(label, jnp.int32)
+  axis = label.ndim  # slices = label.shape + (S, ...)
+  if slices.ndim <= axis or tuple(slices.shape[:axis]) != tuple(label.shape):
+    raise ValueError(f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
+                     f"(S, ...); got {tuple(slices.shape)}")
+  S = slices.shape[axis]
+  if S % NUM_QUADRANTS:
+    raise ValueError(f"the slice axis (axis {axis}, size {S}) must be divisible by {NUM_QUADRANTS}")
+  q = S // NUM_QUADRANTS
+  position = np.arange(S)
+  quadrant_at = jnp.asarray(table)[label]  # label.shape + (4,)
+  source = quadrant_at[..., position // q] * q + position % q  # label.shape + (S,)
+  source = source.reshape(source.shape + (1,) * (slices.ndim - axis - 1))
+  return jnp.take_along_axis(slices, source, axis=axis)
+
+
+def shuffle_quadrants(slices: jax.Array, label: jax.Array) -> jax.Array:
+  """Reorders quadrants: output quadrant j is input quadrant ``PERMUTATIONS[label][j]``.
+
+  Args:
+    slices: label.shape + (S, ...), e.g. (S, D, 3) with a scalar label, or
+      (B, S, D, 3) with labels (B,). S must be divisible by 4.
+    label: int array in [0, 24), any batch shape.
+
+  Returns:
+    The shuffled slices, same shape and dtype.
+  """
+  return _permute_quadrants(slices, label, PERMUTATIONS)
+
+
+def unshuffle_quadrants(shuffled: jax.Array, label: jax.Array) -> jax.Array:
+  """The inverse of :func:`shuffle_quadrants` for the same label. Shapes as there."""
+  return _permute_quadrants(shuffled, label, INVERSE_PERMUTATIONS)
+
+
+def sample_labels(key: jax.Array, batch: int) -> jax.Array:
+  """(batch,) int32 labels, uniform over the 24 permutations."""
+  return jax.random.randint(key, (batch,), 0, NUM_PERMUTATIONS, dtype=jnp.int32)
+
+
+def make_pretext_batch(key: jax.Array, slices: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Draws one label per frame and shuffles each frame's quadrants by it.
+
+  Args:
+    key: PRNG key.
+    slices: (B, S, ...) sliced frames, e.g. (B, S, D, 3).
+
+  Returns:
+    shuffled: (B, S, ...) and labels: (B,) int32, the classification targets.
+  """
+  labels = sample_labels(key, slices.shape[0])
+  return shuffle_quadrants(slices, labels), labels
+
+
+def random_yaw(key: jax.Array, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Rotates each frame about z by its own uniform angle (the pretext augmentation, before slicing).
+
+  Args:
+    key: PRNG key.
+    points: (B, N, C >= 3) frames; columns past xyz (intensity) are kept.
+
+  Returns:
+    rotated points (B, N, C) and the angles (B,) in radians, in [0, 2π).
+  """
+  angles = jax.random.uniform(key, (points.shape[0],), jnp.float32, 0.0, 2 * np.pi)
+  cos, sin = jnp.cos(angles)[:, None], jnp.sin(angles)[:, None]
+  x, y = points[..., 0], points[..., 1]
+  xy = jnp.stack([cos * x - sin * y, sin * x + cos * y], axis=-1).astype(points.dtype)
+  return jnp.concatenate([xy, points[..., 2:]], axis=-1), angles

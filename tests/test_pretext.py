@@ -1,0 +1,114 @@
+"""The quadrant-shuffle pretext task."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from slicetr_jax import pretext
+
+SETTINGS = settings(max_examples=50, deadline=None)
+labels_st = st.integers(0, pretext.NUM_PERMUTATIONS - 1)
+
+
+def frame(seed=0, s=36, d=5):
+  return np.random.default_rng(seed).normal(size=(s, d, 3)).astype(np.float32)
+
+
+def test_permutations_are_lexicographic_with_identity_first():
+  assert pretext.PERMUTATIONS.shape == (24, 4)
+  assert [tuple(p) for p in pretext.PERMUTATIONS] == list(itertools.permutations(range(4)))
+  assert pretext.PERMUTATIONS[0].tolist() == [0, 1, 2, 3]
+  assert pretext.PERMUTATIONS[23].tolist() == [3, 2, 1, 0]
+
+
+@SETTINGS
+@given(label=labels_st)
+def test_output_quadrant_j_is_input_quadrant_perm_j(label):
+  x = frame()
+  out = np.asarray(pretext.shuffle_quadrants(x, label))
+  for j, src in enumerate(pretext.PERMUTATIONS[label]):
+    np.testing.assert_array_equal(out[9 * j:9 * (j + 1)], x[9 * src:9 * (src + 1)])
+
+
+def test_label_zero_is_identity_and_labels_differ():
+  x = frame()
+  np.testing.assert_array_equal(pretext.shuffle_quadrants(x, 0), x)
+  outs = {np.asarray(pretext.shuffle_quadrants(x, l)).tobytes() for l in range(24)}
+  assert len(outs) == 24
+
+
+@SETTINGS
+@given(label=labels_st, seed=st.integers(0, 1000), s=st.sampled_from([4, 8, 36, 72]))
+def test_unshuffle_inverts_shuffle(label, seed, s):
+  x = frame(seed, s)
+  shuffled = pretext.shuffle_quadrants(x, label)
+  np.testing.assert_array_equal(pretext.unshuffle_quadrants(shuffled, label), x)
+  # Shuffling by the inverse label is the same as unshuffling.
+  np.testing.assert_array_equal(
+      pretext.shuffle_quadrants(shuffled, pretext.INVERSE_LABELS[label]), x)
+
+
+@SETTINGS
+@given(a=labels_st, b=labels_st)
+def test_shuffles_compose_like_permutations(a, b):
+  x = frame()
+  twice = pretext.shuffle_quadrants(pretext.shuffle_quadrants(x, a), b)
+  composed = pretext.PERMUTATIONS[a][pretext.PERMUTATIONS[b]]
+  label = int(np.flatnonzero((pretext.PERMUTATIONS == composed).all(axis=1))[0])
+  np.testing.assert_array_equal(twice, pretext.shuffle_quadrants(x, label))
+
+
+def test_batched_labels_and_features_shapes():
+  x = np.stack([frame(i) for i in range(6)])  # (B, S, D, 3)
+  labels = np.array([0, 5, 23, 7, 7, 12])
+  out = pretext.shuffle_quadrants(x, labels)
+  for i in range(6):
+    np.testing.assert_array_equal(out[i], pretext.shuffle_quadrants(x[i], labels[i]))
+  feats = x[..., 0]  # (B, S, D) backbone features shuffle the same way
+  np.testing.assert_array_equal(pretext.shuffle_quadrants(feats, labels), out[..., 0])
+  np.testing.assert_array_equal(jax.vmap(pretext.shuffle_quadrants)(x, labels), out)
+  np.testing.assert_array_equal(jax.jit(pretext.shuffle_quadrants)(x, labels), out)
+
+
+def test_bad_shapes_raise():
+  with pytest.raises(ValueError, match="divisible by 4"):
+    pretext.shuffle_quadrants(np.zeros((2, 6, 3)), np.zeros(2, int))
+  with pytest.raises(ValueError, match="label.shape"):
+    pretext.shuffle_quadrants(np.zeros((2, 36, 3)), np.zeros(3, int))
+
+
+def test_sample_labels_uniform_and_deterministic():
+  key = jax.random.key(0)
+  labels = np.asarray(pretext.sample_labels(key, 24_000))
+  assert labels.dtype == np.int32 and labels.min() >= 0 and labels.max() <= 23
+  np.testing.assert_array_equal(labels, pretext.sample_labels(key, 24_000))
+  hist = np.bincount(labels, minlength=24)
+  chi2 = ((hist - 1000.0) ** 2 / 1000.0).sum()
+  assert chi2 < 50  # 23 dof: p < 0.001 above ~49.7
+
+
+def test_make_pretext_batch():
+  x = np.stack([frame(i) for i in range(16)])
+  key = jax.random.key(1)
+  shuffled, labels = jax.jit(pretext.make_pretext_batch)(key, x)
+  assert shuffled.shape == x.shape and labels.shape == (16,)
+  np.testing.assert_array_equal(labels, pretext.sample_labels(key, 16))
+  np.testing.assert_array_equal(pretext.unshuffle_quadrants(shuffled, labels), x)
+  assert len(set(np.asarray(labels).tolist())) > 1  # per-example labels, not one per batch
+
+
+def test_random_yaw_keeps_radius_and_intensity():
+  pts = np.random.default_rng(2).normal(size=(3, 50, 4)).astype(np.float32)
+  rotated, angles = pretext.random_yaw(jax.random.key(3), jnp.asarray(pts))
+  assert rotated.shape == pts.shape and angles.shape == (3,)
+  np.testing.assert_array_equal(rotated[..., 2:], pts[..., 2:])
+  np.testing.assert_allclose(np.linalg.norm(rotated[..., :2], axis=-1),
+                             np.linalg.norm(pts[..., :2], axis=-1), rtol=1e-5)
+  az = np.arctan2(pts[..., 1], pts[..., 0])
+  raz = np.arctan2(rotated[..., 1], rotated[..., 0])
+  delta = np.mod(raz - az, 2 * np.pi)
+  np.testing.assert_allclose(np.cos(delta - np.asarray(angles)[:, None]), 1.0, atol=1e-5)
