@@ -8,7 +8,7 @@ import sys
 
 MESSAGE = """\
 eval.py: evaluation is not built yet (it needs checkpoints from train.py, also not built).
-  Built so far: slicing, the pretext task, geometry and KITTI readers. Try:  python bench/slicing.py"""
+  Built so far: slicing, the pretext task, geometry, KITTI readers, the network. Try:  python bench/slicing.py"""
 
 
 def main() -> int:

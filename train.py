@@ -8,9 +8,9 @@ import sys
 
 MESSAGE = """\
 train.py: training is not built yet.
-  Built so far: slicing (slicetr_jax.slicing), the pretext task (slicetr_jax.pretext),
-  geometry and KITTI readers. Try:  python bench/slicing.py
-  The network, the built-in synthetic world and the training loop are the next issues."""
+  Built so far: slicing, the pretext task, geometry, KITTI readers, and the network with its
+  losses (slicetr_jax.model: pure init/apply). Try:  python bench/slicing.py
+  The built-in synthetic world and the training loop are the next issues."""
 
 
 def main() -> int:

@@ -22,7 +22,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       num_slices=36, width=30.0, stride=10.0, max_radius=70.0, min_radius=0.0,
       points_per_slice=2048 if variant == "paper" else 128))
   c.max_points = 131072 if variant == "paper" else 16384  # Nmax: frames are padded/subsampled to it
-  c.random_yaw = True  # augmentation before slicing; off for localization
+  # Off: a uniform yaw makes the 4 cyclic quadrant labels indistinguishable (docs/pretext.md).
+  c.random_yaw = False
 
   c.model = "paper" if variant == "paper" else "tiny"
   c.optimizer = ml_collections.ConfigDict(dict(name="adam", learning_rate=1e-3, b1=0.9, b2=0.999))

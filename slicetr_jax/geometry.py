@@ -16,13 +16,14 @@ to float32; float32 stays float32 and float64 stays float64 (the latter only
 exists when x64 is enabled; otherwise JAX already turns it into float32).
 """
 
-from collections.abc import Sequence
 import math
 
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 import numpy as np
+
+from slicetr_jax._arrays import as_float, shape_error
 
 Array = jax.Array
 
@@ -31,31 +32,18 @@ Array = jax.Array
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
-def _as_float(x: ArrayLike) -> Array:
-  """Returns `x` as a float32/float64 array, never an integer one."""
-  x = jnp.asarray(x)
-  if x.dtype in (jnp.float32, jnp.float64):
-    return x
-  # Ints would silently truncate; f16/bf16 trig is too coarse for geometry.
-  return x.astype(jnp.float32)
-
-
-def _shape_error(fn: str, expected: str, got: Sequence[int]) -> ValueError:
-  return ValueError(f"{fn} expects {expected}, got {tuple(got)}")
-
-
 def _check_trailing(fn: str, x: Array, trailing: tuple[int, ...]) -> None:
   """Checks that `x` ends with exactly the dimensions `trailing`."""
   n = len(trailing)
   if x.ndim < n or tuple(x.shape[-n:]) != trailing:
     expected = "(..., " + ", ".join(str(d) for d in trailing) + ")"
-    raise _shape_error(fn, expected, x.shape)
+    raise shape_error(fn, expected, x.shape)
 
 
 def _check_points(fn: str, points: Array) -> None:
   """Checks a point cloud of shape (..., N, C>=3)."""
   if points.ndim < 2 or points.shape[-1] < 3:
-    raise _shape_error(fn, "points of shape (..., N, C>=3)", points.shape)
+    raise shape_error(fn, "points of shape (..., N, C>=3)", points.shape)
 
 
 def _matmul(a: Array, b: Array) -> Array:
@@ -82,7 +70,7 @@ def wrap_angle(angle: ArrayLike) -> Array:
   Returns:
     (...) the same angles modulo 2*pi, in [-pi, pi).
   """
-  angle = _as_float(angle)
+  angle = as_float(angle)
   pi = jnp.asarray(math.pi, angle.dtype)
   two_pi = jnp.asarray(2 * math.pi, angle.dtype)
   out = angle - two_pi * jnp.floor((angle + pi) / two_pi)
@@ -113,7 +101,7 @@ def azimuth(x: ArrayLike, y: ArrayLike) -> Array:
   Returns:
     (...) angles in [0, 2π), counter-clockwise from +x.
   """
-  x, y = _as_float(x), _as_float(y)
+  x, y = as_float(x), as_float(y)
   ax, ay = jnp.abs(x), jnp.abs(y)
   hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
   tiny = jnp.finfo(hi.dtype).tiny
@@ -146,9 +134,9 @@ def cartesian_to_spherical(xyz: ArrayLike) -> tuple[Array, Array, Array]:
     elevation: (...) atan2(z, hypot(x, y)) in [-pi/2, pi/2].
     radius: (...) Euclidean norm of (x, y, z).
   """
-  xyz = _as_float(xyz)
+  xyz = as_float(xyz)
   if xyz.ndim < 1 or xyz.shape[-1] < 3:
-    raise _shape_error("cartesian_to_spherical", "(..., C>=3)", xyz.shape)
+    raise shape_error("cartesian_to_spherical", "(..., C>=3)", xyz.shape)
   xyz = xyz[..., :3]
   # XLA's CPU atan2 returns NaN for two subnormal arguments while other ops
   # flush them to zero; flushing up front keeps all three outputs consistent.
@@ -178,7 +166,7 @@ def spherical_to_cartesian(
     (..., 3) points [x, y, z].
   """
   azimuth, elevation, radius = (
-      _as_float(azimuth), _as_float(elevation), _as_float(radius))
+      as_float(azimuth), as_float(elevation), as_float(radius))
   horizontal = radius * jnp.cos(elevation)
   return jnp.stack(
       jnp.broadcast_arrays(
@@ -199,7 +187,7 @@ def rotation_z(angle: ArrayLike) -> Array:
   Returns:
     (..., 3, 3) matrices [[c, -s, 0], [s, c, 0], [0, 0, 1]].
   """
-  angle = _as_float(angle)
+  angle = as_float(angle)
   c, s = jnp.cos(angle), jnp.sin(angle)
   zero, one = jnp.zeros_like(c), jnp.ones_like(c)
   return jnp.stack([
@@ -220,7 +208,7 @@ def rotate_z(points: ArrayLike, angle: ArrayLike) -> Array:
   Returns:
     (..., N, C) rotated clouds.
   """
-  points = _as_float(points)
+  points = as_float(points)
   _check_points("rotate_z", points)
   rot = rotation_z(angle)  # (..., 3, 3)
   # Row vectors: p' = p @ R^T.
@@ -237,7 +225,7 @@ def euler_to_matrix(rpy: ArrayLike) -> Array:
   Returns:
     (..., 3, 3) rotation matrices.
   """
-  rpy = _as_float(rpy)
+  rpy = as_float(rpy)
   _check_trailing("euler_to_matrix", rpy, (3,))
   cr, sr = jnp.cos(rpy[..., 0]), jnp.sin(rpy[..., 0])
   cp, sp = jnp.cos(rpy[..., 1]), jnp.sin(rpy[..., 1])
@@ -268,7 +256,7 @@ def matrix_to_euler(rot: ArrayLike) -> Array:
   Returns:
     (..., 3) [roll, pitch, yaw] in radians, pitch in [-pi/2, pi/2].
   """
-  rot = _as_float(rot)
+  rot = as_float(rot)
   _check_trailing("matrix_to_euler", rot, (3, 3))
   cos_pitch = jnp.hypot(rot[..., 0, 0], rot[..., 1, 0])
   # atan2 rather than asin(-R20): stays accurate near +-pi/2 and tolerates
@@ -313,7 +301,7 @@ def pose_to_matrix(pose: ArrayLike) -> Array:
   Returns:
     (..., 4, 4) transforms [[R, t], [0, 0, 0, 1]].
   """
-  pose = _as_float(pose)
+  pose = as_float(pose)
   _check_trailing("pose_to_matrix", pose, (6,))
   return _assemble(euler_to_matrix(pose[..., 3:]), pose[..., :3])
 
@@ -328,7 +316,7 @@ def matrix_to_pose(transform: ArrayLike) -> Array:
   Returns:
     (..., 6) [x, y, z, roll, pitch, yaw].
   """
-  transform = _as_float(transform)
+  transform = as_float(transform)
   _check_trailing("matrix_to_pose", transform, (4, 4))
   rpy = matrix_to_euler(transform[..., :3, :3])
   return jnp.concatenate([transform[..., :3, 3], rpy], axis=-1)
@@ -346,7 +334,7 @@ def invert_transform(transform: ArrayLike) -> Array:
   Returns:
     (..., 4, 4) inverse transforms.
   """
-  transform = _as_float(transform)
+  transform = as_float(transform)
   _check_trailing("invert_transform", transform, (4, 4))
   rot_t = jnp.swapaxes(transform[..., :3, :3], -1, -2)
   trans = -_matmul(rot_t, transform[..., :3, 3:])[..., 0]
@@ -364,8 +352,8 @@ def transform_points(transform: ArrayLike, points: ArrayLike) -> Array:
   Returns:
     (..., N, C) points with xyz replaced by R @ xyz + t.
   """
-  transform = _as_float(transform)
-  points = _as_float(points)
+  transform = as_float(transform)
+  points = as_float(points)
   _check_trailing("transform_points", transform, (4, 4))
   _check_points("transform_points", points)
   rot = transform[..., :3, :3]
@@ -395,12 +383,12 @@ def chain_transforms(
     (..., T, 4, 4) global poses; element i is
     initial @ relative[0] @ ... @ relative[i].
   """
-  relative = _as_float(relative)
+  relative = as_float(relative)
   if relative.ndim < 3 or relative.shape[-2:] != (4, 4):
-    raise _shape_error("chain_transforms", "relative of shape (..., T, 4, 4)",
+    raise shape_error("chain_transforms", "relative of shape (..., T, 4, 4)",
                        relative.shape)
   if initial is not None:
-    initial = _as_float(initial)
+    initial = as_float(initial)
     _check_trailing("chain_transforms", initial, (4, 4))
     batch = jnp.broadcast_shapes(relative.shape[:-3], initial.shape[:-2])
     relative = jnp.broadcast_to(relative, batch + relative.shape[-3:])
@@ -428,10 +416,10 @@ def kitti_camera_to_velodyne(poses_cam: ArrayLike, tr: ArrayLike) -> Array:
   Returns:
     (..., 4, 4) Velodyne -> Velodyne-world poses.
   """
-  poses_cam = _as_float(poses_cam)
-  tr = _as_float(tr)
+  poses_cam = as_float(poses_cam)
+  tr = as_float(tr)
   _check_trailing("kitti_camera_to_velodyne", poses_cam, (4, 4))
   if tr.shape != (4, 4):
-    raise _shape_error("kitti_camera_to_velodyne", "tr of shape (4, 4)",
+    raise shape_error("kitti_camera_to_velodyne", "tr of shape (4, 4)",
                        tr.shape)
   return _matmul(_matmul(invert_transform(tr), poses_cam), tr)

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from slicetr_jax import geometry
+
 NUM_QUADRANTS = 4
 PERMUTATIONS = np.array(list(itertools.permutations(range(NUM_QUADRANTS))), np.int32)  # (24, 4)
 NUM_PERMUTATIONS = len(PERMUTATIONS)
@@ -90,7 +92,4 @@ def random_yaw(key: jax.Array, points: jax.Array) -> tuple[jax.Array, jax.Array]
     rotated points (B, N, C) and the angles (B,) in radians, in [0, 2π).
   """
   angles = jax.random.uniform(key, (points.shape[0],), jnp.float32, 0.0, 2 * np.pi)
-  cos, sin = jnp.cos(angles)[:, None], jnp.sin(angles)[:, None]
-  x, y = points[..., 0], points[..., 1]
-  xy = jnp.stack([cos * x - sin * y, sin * x + cos * y], axis=-1).astype(points.dtype)
-  return jnp.concatenate([xy, points[..., 2:]], axis=-1), angles
+  return geometry.rotate_z(points, angles), angles

@@ -421,17 +421,17 @@ _Z = np.zeros
 
 @pytest.mark.parametrize("fn, args, expected", [
     (geometry.pose_to_matrix, (_Z((5, 7)),), "pose_to_matrix expects (..., 6), "
-     "got (5, 7)"),
-    (geometry.matrix_to_pose, (_Z((3, 4)),), "(..., 4, 4), got (3, 4)"),
-    (geometry.euler_to_matrix, (_Z((2,)),), "(..., 3), got (2,)"),
-    (geometry.matrix_to_euler, (_Z((4, 4)),), "(..., 3, 3), got (4, 4)"),
-    (geometry.invert_transform, (_Z((4, 3)),), "(..., 4, 4), got (4, 3)"),
+     "got shape (5, 7)"),
+    (geometry.matrix_to_pose, (_Z((3, 4)),), "(..., 4, 4), got shape (3, 4)"),
+    (geometry.euler_to_matrix, (_Z((2,)),), "(..., 3), got shape (2,)"),
+    (geometry.matrix_to_euler, (_Z((4, 4)),), "(..., 3, 3), got shape (4, 4)"),
+    (geometry.invert_transform, (_Z((4, 3)),), "(..., 4, 4), got shape (4, 3)"),
     (geometry.cartesian_to_spherical, (_Z((10, 2)),), "(..., C>=3)"),
-    (geometry.rotate_z, (_Z((10, 2)), 0.0), "(..., N, C>=3), got (10, 2)"),
-    (geometry.rotate_z, (_Z((3,)), 0.0), "(..., N, C>=3), got (3,)"),
+    (geometry.rotate_z, (_Z((10, 2)), 0.0), "(..., N, C>=3), got shape (10, 2)"),
+    (geometry.rotate_z, (_Z((3,)), 0.0), "(..., N, C>=3), got shape (3,)"),
     (geometry.transform_points, (np.eye(4), _Z((10, 2))), "(..., N, C>=3)"),
     (geometry.transform_points, (np.eye(3), _Z((10, 3))), "(..., 4, 4)"),
-    (geometry.chain_transforms, (np.eye(4),), "(..., T, 4, 4), got (4, 4)"),
+    (geometry.chain_transforms, (np.eye(4),), "(..., T, 4, 4), got shape (4, 4)"),
     (geometry.chain_transforms, (_Z((3, 4, 4)), np.eye(3)), "(..., 4, 4)"),
     (geometry.kitti_camera_to_velodyne, (np.eye(4), _Z((3, 4))), "(4, 4)"),
     (geometry.kitti_camera_to_velodyne, (_Z((3, 4)), np.eye(4)), "(..., 4, 4)"),
@@ -442,7 +442,7 @@ def test_shape_errors_name_expected_shape(fn, args, expected):
 
 
 def test_shape_errors_raise_at_trace_time():
-  with pytest.raises(ValueError, match=re.escape("(..., 6), got (5, 7)")):
+  with pytest.raises(ValueError, match=re.escape("(..., 6), got shape (5, 7)")):
     jax.jit(geometry.pose_to_matrix)(jnp.zeros((5, 7)))
 
 

@@ -112,3 +112,20 @@ def test_random_yaw_keeps_radius_and_intensity():
   raz = np.arctan2(rotated[..., 1], rotated[..., 0])
   delta = np.mod(raz - az, 2 * np.pi)
   np.testing.assert_allclose(np.cos(delta - np.asarray(angles)[:, None]), 1.0, atol=1e-5)
+
+
+def test_a_quarter_turn_of_the_scan_is_a_cyclic_quadrant_shuffle():
+  """Why random yaw augmentation must stay off for the pretext task (docs/pretext.md): turning
+  the scan by -90° produces exactly the slices of the label (1, 2, 3, 0), so under uniform yaw
+  the four cyclic labels are indistinguishable and accuracy is capped at 25%."""
+  from slicetr_jax import geometry
+  from slicetr_jax.slicing import SliceConfig, slice_frame
+  from scenes import random_frame
+
+  config = SliceConfig(points_per_slice=32)
+  points = random_frame(11, 400, safe=True)
+  turned = np.asarray(geometry.rotate_z(points, -np.pi / 2))
+  label = int(np.flatnonzero((pretext.PERMUTATIONS == [1, 2, 3, 0]).all(axis=1))[0])
+  slices = slice_frame(points, None, config)[0]
+  np.testing.assert_allclose(slice_frame(turned, None, config)[0],
+                             pretext.shuffle_quadrants(slices, label), atol=1e-4)

@@ -11,33 +11,12 @@ from slicetr_jax.slicing import SliceConfig, slice_frame, slice_frames
 from slicetr_jax.slicing_numpy import slice_frame_numpy
 
 from conftest import KITTI_SCANS
+from scenes import NMAX, pad, random_frame
 
 CFG = SliceConfig(points_per_slice=64)  # the full geometry, fewer picks: fast tests
-NMAX = 512  # hypothesis frames are padded to one size, so one compile serves them all
 slice_jit = jax.jit(slice_frame, static_argnames="config")
 slice_batch_jit = jax.jit(slice_frames, static_argnames="config")
 SETTINGS = settings(max_examples=40, deadline=None)
-
-
-def random_frame(seed: int, n: int, safe: bool = False, max_r: float = 90.0) -> np.ndarray:
-  """(n, 4) float32 points around the sensor. ``safe`` puts every azimuth in the middle of an
-  azimuth cell (10°/64 grid, offset by half a 10°/256 cell), far from every rounding edge."""
-  rng = np.random.default_rng(seed)
-  if safe:
-    az = np.deg2rad(rng.integers(0, 64 * 36, n) * (10 / 64) + 10 / 512)
-  else:
-    az = rng.uniform(0, 2 * np.pi, n)
-  rho = rng.uniform(0.5, max_r, n)
-  return np.stack([rho * np.cos(az), rho * np.sin(az), rng.uniform(-3, 3, n),
-                   rng.uniform(0, 1, n)], axis=1).astype(np.float32)
-
-
-def pad(points: np.ndarray, nmax: int = NMAX) -> tuple[np.ndarray, np.ndarray]:
-  out = np.zeros((nmax, points.shape[1]), np.float32)
-  out[:len(points)] = points
-  valid = np.zeros(nmax, bool)
-  valid[:len(points)] = True
-  return out, valid
 
 
 def brute_force_counts(points: np.ndarray, config: SliceConfig, eps_deg: float = 1e-4):

@@ -1,0 +1,88 @@
+"""The Slice Transformer backbone: input embedding, positional embedding, local feature block."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from slicetr_jax.model.layers import ConvStack, SliceAttention, SliceMLP, batch_norm, dense
+
+
+class InputEmbedding(nn.Module):
+  """Slices (B, S, D, 3) to embeddings (B, S, D), slices as channels over a D×3 grid.
+
+  Conv2D 1×1 S→64 and 64→128, then a 1×3 valid Conv2D 128→128 that collapses xyz, then 1×1
+  Conv1Ds 128→128→128→64→S over D. BN + ReLU after each conv but the last.
+  """
+
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
+    b, s, d, _ = slices.shape
+    x = jnp.transpose(slices, (0, 2, 3, 1)).astype(self.dtype)  # (B, D, 3, S): channels last
+    x = ConvStack((64, 128), (("slices", "channels"), ("channels", "channels")),
+                  dtype=self.dtype, name="conv2d_1x1")(x, train)
+    # The 1×3 valid conv over (x, y, z) is a Dense on the flattened (3·128) window.
+    x = dense(128, ("channels", "channels"), dtype=self.dtype, name="conv2d_1x3")(x.reshape(b, d, -1))
+    x = nn.relu(batch_norm(train, "channels", dtype=self.dtype, name="bn_1x3")(x))
+    x = ConvStack((128, 128, 64, s), (("channels", "channels"),) * 3 + (("channels", "slices"),),
+                  linear_last=True, dtype=self.dtype, name="conv1d")(x, train)
+    return jnp.swapaxes(x, 1, 2)  # (B, S, D)
+
+
+class SlicePositionalEmbedding(nn.Module):
+  """Adds a learnable (S, D) embedding, one vector per slice position. (B, S, D) -> (B, S, D)."""
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    init = nn.with_logical_partitioning(nn.initializers.normal(0.02), ("slices", "embed"))
+    table = self.param("embedding", init, x.shape[1:], jnp.float32)
+    return x + table.astype(x.dtype)
+
+
+class SliceTransformer(nn.Module):
+  """Four attentions and three MLPs, the MLPs before attentions 2-4. (B, S, D) -> (B, S, D).
+
+  x = x + MHA_1(x); then x = x + MHA_i(MLP_{i-1}(x)) for i = 2, 3, 4.
+  """
+
+  num_heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    x = x + SliceAttention(self.num_heads, self.dtype, name="mha1")(x)
+    for i in range(2, 5):
+      y = SliceMLP(self.dtype, name=f"mlp{i - 1}")(x, train)
+      x = x + SliceAttention(self.num_heads, self.dtype, name=f"mha{i}")(y)
+    return x
+
+
+class LocalFeatureBlock(nn.Module):
+  """Three (Slice Transformer, MLP) pairs with skips: h = h + MLP_p(ST_p(h)). (B, S, D) -> (B, S, D)."""
+
+  num_heads: int
+  num_pairs: int = 3
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, h: jax.Array, train: bool) -> jax.Array:
+    for p in range(1, self.num_pairs + 1):
+      y = SliceTransformer(self.num_heads, self.dtype, name=f"transformer{p}")(h, train)
+      h = h + SliceMLP(self.dtype, name=f"mlp{p}")(y, train)
+    return h
+
+
+class Backbone(nn.Module):
+  """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB."""
+
+  num_heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
+    x = InputEmbedding(self.dtype, name="input_embedding")(slices, train)
+    x = SlicePositionalEmbedding(name="positional_embedding")(x)
+    return LocalFeatureBlock(self.num_heads, dtype=self.dtype, name="local_features")(x, train)

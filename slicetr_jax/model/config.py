@@ -1,0 +1,89 @@
+"""Model presets, in one place.
+
+Every preset keeps the slicing geometry (S = 36 slices of the paper's 30° windows) and sets the
+token width D, the points per slice, which the paper ties to the embedding width. Smaller presets
+shrink D and the number of heads, never S.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+TASKS = ("pretext", "classify", "localize")
+NUM_PRETEXT_CLASSES = 24
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Hyper-parameters of the Slice Transformer. Hashable, so it can be static under jit.
+
+  Attributes:
+    num_slices: S, tokens per frame. Divisible by 4 (the pretext quadrants).
+    points_per_slice: D, the token width (also the points per slice).
+    num_heads: attention heads; D must be divisible by it.
+    task: 'pretext' (24-way logits), 'classify' (num_classes logits) or 'localize' (6DoF pose).
+    num_classes: classes of the classification head (24 for pretext).
+    dropout_rate: dropout before the last classification layer.
+    init_s_t, init_s_r: initial log-variances of the pose loss (localize only).
+    dtype: compute dtype (float32, or bfloat16 on GPU/TPU); parameters stay float32.
+  """
+
+  num_slices: int = 36
+  points_per_slice: int = 2048
+  num_heads: int = 16
+  task: str = "pretext"
+  num_classes: int = NUM_PRETEXT_CLASSES
+  dropout_rate: float = 0.5
+  init_s_t: float = 0.0
+  init_s_r: float = -3.0
+  dtype: str = "float32"
+
+  def __post_init__(self):
+    def fail(field, expected):
+      raise ValueError(f"ModelConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
+
+    for field in ("num_slices", "points_per_slice", "num_heads", "num_classes"):
+      value = getattr(self, field)
+      if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        fail(field, "a positive integer")
+    if self.num_slices % 4:
+      fail("num_slices", "a multiple of 4 (the pretext task shuffles 4 quadrants)")
+    if self.points_per_slice % self.num_heads:
+      fail("num_heads", f"a divisor of points_per_slice = {self.points_per_slice}")
+    if self.task not in TASKS:
+      fail("task", f"one of {TASKS}")
+    if self.task == "pretext" and self.num_classes != NUM_PRETEXT_CLASSES:
+      fail("num_classes", f"{NUM_PRETEXT_CLASSES} for the pretext task")
+    if not 0.0 <= self.dropout_rate < 1.0:
+      fail("dropout_rate", "a rate in [0, 1)")
+    if self.dtype not in ("float32", "bfloat16", "float16"):
+      fail("dtype", "'float32', 'bfloat16' or 'float16'")
+
+  @property
+  def head_dim(self) -> int:
+    return self.points_per_slice // self.num_heads
+
+  @property
+  def compute_dtype(self) -> jnp.dtype:
+    return jnp.dtype(self.dtype)
+
+  def replace(self, **changes) -> "ModelConfig":
+    return dataclasses.replace(self, **changes)
+
+
+# paper: the published network, about 204 M parameters (16 heads × 128 = 2048 = D).
+# small: a workstation-sized network (4 heads × 128). tiny: the CPU quickstart and tests.
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(points_per_slice=2048, num_heads=16),
+    "small": ModelConfig(points_per_slice=512, num_heads=4),
+    "tiny": ModelConfig(points_per_slice=64, num_heads=2),
+}
+
+
+def get_preset(name: str, **overrides) -> ModelConfig:
+  """A preset by name, with field overrides (e.g. ``task='localize'``), validated."""
+  if name not in PRESETS:
+    raise ValueError(f"unknown model preset {name!r}; expected one of {sorted(PRESETS)}")
+  return PRESETS[name].replace(**overrides)

@@ -1,0 +1,118 @@
+"""The whole network, and the pure functional API a notebook or a train step calls.
+
+    variables = init(model_config, key)                   # {'params', 'batch_stats'}
+    outputs = apply(variables, slices, model_config=cfg)  # eval mode
+    outputs, batch_stats = apply(variables, slices, model_config=cfg, train=True,
+                                 rngs={'dropout': key})  # train mode
+
+``slices`` is (B, S, D, 3). ``outputs`` is ``{'logits': (B, C)}`` for pretext and
+classification, ``{'pose': (B, 6), 's_t': (), 's_r': ()}`` for localization. Both functions are
+pure: ``jit`` (with ``model_config`` and ``train`` static), ``vmap`` and ``grad`` apply.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from slicetr_jax.losses import PoseLossWeights
+from slicetr_jax.model.backbone import Backbone
+from slicetr_jax.model.config import ModelConfig
+from slicetr_jax.model.heads import ClassificationHead, LocalizationHead
+
+Variables = Mapping[str, Any]
+
+
+class SliceTransformerNet(nn.Module):
+  """Backbone plus the head of ``config.task``. Slices (B, S, D, 3) to a dict of outputs.
+
+  The backbone sits under ``params['backbone']`` for every task, so a pretext checkpoint's
+  backbone loads into a localization or classification model unchanged.
+  """
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, slices: jax.Array, train: bool = False) -> dict[str, jax.Array]:
+    c = self.config
+    features = Backbone(c.num_heads, c.compute_dtype, name="backbone")(slices, train)
+    if c.task == "localize":
+      pose = LocalizationHead(c.compute_dtype, name="localization_head")(features)
+      s_t, s_r = PoseLossWeights(c.init_s_t, c.init_s_r, name="pose_loss_weights")()
+      return {"pose": pose, "s_t": s_t, "s_r": s_r}
+    logits = ClassificationHead(c.num_classes, c.dropout_rate, c.compute_dtype,
+                                name="classification_head")(features, train)
+    return {"logits": logits}
+
+
+def _check_slices(slices: jax.Array, config: ModelConfig) -> None:
+  want = (config.num_slices, config.points_per_slice, 3)
+  if slices.ndim != 4 or tuple(slices.shape[1:]) != want:
+    raise ValueError(f"slices must have shape (B, {want[0]}, {want[1]}, 3) for this ModelConfig "
+                     f"(S={want[0]}, D={want[1]}); got {tuple(slices.shape)}")
+
+
+def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
+  """The abstract input (batch, S, D, 3) float32 that ``init`` traces with."""
+  return jax.ShapeDtypeStruct((batch, config.num_slices, config.points_per_slice, 3), jnp.float32)
+
+
+def init_boxed(model_config: ModelConfig, key: jax.Array) -> Variables:
+  """Like :func:`init`, but kernels stay wrapped in ``nn.LogicallyPartitioned`` boxes."""
+  model = SliceTransformerNet(model_config)
+  return model.init({"params": key}, jnp.zeros(sample_input(model_config).shape), train=False)
+
+
+def init(model_config: ModelConfig, key: jax.Array) -> Variables:
+  """Fresh variables ``{'params': ..., 'batch_stats': ...}`` as plain arrays.
+
+  Deterministic in ``key``. Shapes depend only on ``model_config``, not on the batch size.
+  """
+  return nn.unbox(init_boxed(model_config, key))
+
+
+def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
+          train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
+  """Runs the network.
+
+  Args:
+    variables: ``{'params', 'batch_stats'}`` from :func:`init` (or a checkpoint).
+    slices: (B, S, D, 3) float, from ``slicing.slice_frames``.
+    model_config: the architecture (static under jit).
+    train: batch statistics instead of running averages, and dropout on.
+    rngs: ``{'dropout': key}``, needed with ``train=True`` by the classification head.
+
+  Returns:
+    eval: the outputs dict. train: ``(outputs, new_batch_stats)``.
+  """
+  _check_slices(slices, model_config)
+  model = SliceTransformerNet(model_config)
+  if not train:
+    return model.apply(variables, slices, train=False)
+  if model_config.task != "localize" and not (rngs and "dropout" in rngs):
+    raise ValueError("apply(train=True) needs rngs={'dropout': key}: the classification head "
+                     "uses dropout")
+  outputs, mutated = model.apply(variables, slices, train=True, rngs=rngs,
+                                 mutable=["batch_stats"])
+  return outputs, mutated["batch_stats"]
+
+
+def abstract_variables(model_config: ModelConfig) -> Variables:
+  """Shapes and dtypes of the (unboxed) variables, via ``jax.eval_shape``: allocates nothing."""
+  return jax.eval_shape(lambda k: init(model_config, k), jax.random.key(0))
+
+
+def logical_axes(model_config: ModelConfig) -> Variables:
+  """The variables tree with a ``PartitionSpec`` of logical axis names at every leaf."""
+  boxed = jax.eval_shape(lambda k: init_boxed(model_config, k), jax.random.key(0))
+  return nn.get_partition_spec(boxed)
+
+
+def param_count(model_config: ModelConfig, collection: str = "params") -> int:
+  """Number of scalars in one collection, counted from abstract shapes."""
+  tree = abstract_variables(model_config).get(collection, {})
+  return int(sum(np.prod(leaf.shape, dtype=np.int64) for leaf in jax.tree_util.tree_leaves(tree)))

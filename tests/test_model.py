@@ -1,0 +1,246 @@
+"""The Slice Transformer network: presets, the pure API, heads, sharding names, learning."""
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from slicetr_jax import losses, model, pretext
+from slicetr_jax.model import summary
+from slicetr_jax.slicing import SliceConfig, slice_frame
+
+from scenes import street_frame
+
+TINY = model.get_preset("tiny")
+TASKS = {"pretext": TINY, "classify": TINY.replace(task="classify", num_classes=40),
+         "localize": TINY.replace(task="localize")}
+
+
+@functools.partial(jax.jit, static_argnames=("model_config", "train"))
+def run(variables, slices, model_config, train=False, rngs=None):
+  return model.apply(variables, slices, model_config=model_config, train=train, rngs=rngs)
+
+
+@pytest.fixture(scope="module")
+def variables():
+  return {task: model.init(c, jax.random.key(0)) for task, c in TASKS.items()}
+
+
+def batch(seed=0, b=4, d=TINY.points_per_slice):
+  return jax.random.normal(jax.random.key(seed), (b, 36, d, 3)) * 10.0
+
+
+# --- presets ---------------------------------------------------------------------------------
+
+def test_paper_preset_parameter_count():
+  paper = model.get_preset("paper")
+  assert (paper.num_slices, paper.points_per_slice, paper.num_heads, paper.head_dim) == (36, 2048, 16, 128)
+  count = model.param_count(paper)  # jax.eval_shape: allocates nothing
+  assert count == 203_537_836  # PyTorch-style (BN scale and bias are parameters): about 204 M
+  # 12 attention layers of 4 · (D² + D) + LayerNorm hold almost all of it.
+  assert 12 * (4 * (2048**2 + 2048) + 2 * 2048) / count > 0.98
+
+
+@pytest.mark.parametrize("name", sorted(model.PRESETS))
+@pytest.mark.parametrize("task", ["pretext", "localize"])
+def test_summary_parameters_add_up(name, task):
+  config = model.get_preset(name, task=task)
+  rows = summary.blocks(config)
+  assert rows[-1].params == model.param_count(config)
+  assert config.num_slices == 36  # presets keep the slicing geometry
+
+
+def test_paper_forward_flops():
+  assert summary.total_flops(model.get_preset("paper")) == pytest.approx(20.5e9, rel=0.01)
+
+
+@pytest.mark.parametrize("task", ["pretext", "localize"])
+def test_analytic_flops_match_xla_cost_analysis(task):
+  config = TINY.replace(task=task)
+  fn = jax.jit(lambda v, x: model.apply(v, x, model_config=config))
+  cost = fn.lower(model.abstract_variables(config), model.sample_input(config)).compile().cost_analysis()
+  cost = cost[0] if isinstance(cost, list) else cost
+  # XLA also counts normalization and activations, which the analytic count leaves out.
+  assert 0.95 < summary.total_flops(config) / cost["flops"] <= 1.0
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(points_per_slice=100, num_heads=16), "num_heads"),
+    (dict(num_slices=30), "num_slices"),
+    (dict(task="segment"), "task"),
+    (dict(num_classes=10), "num_classes"),  # pretext has 24
+    (dict(dropout_rate=1.0), "dropout_rate"),
+    (dict(dtype="int8"), "dtype"),
+])
+def test_bad_presets_raise(kwargs, field):
+  with pytest.raises(ValueError, match=f"ModelConfig.{field}"):
+    model.ModelConfig(**kwargs)
+  with pytest.raises(ValueError, match="unknown model preset"):
+    model.get_preset("huge")
+
+
+# --- the pure API ----------------------------------------------------------------------------
+
+def test_output_shapes_and_dtypes(variables):
+  x = batch()
+  assert run(variables["pretext"], x, TASKS["pretext"])["logits"].shape == (4, 24)
+  out = run(variables["classify"], x, TASKS["classify"])
+  assert out["logits"].shape == (4, 40) and out["logits"].dtype == jnp.float32
+  out = run(variables["localize"], x, TASKS["localize"])
+  assert out["pose"].shape == (4, 6) and out["pose"].dtype == jnp.float32
+  assert out["s_t"].shape == () and float(out["s_t"]) == 0.0 and float(out["s_r"]) == -3.0
+
+
+def test_variables_hold_params_and_batch_stats(variables):
+  v = variables["pretext"]
+  assert set(v) == {"params", "batch_stats"}
+  assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(v))  # unboxed
+  # One backbone tree for every task: a pretext backbone loads into the other models.
+  shapes = lambda t: jax.tree_util.tree_map(jnp.shape, variables[t]["params"]["backbone"])
+  assert shapes("pretext") == shapes("localize") == shapes("classify")
+
+
+def test_batch_norm_differs_between_train_and_eval(variables):
+  v, x = variables["localize"], batch()
+  eval_out = run(v, x, TASKS["localize"])
+  train_out, stats = run(v, x, TASKS["localize"], train=True)
+  assert not np.allclose(eval_out["pose"], train_out["pose"])
+  old, new = jax.tree_util.tree_leaves(v["batch_stats"]), jax.tree_util.tree_leaves(stats)
+  assert len(old) == len(new) and any(not np.allclose(a, b) for a, b in zip(old, new))
+  # Eval mode leaves the statistics alone and does not depend on the rest of the batch.
+  np.testing.assert_allclose(run(v, x[:1], TASKS["localize"])["pose"], eval_out["pose"][:1],
+                             rtol=1e-5, atol=1e-5)
+
+
+def test_dropout_needs_a_key_and_uses_it(variables):
+  v, x, c = variables["pretext"], batch(), TASKS["pretext"]
+  with pytest.raises(ValueError, match="dropout"):
+    model.apply(v, x, model_config=c, train=True)
+  a, _ = run(v, x, c, train=True, rngs={"dropout": jax.random.key(1)})
+  b, _ = run(v, x, c, train=True, rngs={"dropout": jax.random.key(2)})
+  assert not np.allclose(a["logits"], b["logits"])
+
+
+def test_determinism_for_a_key():
+  a, b = model.init(TINY, jax.random.key(7)), model.init(TINY, jax.random.key(7))
+  jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
+  c = model.init(TINY, jax.random.key(8))
+  assert not np.array_equal(a["params"]["backbone"]["positional_embedding"]["embedding"],
+                            c["params"]["backbone"]["positional_embedding"]["embedding"])
+
+
+def test_quadrant_shuffle_changes_the_logits(variables):
+  x = batch(3, b=1)
+  logits = run(variables["pretext"], x, TINY)["logits"]
+  for label in (1, 6, 23):
+    shuffled = pretext.shuffle_quadrants(x, jnp.array([label]))
+    assert not np.allclose(run(variables["pretext"], shuffled, TINY)["logits"], logits, atol=1e-4)
+
+
+def test_wrong_input_shape_raises(variables):
+  with pytest.raises(ValueError, match=r"\(B, 36, 64, 3\)"):
+    model.apply(variables["pretext"], jnp.zeros((2, 36, 128, 3)), model_config=TINY)
+
+
+def test_jit_vmap_grad(variables):
+  v, c = variables["localize"], TASKS["localize"]
+  x = batch(4, b=2)
+  stacked = jnp.stack([x, x * 0.5])  # (2, B, S, D, 3)
+  vmapped = jax.vmap(lambda s: model.apply(v, s, model_config=c)["pose"])(stacked)
+  np.testing.assert_allclose(vmapped[0], run(v, x, c)["pose"], rtol=1e-4, atol=1e-4)
+
+  target = jnp.zeros((2, 6))
+
+  def loss(params):
+    out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, x,
+                         model_config=c, train=True)
+    return losses.pose_loss(out["pose"], target, out["s_t"], out["s_r"])[0]
+
+  grads = jax.jit(jax.grad(loss))(v["params"])
+  norms = jax.tree_util.tree_map(lambda g: float(jnp.abs(g).max()), grads)
+  assert all(np.isfinite(n) for n in jax.tree_util.tree_leaves(norms))
+  assert norms["pose_loss_weights"]["s_t"] > 0 and norms["pose_loss_weights"]["s_r"] > 0
+  assert norms["backbone"]["input_embedding"]["conv2d_1x3"]["kernel"] > 0
+
+
+def test_bfloat16_compute_keeps_float32_params():
+  c = TINY.replace(dtype="bfloat16")
+  v = model.init(c, jax.random.key(0))
+  assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(v["params"]))
+  out = jax.jit(lambda v, x: model.apply(v, x, model_config=c))(v, batch())
+  assert out["logits"].dtype == jnp.float32 and np.all(np.isfinite(out["logits"]))
+
+
+def test_kernels_carry_logical_axis_names():
+  specs = model.logical_axes(model.get_preset("paper", task="localize"))["params"]
+  mha = specs["backbone"]["local_features"]["transformer2"]["mha3"]
+  assert tuple(mha["query"]["kernel"]) == ("embed", "heads")
+  assert tuple(mha["out"]["kernel"]) == ("heads", "embed")
+  flat = jax.tree_util.tree_flatten_with_path(
+      specs, is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))[0]
+  for path, spec in flat:
+    name = jax.tree_util.keystr(path)
+    if "kernel" in name:
+      assert len(spec) == 2 and spec[0] is not None, name  # every kernel is named
+  # Logical rules alone map heads and wide layers onto a 'model' mesh axis.
+  rules = (("heads", "model"), ("hidden", "model"))
+  assert nn.logical_to_mesh_axes(mha["query"]["kernel"], rules) == jax.sharding.PartitionSpec(None, "model")
+
+
+# --- learning --------------------------------------------------------------------------------
+
+def test_tiny_preset_learns_the_pretext_task_on_8_frames():
+  """Adam 1e-3 (the recipe), batch 8, fresh labels every step: >= 95% accuracy on all
+  8 × 24 (frame, permutation) pairs, in eval mode, within 1500 steps."""
+  config = TINY
+  slicing = SliceConfig(points_per_slice=config.points_per_slice)
+  frames = jnp.stack([slice_frame(street_frame(seed), None, slicing)[0] for seed in range(8)])
+  v = model.init(config, jax.random.key(0))
+  tx = optax.adam(1e-3)
+
+  def loss_fn(params, stats, x, labels, key):
+    out, stats = model.apply({"params": params, "batch_stats": stats}, x, model_config=config,
+                             train=True, rngs={"dropout": key})
+    return losses.softmax_cross_entropy(out["logits"], labels), stats
+
+  @jax.jit
+  def train_steps(params, stats, opt_state, key):
+    def step(carry, key):
+      params, stats, opt_state = carry
+      k_labels, k_drop = jax.random.split(key)
+      shuffled, labels = pretext.make_pretext_batch(k_labels, frames)
+      (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, stats, shuffled,
+                                                                       labels, k_drop)
+      updates, opt_state = tx.update(grads, opt_state, params)
+      return (optax.apply_updates(params, updates), stats, opt_state), loss
+    (params, stats, opt_state), loss = jax.lax.scan(step, (params, stats, opt_state),
+                                                   jax.random.split(key, 100))
+    return params, stats, opt_state, loss
+
+  @jax.jit
+  def accuracy(params, stats):
+    labels = jnp.tile(jnp.arange(24), 8)
+    x = pretext.shuffle_quadrants(jnp.repeat(frames, 24, axis=0), labels)
+    out = model.apply({"params": params, "batch_stats": stats}, x, model_config=config)
+    return losses.accuracy(out["logits"], labels)
+
+  params, stats, opt_state = v["params"], v["batch_stats"], tx.init(v["params"])
+  key, history = jax.random.key(1), []
+  for _ in range(15):
+    key, sub = jax.random.split(key)
+    params, stats, opt_state, loss = train_steps(params, stats, opt_state, sub)
+    history.append(float(accuracy(params, stats)))
+    if history[-1] >= 0.95:
+      break
+  assert history[-1] >= 0.95, f"accuracy every 100 steps: {history}"
+  assert history[0] < 0.5  # it learned; it did not start there
+
+
+def test_docs_model_md_is_current():
+  import pathlib
+  doc = pathlib.Path(__file__).resolve().parents[1] / "docs" / "model.md"
+  assert doc.read_text() == summary.markdown(), "regenerate: python -m slicetr_jax.model.summary > docs/model.md"
