@@ -81,7 +81,7 @@ def wrap_angle(angle: ArrayLike) -> Array:
 
 
 # atan(t)/t ~= P(t²) on |t| <= tan(π/8): a least-squares fit on Chebyshev nodes, made
-# once at import. Its float32 error is below 4e-8 rad, the rounding of atan2 itself.
+# once at import. Its own error (4e-8 rad) is below float32 rounding.
 _TAN_PI_8 = math.tan(math.pi / 8)
 _ATAN_NODES = _TAN_PI_8 * 0.5 * (1 + np.cos(np.linspace(0, np.pi, 2000, endpoint=False)))
 _ATAN_COEFFS = tuple(float(c) for c in np.polynomial.polynomial.polyfit(
@@ -91,9 +91,10 @@ _ATAN_COEFFS = tuple(float(c) for c in np.polynomial.polynomial.polyfit(
 def azimuth(x: ArrayLike, y: ArrayLike) -> Array:
   """atan2(y, x) wrapped to [0, 2π), as a polynomial that vectorizes.
 
-  XLA's CPU atan2 is a scalar library call, about 15x slower than these few
-  fused multiply-adds, and slicing computes one azimuth per point. Agrees with
-  ``jnp.arctan2`` to 4e-8 rad; (0, 0) and subnormal pairs give 0.
+  XLA's CPU atan2 is a scalar library call, several times slower than these
+  few fused multiply-adds, and slicing computes one azimuth per point. Against a
+  float64 atan2 the error is at most 6e-7 rad (about 3 float32 ulps of 2π;
+  ``tests/test_geometry.py`` pins it); (0, 0) and subnormal pairs give 0.
 
   Args:
     x, y: (...) float coordinates, broadcasting against each other.

@@ -46,9 +46,10 @@ from slicetr_jax._arrays import as_float, shape_error
 
 Array = jax.Array
 
-# Translation std floor: a constant axis (e.g. z on a flat road) would divide
-# by zero; 1e-6 keeps the normalization finite without rescaling real axes.
-MIN_STD = 1e-6
+# Translation std floor, meters: a constant axis (z on a flat road) would divide
+# by zero, and a millimetre spread would blow residuals up a thousandfold. One
+# centimetre is below any real trajectory's spread.
+MIN_STD = 1e-2
 
 
 # ----------------------------------------------------------------------------
@@ -250,7 +251,7 @@ class TranslationStats(NamedTuple):
   Attributes:
     mean: (3,) float32 per-axis mean, meters.
     std: (3,) float32 per-axis population std (ddof=0), meters, clamped to at
-      least `min_std` (default `MIN_STD` = 1e-6) so that a constant axis
+      least `min_std` (default `MIN_STD` = 1 cm) so that a constant axis
       normalizes to finite values (0) instead of dividing by zero.
   """
   mean: np.ndarray

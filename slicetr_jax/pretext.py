@@ -26,8 +26,20 @@ INVERSE_LABELS = np.array(
     np.int32)
 
 
+def _check_labels(label) -> jax.Array:
+  label = jnp.asarray(label)
+  if not jnp.issubdtype(label.dtype, jnp.integer):
+    raise ValueError(f"labels must be integers in [0, {NUM_PERMUTATIONS}), got dtype {label.dtype}")
+  if not isinstance(label, jax.core.Tracer):  # concrete: check the range now, not silently clip
+    value = np.asarray(label)
+    if value.size and (value.min() < 0 or value.max() >= NUM_PERMUTATIONS):
+      raise ValueError(f"labels must be in [0, {NUM_PERMUTATIONS}), got values "
+                       f"{value.min()}..{value.max()}")
+  return label.astype(jnp.int32)
+
+
 def _permute_quadrants(slices: jax.Array, label: jax.Array, table: np.ndarray) -> jax.Array:
-  label = jnp.asarray(label, jnp.int32)
+  label = _check_labels(label)
   axis = label.ndim  # slices = label.shape + (S, ...)
   if slices.ndim <= axis or tuple(slices.shape[:axis]) != tuple(label.shape):
     raise ValueError(f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
@@ -81,15 +93,20 @@ def make_pretext_batch(key: jax.Array, slices: jax.Array) -> tuple[jax.Array, ja
   return shuffle_quadrants(slices, labels), labels
 
 
-def random_yaw(key: jax.Array, points: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Rotates each frame about z by its own uniform angle (the pretext augmentation, before slicing).
+def random_yaw(key: jax.Array, points: jax.Array,
+               max_angle: float = np.pi / 8) -> tuple[jax.Array, jax.Array]:
+  """Rotates each frame about z by its own angle, uniform in [-max_angle, max_angle).
+
+  An augmentation before slicing. Keep ``max_angle`` well under 45° for the pretext task: a
+  uniform full turn makes the 4 cyclic quadrant labels indistinguishable (docs/pretext.md).
 
   Args:
     key: PRNG key.
     points: (B, N, C >= 3) frames; columns past xyz (intensity) are kept.
+    max_angle: the largest rotation, radians.
 
   Returns:
-    rotated points (B, N, C) and the angles (B,) in radians, in [0, 2π).
+    rotated points (B, N, C) and the angles (B,) in radians.
   """
-  angles = jax.random.uniform(key, (points.shape[0],), jnp.float32, 0.0, 2 * np.pi)
+  angles = jax.random.uniform(key, (points.shape[0],), jnp.float32, -max_angle, max_angle)
   return geometry.rotate_z(points, angles), angles

@@ -70,7 +70,8 @@ class SliceConfig:
     max_radius: points farther than this are dropped.
     min_radius: points nearer than this are dropped.
     azimuth_bins_per_stride: resolution of the azimuth order, in cells per
-      stride. Bounds the frame size: ``N <= 2**32 / (S · bins)`` rows.
+      stride. Bounds the frame size to ``max_points`` =
+      ``2**(32 - bit_length(S · bins))`` rows (262,144 by default).
     sort: how the one sort runs. ``"xla"``: ``lax.sort`` on the device.
       ``"host"``: NumPy's vectorized sort through ``jax.pure_callback``.
       ``"auto"`` (default): host on the CPU backend, where XLA's comparator sort

@@ -39,21 +39,23 @@ def slice_frame_numpy(
     keep &= np.asarray(valid, bool)
   cells_per_turn = config.num_azimuth_cells
   window_cells = config.slices_per_window * config.azimuth_bins_per_stride
+  # One azimuth cell per point, from a float64 atan2, so that every kept point is in exactly
+  # width/stride slices whatever the rounding of the per-slice rotation.
+  az = np.arctan2(xyz[:, 1].astype(np.float64), xyz[:, 0].astype(np.float64))
+  cell = np.mod(np.floor(az * (cells_per_turn / (2 * np.pi))), cells_per_turn).astype(np.int64)
   slices = np.zeros((S, D, 3), np.float32)
   counts = np.zeros((S,), np.int32)
   for k in range(S):
     angle = -np.deg2rad(config.stride * k)
     c, s = np.float32(np.cos(angle)), np.float32(np.sin(angle))
     local = np.stack([c * xyz[:, 0] - s * xyz[:, 1], s * xyz[:, 0] + c * xyz[:, 1], xyz[:, 2]], 1)
-    # Local azimuth cell, in [0, cells_per_turn).
-    cell = np.floor(np.arctan2(local[:, 1], local[:, 0]) * (cells_per_turn / (2 * np.pi)))
-    cell = np.mod(cell, cells_per_turn).astype(np.int64)
-    members = np.flatnonzero(keep & (cell < window_cells))
+    local_cell = np.mod(cell - k * config.azimuth_bins_per_stride, cells_per_turn)
+    members = np.flatnonzero(keep & (local_cell < window_cells))
     n = len(members)
     counts[k] = n
     if n == 0:
       continue
-    members = members[np.lexsort((members, cell[members]))]  # by cell, then input order
+    members = members[np.lexsort((members, local_cell[members]))]  # by cell, then input order
     offset = np.full(D, n // 2) if u is None else np.minimum(np.floor(u[k] * n), n - 1)
     rank = (np.arange(D) * n + offset.astype(np.int64)) // D
     slices[k] = local[members[rank]]

@@ -504,3 +504,18 @@ def test_vmap_matches_batched():
                    in_axes=(0, None))
   np.testing.assert_allclose(
       shared[2], J["transform_points"](transform[2], points[0]), atol=1e-5)
+
+
+def test_polynomial_azimuth_error_bound_against_float64():
+  """The slicer's azimuth: at most 6e-7 rad (about 3 float32 ulps of 2π) from float64 atan2."""
+  rng = np.random.default_rng(0)
+  xy = rng.normal(size=(2, 1_000_000)).astype(np.float32) * np.float32(30)
+  special = np.array([[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [-1, 1], [1, -1e-7], [-1, -1e-7],
+                      [np.cos(np.pi / 8), np.sin(np.pi / 8)]], np.float32).T
+  x, y = np.concatenate([xy, special], axis=1)
+  got = np.asarray(jax.jit(geometry.azimuth)(x, y), np.float64)
+  want = np.mod(np.arctan2(y.astype(np.float64), x.astype(np.float64)), 2 * np.pi)
+  err = np.abs(got - want)
+  err = np.minimum(err, 2 * np.pi - err)
+  assert err.max() < 6e-7
+  assert got.min() >= 0 and got.max() < 2 * np.pi

@@ -244,3 +244,67 @@ def test_docs_model_md_is_current():
   import pathlib
   doc = pathlib.Path(__file__).resolve().parents[1] / "docs" / "model.md"
   assert doc.read_text() == summary.markdown(), "regenerate: python -m slicetr_jax.model.summary > docs/model.md"
+
+
+# --- wiring: the residual structure of DESIGN.md's table ------------------------------------
+
+def _zero(params, predicate):
+  return jax.tree_util.tree_map_with_path(
+      lambda path, x: jnp.zeros_like(x) if predicate(jax.tree_util.keystr(path)) else x, params)
+
+
+def test_slice_transformer_residuals(variables):
+  """x = x + MHA1(x); x = x + MHA_i(MLP_{i-1}(x)): with every attention output zeroed the
+  transformer is the identity (the MLPs feed attention only, never the stream)."""
+  v = variables["pretext"]
+  st = model.SliceTransformer(TINY.num_heads)
+  params = v["params"]["backbone"]["local_features"]["transformer1"]
+  stats = v["batch_stats"]["backbone"]["local_features"]["transformer1"]
+  h = batch(5)[..., 0]  # (B, S, D)
+  zeroed = _zero(params, lambda p: "'out'" in p)
+  np.testing.assert_allclose(st.apply({"params": zeroed, "batch_stats": stats}, h, train=False), h)
+  assert not np.allclose(st.apply({"params": params, "batch_stats": stats}, h, train=False), h)
+
+
+def test_local_feature_block_and_backbone_residuals(variables):
+  """h = h + MLP_p(ST_p(h)): with attention outputs and each pair's last MLP conv zeroed, the
+  backbone returns the input embedding plus the positional embedding."""
+  v = variables["pretext"]
+  x = batch(6)
+  zeroed = dict(v["params"])
+  zeroed["backbone"] = _zero(v["params"]["backbone"], lambda p: "'out'" in p or (
+      "'local_features'" in p and "transformer" not in p and "'conv5'" in p))
+  features = model.Backbone(TINY.num_heads).apply(
+      {"params": zeroed["backbone"], "batch_stats": v["batch_stats"]["backbone"]}, x, train=False)
+  embedded = model.InputEmbedding().apply(
+      {"params": v["params"]["backbone"]["input_embedding"],
+       "batch_stats": v["batch_stats"]["backbone"]["input_embedding"]}, x, train=False)
+  table = v["params"]["backbone"]["positional_embedding"]["embedding"]
+  np.testing.assert_allclose(features, embedded + table, rtol=1e-5, atol=1e-5)
+
+
+def test_head_structure_and_xavier_init(variables):
+  p = variables["localize"]["params"]
+  head = p["localization_head"]
+  assert {f"rotation_norm{i}" for i in range(3)} <= set(head)
+  assert not any(k.startswith("translation_norm") for k in head)  # LayerNorm: rotation only
+  mlp = p["backbone"]["local_features"]["mlp1"]["convs"]
+  assert {f"bn{i}" for i in range(5)} <= set(mlp) and "bn5" not in mlp  # last conv linear
+  for name in ("shared", "translation_fc0", "rotation_fc1", "rotation_out"):
+    kernel = np.asarray(head[name]["kernel"])
+    fan_in, fan_out = kernel.shape
+    bound = np.sqrt(6.0 / (fan_in + fan_out))  # Xavier-uniform
+    assert np.abs(kernel).max() <= bound
+    np.testing.assert_allclose(kernel.std(), bound / np.sqrt(3), rtol=0.1)
+
+
+def test_one_frame_and_batch_of_one_rules(variables):
+  x = batch(7, b=2)
+  one = run(variables["pretext"], x[0], TINY)["logits"]
+  assert one.shape == (24,)
+  np.testing.assert_allclose(one, run(variables["pretext"], x, TINY)["logits"][0], rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="batch of 2 or more"):
+    model.apply(variables["pretext"], x[:1], model_config=TINY, train=True,
+                rngs={"dropout": jax.random.key(0)})
+  with pytest.raises(ValueError, match="ModelConfig.attention"):
+    TINY.replace(attention="cudnn")  # needs fp16/bf16

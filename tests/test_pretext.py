@@ -74,6 +74,15 @@ def test_batched_labels_and_features_shapes():
   np.testing.assert_array_equal(jax.jit(pretext.shuffle_quadrants)(x, labels), out)
 
 
+def test_bad_labels_raise():
+  x = frame()
+  for bad in (24, -1, np.array([0, 30])):
+    with pytest.raises(ValueError, match=r"\[0, 24\)"):
+      pretext.shuffle_quadrants(x if np.ndim(bad) == 0 else np.stack([x, x]), bad)
+  with pytest.raises(ValueError, match="integers"):
+    pretext.shuffle_quadrants(x, 1.5)
+
+
 def test_bad_shapes_raise():
   with pytest.raises(ValueError, match="divisible by 4"):
     pretext.shuffle_quadrants(np.zeros((2, 6, 3)), np.zeros(2, int))
@@ -103,8 +112,9 @@ def test_make_pretext_batch():
 
 def test_random_yaw_keeps_radius_and_intensity():
   pts = np.random.default_rng(2).normal(size=(3, 50, 4)).astype(np.float32)
-  rotated, angles = pretext.random_yaw(jax.random.key(3), jnp.asarray(pts))
+  rotated, angles = pretext.random_yaw(jax.random.key(3), jnp.asarray(pts), max_angle=0.3)
   assert rotated.shape == pts.shape and angles.shape == (3,)
+  assert np.all(np.abs(np.asarray(angles)) <= 0.3)
   np.testing.assert_array_equal(rotated[..., 2:], pts[..., 2:])
   np.testing.assert_allclose(np.linalg.norm(rotated[..., :2], axis=-1),
                              np.linalg.norm(pts[..., :2], axis=-1), rtol=1e-5)

@@ -305,3 +305,28 @@ def test_sort_backends_agree_on_random_frames(seed, n):
   b = slice_batch_jit(points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="host"))
   np.testing.assert_array_equal(a[0], b[0])
   np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_points_on_and_next_to_window_edges():
+  """Every kept point is in exactly width/stride slices, however close to an edge it lies,
+  and counts stay within those edge points of a float64 brute force. z-axis points too."""
+  edges = np.deg2rad(np.arange(36) * 10.0)
+  offsets = np.deg2rad(np.array([0.0, 1e-5, -1e-5, 1e-7, -1e-7]))
+  az = (edges[:, None] + offsets[None, :]).ravel()
+  r = np.linspace(1.0, 60.0, az.size)
+  points = np.stack([r * np.cos(az), r * np.sin(az), np.zeros_like(r)], 1).astype(np.float32)
+  points = np.concatenate([points, [[0, 0, 5], [0, -0.0, -2], [-0.0, 0, 1]]]).astype(np.float32)
+  counts = np.asarray(slice_jit(*pad(points), config=CFG)[1])
+  assert counts.sum() == 3 * len(points)
+  want, ambiguous = brute_force_counts(points, CFG)
+  assert ambiguous >= len(edges) * 3  # the test really sits on the edges
+  assert np.abs(counts - want).sum() <= 3 * ambiguous + 3 * 3  # (+ the 3 z-axis points)
+
+
+@pytest.mark.parametrize("n", [1025, 4097])
+def test_frames_of_2_to_the_k_plus_1_rows(n):
+  points = random_frame(n, n, safe=True)
+  slices, counts = slice_frame(points, None, CFG)
+  want_slices, want_counts = slice_frame_numpy(points, None, CFG)
+  np.testing.assert_array_equal(counts, want_counts)
+  np.testing.assert_allclose(slices, want_slices, atol=1e-4)

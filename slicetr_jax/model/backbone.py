@@ -50,13 +50,15 @@ class SliceTransformer(nn.Module):
 
   num_heads: int
   dtype: jnp.dtype = jnp.float32
+  attention: str | None = None
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-    x = x + SliceAttention(self.num_heads, self.dtype, name="mha1")(x)
+    mha = lambda name: SliceAttention(self.num_heads, self.dtype, self.attention, name=name)
+    x = x + mha("mha1")(x).astype(x.dtype)
     for i in range(2, 5):
       y = SliceMLP(self.dtype, name=f"mlp{i - 1}")(x, train)
-      x = x + SliceAttention(self.num_heads, self.dtype, name=f"mha{i}")(y)
+      x = x + mha(f"mha{i}")(y).astype(x.dtype)
     return x
 
 
@@ -66,23 +68,31 @@ class LocalFeatureBlock(nn.Module):
   num_heads: int
   num_pairs: int = 3
   dtype: jnp.dtype = jnp.float32
+  attention: str | None = None
 
   @nn.compact
   def __call__(self, h: jax.Array, train: bool) -> jax.Array:
     for p in range(1, self.num_pairs + 1):
-      y = SliceTransformer(self.num_heads, self.dtype, name=f"transformer{p}")(h, train)
-      h = h + SliceMLP(self.dtype, name=f"mlp{p}")(y, train)
+      y = SliceTransformer(self.num_heads, self.dtype, self.attention,
+                           name=f"transformer{p}")(h, train)
+      h = h + SliceMLP(self.dtype, name=f"mlp{p}")(y, train).astype(h.dtype)
     return h
 
 
 class Backbone(nn.Module):
-  """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB."""
+  """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB.
+
+  The residual stream stays float32 whatever the compute dtype: 24 residual additions in
+  bfloat16 would round away most of each block's contribution.
+  """
 
   num_heads: int
   dtype: jnp.dtype = jnp.float32
+  attention: str | None = None
 
   @nn.compact
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
-    x = InputEmbedding(self.dtype, name="input_embedding")(slices, train)
+    x = InputEmbedding(self.dtype, name="input_embedding")(slices, train).astype(jnp.float32)
     x = SlicePositionalEmbedding(name="positional_embedding")(x)
-    return LocalFeatureBlock(self.num_heads, dtype=self.dtype, name="local_features")(x, train)
+    return LocalFeatureBlock(self.num_heads, dtype=self.dtype, attention=self.attention,
+                             name="local_features")(x, train)

@@ -28,6 +28,8 @@ class ModelConfig:
     dropout_rate: dropout before the last classification layer.
     init_s_t, init_s_r: initial log-variances of the pose loss (localize only).
     dtype: compute dtype (float32, or bfloat16 on GPU/TPU); parameters stay float32.
+    attention: ``jax.nn.dot_product_attention``'s ``implementation``: None lets JAX choose
+      (today always its XLA path), 'cudnn' asks for the fused GPU kernel (fp16/bf16 only).
   """
 
   num_slices: int = 36
@@ -39,6 +41,7 @@ class ModelConfig:
   init_s_t: float = 0.0
   init_s_r: float = -3.0
   dtype: str = "float32"
+  attention: str | None = None
 
   def __post_init__(self):
     def fail(field, expected):
@@ -60,6 +63,10 @@ class ModelConfig:
       fail("dropout_rate", "a rate in [0, 1)")
     if self.dtype not in ("float32", "bfloat16", "float16"):
       fail("dtype", "'float32', 'bfloat16' or 'float16'")
+    if self.attention not in (None, "xla", "cudnn"):
+      fail("attention", "None, 'xla' or 'cudnn'")
+    if self.attention == "cudnn" and self.dtype == "float32":
+      fail("attention", "'xla' or None with float32 (cuDNN attention needs fp16/bf16)")
 
   @property
   def head_dim(self) -> int:

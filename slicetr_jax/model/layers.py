@@ -91,11 +91,13 @@ class SliceAttention(nn.Module):
   """Pre-LayerNorm multi-head self-attention over the S slice tokens: W_O·MHA(LN(x)).
 
   Input and output (B, S, D); heads × head_dim = D. The attention itself is
-  ``jax.nn.dot_product_attention``, so XLA may pick a fused kernel (cuDNN on GPU).
+  ``jax.nn.dot_product_attention`` with ``implementation`` (None: JAX's choice, today its XLA
+  path; 'cudnn': the fused GPU kernel, which needs fp16/bf16).
   """
 
   num_heads: int
   dtype: jnp.dtype = jnp.float32
+  implementation: str | None = None
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
@@ -104,5 +106,6 @@ class SliceAttention(nn.Module):
     split = lambda t: t.reshape(b, s, self.num_heads, d // self.num_heads)
     q, k, v = (split(dense(d, ("embed", "heads"), dtype=self.dtype, name=n)(h))
                for n in ("query", "key", "value"))
-    out = jax.nn.dot_product_attention(q, k, v)  # (B, S, heads, head_dim), scaled by 1/sqrt(dk)
+    # (B, S, heads, head_dim), scaled by 1/sqrt(head_dim).
+    out = jax.nn.dot_product_attention(q, k, v, implementation=self.implementation)
     return dense(d, ("heads", "embed"), dtype=self.dtype, name="out")(out.reshape(b, s, d))

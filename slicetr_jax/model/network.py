@@ -5,9 +5,14 @@
     outputs, batch_stats = apply(variables, slices, model_config=cfg, train=True,
                                  rngs={'dropout': key})  # train mode
 
-``slices`` is (B, S, D, 3). ``outputs`` is ``{'logits': (B, C)}`` for pretext and
-classification, ``{'pose': (B, 6), 's_t': (), 's_r': ()}`` for localization. Both functions are
-pure: ``jit`` (with ``model_config`` and ``train`` static), ``vmap`` and ``grad`` apply.
+``slices`` is (B, S, D, 3), or one frame (S, D, 3). ``outputs`` is ``{'logits': (B, C)}`` for
+pretext and classification, ``{'pose': (B, 6), 's_t': (), 's_r': ()}`` for localization (no B
+axis for one frame). Both functions are pure: ``jit`` (with ``model_config`` and ``train``
+static), ``vmap`` (over frames or over batches) and ``grad`` apply.
+
+Against DESIGN.md's sketch ``apply(variables, slices, train, rngs)``, ``apply`` also takes the
+``model_config`` (attention heads cannot be read off the parameter shapes), and ``init`` needs no
+sample input (the config fixes every shape).
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ class SliceTransformerNet(nn.Module):
   @nn.compact
   def __call__(self, slices: jax.Array, train: bool = False) -> dict[str, jax.Array]:
     c = self.config
-    features = Backbone(c.num_heads, c.compute_dtype, name="backbone")(slices, train)
+    features = Backbone(c.num_heads, c.compute_dtype, c.attention, name="backbone")(slices, train)
     if c.task == "localize":
       pose = LocalizationHead(c.compute_dtype, name="localization_head")(features)
       s_t, s_r = PoseLossWeights(c.init_s_t, c.init_s_r, name="pose_loss_weights")()
@@ -51,9 +56,10 @@ class SliceTransformerNet(nn.Module):
 
 def _check_slices(slices: jax.Array, config: ModelConfig) -> None:
   want = (config.num_slices, config.points_per_slice, 3)
-  if slices.ndim != 4 or tuple(slices.shape[1:]) != want:
-    raise ValueError(f"slices must have shape (B, {want[0]}, {want[1]}, 3) for this ModelConfig "
-                     f"(S={want[0]}, D={want[1]}); got {tuple(slices.shape)}")
+  if slices.ndim not in (3, 4) or tuple(slices.shape[-3:]) != want:
+    raise ValueError(f"slices must have shape (B, {want[0]}, {want[1]}, 3) or ({want[0]}, "
+                     f"{want[1]}, 3) for this ModelConfig (S={want[0]}, D={want[1]}); "
+                     f"got {tuple(slices.shape)}")
 
 
 def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
@@ -81,7 +87,7 @@ def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
 
   Args:
     variables: ``{'params', 'batch_stats'}`` from :func:`init` (or a checkpoint).
-    slices: (B, S, D, 3) float, from ``slicing.slice_frames``.
+    slices: (B, S, D, 3) float, from ``slicing.slice_frames``, or one frame (S, D, 3).
     model_config: the architecture (static under jit).
     train: batch statistics instead of running averages, and dropout on.
     rngs: ``{'dropout': key}``, needed with ``train=True`` by the classification head.
@@ -91,14 +97,25 @@ def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
   """
   _check_slices(slices, model_config)
   model = SliceTransformerNet(model_config)
+  single = slices.ndim == 3
+  if single:
+    slices = slices[None]
+  unbatch = (lambda out: jax.tree_util.tree_map(lambda y: y[0] if y.ndim else y, out)) if single \
+      else (lambda out: out)
   if not train:
-    return model.apply(variables, slices, train=False)
-  if model_config.task != "localize" and not (rngs and "dropout" in rngs):
-    raise ValueError("apply(train=True) needs rngs={'dropout': key}: the classification head "
-                     "uses dropout")
+    return unbatch(model.apply(variables, slices, train=False))
+  if model_config.task != "localize":
+    if not (rngs and "dropout" in rngs):
+      raise ValueError("apply(train=True) needs rngs={'dropout': key}: the classification head "
+                       "uses dropout")
+    if slices.shape[0] == 1:
+      # The head's BatchNorm over a batch of one outputs its bias: logits would not depend on
+      # the input at all.
+      raise ValueError("apply(train=True) needs a batch of 2 or more frames for the "
+                       "classification head's BatchNorm; got 1")
   outputs, mutated = model.apply(variables, slices, train=True, rngs=rngs,
                                  mutable=["batch_stats"])
-  return outputs, mutated["batch_stats"]
+  return unbatch(outputs), mutated["batch_stats"]
 
 
 def abstract_variables(model_config: ModelConfig) -> Variables:
