@@ -5,6 +5,7 @@ import pathlib
 
 import numpy as np
 import pytest
+import tensorflow_datasets as tfds
 from scipy.spatial import cKDTree
 
 from slicetr_jax.data import pipeline, synthetic, synthetic_town as st
@@ -80,8 +81,10 @@ def test_same_spec_same_bytes(built, tmp_path):
                      pathlib.Path(again.data_dir) / st.MAP_FILE, shallow=False)
 
 
-def test_pipeline_reads_the_builder(built):
-  _, source = built
+def test_pipeline_reads_the_builder_through_tfds_data_source(built):
+  b, _ = built
+  source = tfds.data_source("synthetic_town/micro", data_dir=pathlib.Path(b.data_dir).parents[2])
+  assert len(source["train"]) == 16
   loader = pipeline.make_loader(source["train"], pipeline.PipelineConfig(
       batch_size=4, max_points=16384, num_epochs=1, shard_index=0, shard_count=1))
   batches = list(loader)
