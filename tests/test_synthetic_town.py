@@ -8,6 +8,7 @@ import pytest
 import tensorflow_datasets as tfds
 from scipy.spatial import cKDTree
 
+from slicetr_jax import geometry
 from slicetr_jax.data import pipeline, synthetic, synthetic_town as st
 
 SPEC = st.WorldSpec(train_sessions=2, frames_per_session=10, test_every=5, far_frames=5,
@@ -34,7 +35,8 @@ def test_splits_and_features(built):
   assert ex["points"].dtype == np.float32 and ex["points"].shape[1] == 4
   assert ex["pose"].shape == (6,) and ex["pose_matrix"].shape == (4, 4)
   assert ex["num_points"] == len(ex["points"]) > 5000 and not ex["empty"]
-  np.testing.assert_allclose(ex["pose_matrix"], synthetic.pose_matrix(ex["pose"]), atol=1e-4)
+  # The simulator's float64 pose_matrix follows geometry's convention, R = Rz·Ry·Rx.
+  np.testing.assert_allclose(ex["pose_matrix"], geometry.pose_to_matrix(ex["pose"]), atol=1e-4)
 
 
 def test_splits_are_disjoint_by_frame_and_test_is_interleaved(built):
