@@ -1,13 +1,13 @@
 """Evaluates a trained checkpoint: ``python eval.py --config=... --workdir=...``.
 
-Evaluation needs trained checkpoints, which need the training loop; neither is built yet.
-Until then this entry point says so and exits, rather than pretending.
+Evaluation (reports, plots, the reproduction study) is the project's Evaluation issue; until it
+lands this entry point says so and exits, rather than pretending.
 """
 
 import sys
 
 MESSAGE = """\
-eval.py: evaluation is not built yet (it needs checkpoints from train.py, also not built).
+eval.py: evaluation is not built yet (the Evaluation issue).
   Built so far: slicing, the pretext task, geometry, KITTI readers, the network. Try:  python bench/slicing.py"""
 
 

@@ -12,7 +12,7 @@ from slicetr_jax.slicing import SliceConfig
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("script", ["train.py", "eval.py"])
+@pytest.mark.parametrize("script", ["eval.py"])
 def test_unbuilt_entry_points_say_so_and_fail(script):
   result = subprocess.run([sys.executable, str(ROOT / script), "--config=pretext"],
                           capture_output=True, text=True, timeout=60)

@@ -186,9 +186,12 @@ def test_kernels_carry_logical_axis_names():
     name = jax.tree_util.keystr(path)
     if "kernel" in name:
       assert len(spec) == 2 and spec[0] is not None, name  # every kernel is named
-  # Logical rules alone map heads and wide layers onto a 'model' mesh axis.
+  # Logical rules alone map heads and wide layers onto a 'model' mesh axis, for every leaf.
   rules = (("heads", "model"), ("hidden", "model"))
   assert nn.logical_to_mesh_axes(mha["query"]["kernel"], rules) == jax.sharding.PartitionSpec(None, "model")
+  mesh_specs = jax.tree_util.tree_map(lambda s: nn.logical_to_mesh_axes(s, rules), specs,
+                                      is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
+  assert mesh_specs["localization_head"]["rotation_fc1"]["kernel"] == jax.sharding.PartitionSpec(None, "model")
 
 
 # --- learning --------------------------------------------------------------------------------

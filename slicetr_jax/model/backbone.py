@@ -22,12 +22,12 @@ class InputEmbedding(nn.Module):
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
     b, s, d, _ = slices.shape
     x = jnp.transpose(slices, (0, 2, 3, 1)).astype(self.dtype)  # (B, D, 3, S): channels last
-    x = ConvStack((64, 128), (("slices", "channels"), ("channels", "channels")),
+    x = ConvStack((64, 128), (("slices", "channels"), ("channels_in", "channels")),
                   dtype=self.dtype, name="conv2d_1x1")(x, train)
     # The 1×3 valid conv over (x, y, z) is a Dense on the flattened (3·128) window.
-    x = dense(128, ("channels", "channels"), dtype=self.dtype, name="conv2d_1x3")(x.reshape(b, d, -1))
+    x = dense(128, ("channels_in", "channels"), dtype=self.dtype, name="conv2d_1x3")(x.reshape(b, d, -1))
     x = nn.relu(batch_norm(train, "channels", dtype=self.dtype, name="bn_1x3")(x))
-    x = ConvStack((128, 128, 64, s), (("channels", "channels"),) * 3 + (("channels", "slices"),),
+    x = ConvStack((128, 128, 64, s), (("channels_in", "channels"),) * 3 + (("channels", "slices"),),
                   linear_last=True, dtype=self.dtype, name="conv1d")(x, train)
     return jnp.swapaxes(x, 1, 2)  # (B, S, D)
 

@@ -24,12 +24,12 @@ class ClassificationHead(nn.Module):
 
   @nn.compact
   def __call__(self, features: jax.Array, train: bool) -> jax.Array:
-    axes = (("slices", "channels"), ("channels", "channels"), ("channels", "channels"),
-            ("channels", "hidden"), ("hidden", "hidden"))
+    axes = (("slices", "channels"), ("channels_in", "channels"), ("channels_in", "channels"),
+            ("channels", "hidden"), ("hidden_in", "hidden"))
     x = ConvStack((64, 128, 256, 512, 1024), axes, dtype=self.dtype, name="convs")(
         jnp.swapaxes(features, 1, 2), train)  # (B, D, 1024)
     x = jnp.max(x, axis=1)  # (B, 1024)
-    x = dense(512, ("hidden", "hidden"), dtype=self.dtype, name="fc1")(x)
+    x = dense(512, ("hidden_in", "hidden"), dtype=self.dtype, name="fc1")(x)
     x = nn.relu(batch_norm(train, "hidden", dtype=self.dtype, name="bn_fc1")(x))
     x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
     logits = dense(self.num_classes, ("hidden", "classes"), dtype=self.dtype, name="fc2")(x)
@@ -75,7 +75,7 @@ class LocalizationHead(nn.Module):
     def branch(name: str, normalize: bool) -> jax.Array:
       x = shared
       for i, width in enumerate((1024, 512, 256)):
-        x = dense(width, ("hidden", "hidden"), dtype=self.dtype, kernel_init=_xavier,
+        x = dense(width, ("hidden_in", "hidden"), dtype=self.dtype, kernel_init=_xavier,
                   name=f"{name}_fc{i}")(x)
         if normalize:
           x = layer_norm("hidden", dtype=self.dtype, name=f"{name}_norm{i}")(x)

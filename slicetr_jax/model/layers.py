@@ -10,6 +10,8 @@ shard wide kernels over a ``model`` mesh axis through rules alone:
 
 - ``embed``: the token width D; ``heads``: the D = heads × head_dim axis of q, k, v;
 - ``slices``: S; ``channels``: the narrow conv channels (≤ 128); ``hidden``: wide head layers;
+  a layer from one such width to the same kind names its input ``channels_in`` / ``hidden_in``
+  (a kernel may not repeat a name);
 - ``classes`` and ``pose``: output layers.
 """
 
@@ -81,7 +83,7 @@ class SliceMLP(nn.Module):
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
     s = x.shape[1]
     widths = (64, 64, 128, 128, 128, s)
-    axes = (("slices", "channels"),) + (("channels", "channels"),) * 4 + (("channels", "slices"),)
+    axes = (("slices", "channels"),) + (("channels_in", "channels"),) * 4 + (("channels", "slices"),)
     y = ConvStack(widths, axes, linear_last=True, dtype=self.dtype, name="convs")(
         jnp.swapaxes(x, 1, 2), train)
     return jnp.swapaxes(y, 1, 2)

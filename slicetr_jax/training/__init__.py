@@ -1,0 +1,1 @@
+"""Training: the device mesh and shardings, the train state, the jitted steps, checkpoints."""

@@ -1,0 +1,61 @@
+"""The train state: parameters, BatchNorm statistics, optimizer state, step and RNG."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh
+
+from slicetr_jax import model as model_lib
+from slicetr_jax.training import mesh as mesh_lib
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything a step reads and writes; a pytree, so it shards and checkpoints as one.
+
+  ``rng`` holds raw key data (uint32), which checkpoints as a plain array.
+  """
+
+  step: jax.Array
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+  rng: jax.Array
+
+  @property
+  def variables(self) -> dict[str, Any]:
+    return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+def _init_fn(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation
+             ) -> Callable[[jax.Array], TrainState]:
+  def init(key: jax.Array) -> TrainState:
+    init_key, state_key = jax.random.split(key)
+    variables = model_lib.init_boxed(model_config, init_key)
+    params = variables["params"]
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
+                      rng=jax.random.key_data(state_key))
+  return init
+
+
+def state_shardings(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation,
+                    mesh: Mesh) -> tuple[TrainState, TrainState]:
+  """(abstract state, shardings): shapes from ``jax.eval_shape``, shardings from the rules."""
+  boxed = jax.eval_shape(_init_fn(model_config, tx), jax.random.key(0))
+  shardings = mesh_lib.tree_shardings(mesh, nn.get_partition_spec(boxed))
+  return nn.unbox(boxed), shardings
+
+
+def create(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation, mesh: Mesh,
+           key: jax.Array) -> TrainState:
+  """A fresh state, created directly in its shardings (no full copy on one device first)."""
+  _, shardings = state_shardings(model_config, tx, mesh)
+  init = _init_fn(model_config, tx)
+  return jax.jit(lambda k: nn.unbox(init(k)), out_shardings=shardings)(key)
