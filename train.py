@@ -97,7 +97,7 @@ def main(argv: list[str]) -> None:
 
   # --- Mesh -----------------------------------------------------------------------------------
   mesh = mesh_lib.make_mesh(config.mesh.data, config.mesh.model)
-  if config.batch_size % (mesh.shape["data"] * 1) or config.batch_size % jax.process_count():
+  if config.batch_size % mesh.shape["data"] or config.batch_size % jax.process_count():
     raise app.UsageError(f"batch_size={config.batch_size} must divide over {mesh.shape['data']} "
                          f"data shards and {jax.process_count()} processes")
   batch_sharding = mesh_lib.batch_sharding(mesh)
@@ -133,7 +133,7 @@ def main(argv: list[str]) -> None:
     if is_lead:
       print(f"resumed from {ckpt.directory} at step {int(state.step)}", file=sys.stderr)
   else:
-    state = state_lib.create(model_config, tx, mesh, jax.random.key(config.seed))
+    state = state_lib.create(model_config, tx, shardings, jax.random.key(config.seed))
 
   # --- Steps ----------------------------------------------------------------------------------
   train_step = jax.jit(

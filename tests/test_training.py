@@ -48,7 +48,7 @@ SCRIPT = textwrap.dedent('''
     # A model-parallel mesh: attention kernels split in half over 'model'; one sharded step.
     mesh = mesh_lib.make_mesh(1, 2)
     abstract, shardings = state_lib.state_shardings(config, tx, mesh)
-    state = state_lib.create(config, tx, mesh, jax.random.key(0))
+    state = state_lib.create(config, tx, shardings, jax.random.key(0))
     assert query(state).sharding.spec == P(None, "model")
     assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
     step = jax.jit(lambda s, b: steps.pretext_train_step(s, b, model_config=config,

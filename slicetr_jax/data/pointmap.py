@@ -35,6 +35,48 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
   return (sums / counts[:, None]).astype(np.float32)
 
 
+class MapBuilder:
+  """Registers frames into the world one at a time, down-sampling as it goes.
+
+  Memory holds at most ``chunk_frames`` raw frames plus the voxel centroids so far.
+  """
+
+  def __init__(self, voxel_size: float, chunk_frames: int = 64):
+    if not voxel_size > 0:
+      raise ValueError(f"MapBuilder: voxel_size must be > 0, got {voxel_size!r}")
+    self.voxel_size, self.chunk_frames = voxel_size, chunk_frames
+    self._chunks: list[np.ndarray] = []
+    self._pending: list[np.ndarray] = []
+    self._columns: int | None = None
+
+  def add(self, points: np.ndarray, pose: np.ndarray) -> None:
+    """Adds (N, C>=3) sensor-frame points seen from the (4, 4) sensor-to-world ``pose``."""
+    points = np.asarray(points, np.float64)
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (4, 4):
+      raise ValueError(f"build_map: a pose must be (4, 4), got {pose.shape}")
+    self._columns = points.shape[1]
+    world = points.copy()
+    world[:, :3] = points[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+    self._pending.append(world)
+    if len(self._pending) >= self.chunk_frames:
+      self._flush()
+
+  def _flush(self) -> None:
+    if self._pending:
+      self._chunks.append(voxel_downsample(np.concatenate(self._pending), self.voxel_size))
+      self._pending = []
+
+  def result(self) -> np.ndarray:
+    """(M, C) float32 map points in the world frame; (0, 4) when nothing was added."""
+    self._flush()
+    if not self._chunks:
+      return np.zeros((0, self._columns or 4), np.float32)
+    # Centroids of chunk centroids weight chunks unevenly inside a voxel; the shift is under a
+    # voxel, which is the map's resolution anyway.
+    return voxel_downsample(np.concatenate(self._chunks), self.voxel_size)
+
+
 def build_map(frames: Iterable[np.ndarray], poses: Iterable[np.ndarray], voxel_size: float,
               chunk_frames: int = 64) -> np.ndarray:
   """Registers frames into the world and voxel down-samples the union.
@@ -48,26 +90,11 @@ def build_map(frames: Iterable[np.ndarray], poses: Iterable[np.ndarray], voxel_s
   Returns:
     (M, C) float32 map points in the world frame.
   """
-  merged, chunk = [], []
-
-  def flush():
-    if chunk:
-      merged.append(voxel_downsample(np.concatenate(chunk), voxel_size))
-      chunk.clear()
-
+  builder = MapBuilder(voxel_size, chunk_frames)
+  count = 0
   for points, pose in zip(frames, poses, strict=True):
-    points = np.asarray(points, np.float64)
-    pose = np.asarray(pose, np.float64)
-    if pose.shape != (4, 4):
-      raise ValueError(f"build_map: a pose must be (4, 4), got {pose.shape}")
-    world = points.copy()
-    world[:, :3] = points[:, :3] @ pose[:3, :3].T + pose[:3, 3]
-    chunk.append(world)
-    if len(chunk) >= chunk_frames:
-      flush()
-  flush()
-  if not merged:
+    builder.add(points, pose)
+    count += 1
+  if not count:
     raise ValueError("build_map: no frames")
-  # Centroids of chunk centroids weight chunks unevenly inside a voxel; the shift is under a
-  # voxel, which is the map's resolution anyway.
-  return voxel_downsample(np.concatenate(merged), voxel_size)
+  return builder.result()

@@ -32,8 +32,7 @@ from typing import Iterator
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import synthetic
-from slicetr_jax.data.pointmap import voxel_downsample
+from slicetr_jax.data import pointmap, synthetic
 
 MAP_FILE = "map.npy"
 _SEED_BASE = {"train": 1000, "test_far": 2000, "unlabeled": 3000}
@@ -165,7 +164,7 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
               map_path: pathlib.Path | None = None) -> Iterator[tuple[str, dict]]:
     spec = self.builder_config.spec
     sensor = spec.sensor_config
-    chunks, pending = [], []
+    world_map = pointmap.MapBuilder(spec.map_voxel, chunk_frames=32) if map_path else None
     for session, region, num_frames in drives:
       sequence_id = _SEED_BASE[drive_kind] + session
       poses = synthetic.drive(town, seed=sequence_id, num_frames=num_frames,
@@ -179,13 +178,8 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
                                         rng=np.random.default_rng([sequence_id, frame_id]),
                                         dynamic=dynamic, return_labels=True)
         matrix = synthetic.pose_matrix(pose)
-        if map_path is not None and len(points):
-          static = points[~labels.dynamic].astype(np.float64)
-          static[:, :3] = static[:, :3] @ matrix[:3, :3].T + matrix[:3, 3]
-          pending.append(static)
-          if len(pending) >= 32:  # down-sample as we go: the map never holds raw frames
-            chunks.append(voxel_downsample(np.concatenate(pending), spec.map_voxel))
-            pending = []
+        if world_map is not None and len(points):
+          world_map.add(points[~labels.dynamic], matrix)  # clutter is not part of the map
         yield f"{sequence_id:05d}_{frame_id:06d}", {
             "points": points.astype(np.float32),
             "pose": pose.astype(np.float32),
@@ -195,13 +189,9 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
             "num_points": len(points),
             "empty": len(points) == 0,
         }
-    if map_path is not None:
-      if pending:
-        chunks.append(voxel_downsample(np.concatenate(pending), spec.map_voxel))
-      world = (voxel_downsample(np.concatenate(chunks), spec.map_voxel) if chunks
-               else np.zeros((0, 4), np.float32))
+    if world_map is not None:
       map_path.parent.mkdir(parents=True, exist_ok=True)
-      np.save(map_path, world)
+      np.save(map_path, world_map.result())
 
 
 def check_data_dir(data_dir: str | os.PathLike) -> pathlib.Path:

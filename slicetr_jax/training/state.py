@@ -53,9 +53,9 @@ def state_shardings(model_config: model_lib.ModelConfig, tx: optax.GradientTrans
   return nn.unbox(boxed), shardings
 
 
-def create(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation, mesh: Mesh,
-           key: jax.Array) -> TrainState:
-  """A fresh state, created directly in its shardings (no full copy on one device first)."""
-  _, shardings = state_shardings(model_config, tx, mesh)
+def create(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation,
+           shardings: TrainState, key: jax.Array) -> TrainState:
+  """A fresh state, created directly in ``shardings`` (from :func:`state_shardings`), with no
+  full copy on one device first."""
   init = _init_fn(model_config, tx)
   return jax.jit(lambda k: nn.unbox(init(k)), out_shardings=shardings)(key)
