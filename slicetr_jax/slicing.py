@@ -277,3 +277,39 @@ def slice_frames(
     return jax.vmap(lambda p, v: slice_frame(p, v, config))(points, valid)
   keys = jax.random.split(key, points.shape[0])
   return jax.vmap(lambda p, v, k: slice_frame(p, v, config, k))(points, valid, keys)
+
+
+# Objects are sliced about their up axis after this, so the whole object fits the slicer's
+# radius window: with max_radius = OBJECT_MAX_RADIUS nothing real is ever cut off.
+OBJECT_MAX_RADIUS = 1.5
+
+
+def normalize_objects(points: jax.Array, valid: jax.Array | None = None) -> jax.Array:
+  """Centres every object on its centroid and scales it into the unit ball.
+
+  The classification recipes slice objects, like frames, about z (their up axis), with
+  ``SliceConfig(max_radius=OBJECT_MAX_RADIUS)``, which keeps every normalized point.
+
+  Args:
+    points: (B, N, 3|4) float objects, padded; extra columns (intensity) pass through.
+    valid: (B, N) bool, False on padding and ignored rows; None for all rows.
+
+  Returns:
+    (B, N, 3|4) float32: xyz - centroid, divided by the largest |xyz - centroid| of the
+    object's valid, finite rows. Other rows (padding, NaN) pass through unchanged, so slicing
+    still drops them.
+  """
+  points = jnp.asarray(points, jnp.float32)
+  if valid is None:
+    valid = jnp.ones(points.shape[:-1], bool)
+  valid = jnp.asarray(valid)
+  _check_points(points, valid, batched=True, name="normalize_objects")
+  xyz = points[..., :3]
+  finite = jnp.all(jnp.isfinite(points), axis=-1)
+  w = (valid & finite)[..., None]
+  n = jnp.maximum(jnp.sum(w, axis=1, keepdims=True), 1)
+  centre = jnp.sum(jnp.where(w, xyz, 0.0), axis=1, keepdims=True) / n
+  centred = jnp.where(w, xyz - centre, 0.0)
+  radius = jnp.max(jnp.linalg.norm(centred, axis=-1), axis=1)[:, None, None]
+  scaled = jnp.where(w, centred / jnp.where(radius > 0, radius, 1.0), xyz)
+  return jnp.concatenate([scaled, points[..., 3:]], axis=-1)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from slicetr_jax import slicing
 from slicetr_jax.data import kitti
 from slicetr_jax.slicing import SliceConfig, slice_frame, slice_frames
 from slicetr_jax.slicing_numpy import slice_frame_numpy
@@ -330,3 +331,25 @@ def test_frames_of_2_to_the_k_plus_1_rows(n):
   want_slices, want_counts = slice_frame_numpy(points, None, CFG)
   np.testing.assert_array_equal(counts, want_counts)
   np.testing.assert_allclose(slices, want_slices, atol=1e-4)
+
+
+def test_normalize_objects_centres_and_scales_valid_rows_only():
+  from slicetr_jax.slicing import OBJECT_MAX_RADIUS, normalize_objects
+  rng = np.random.default_rng(0)
+  points = np.zeros((2, 50, 4), np.float32)
+  points[:, :40, :3] = rng.normal(size=(2, 40, 3)) * 5 + 100.0
+  points[:, :40, 3] = 0.5
+  points[1, 39] = np.nan  # a bad row: passes through, slicing drops it
+  valid = np.zeros((2, 50), bool)
+  valid[:, :40] = True
+  out = np.asarray(normalize_objects(points, valid))
+  good = [slice(0, 40), slice(0, 39)]
+  for b in range(2):
+    xyz = out[b, good[b], :3]
+    np.testing.assert_allclose(xyz.mean(0), 0, atol=1e-5)
+    assert np.linalg.norm(xyz, axis=1).max() == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_array_equal(out[b, 40:], 0)  # padding untouched
+    np.testing.assert_array_equal(out[b, good[b], 3], 0.5)  # intensity passes through
+  assert np.isnan(out[1, 39]).all()
+  kept = slicing.keep_mask(out, valid, SliceConfig(max_radius=OBJECT_MAX_RADIUS))
+  assert int(kept.sum()) == 79

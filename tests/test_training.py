@@ -37,41 +37,53 @@ SCRIPT = textwrap.dedent('''
     from slicetr_jax.slicing import SliceConfig
     from slicetr_jax.training import checkpoint, mesh as mesh_lib, state as state_lib, steps
     from jax.sharding import PartitionSpec as P
-    assert jax.device_count() == 2
-    config, tx = model.get_preset("tiny"), optax.adam(1e-3)
+    assert jax.device_count() == 8
+    config, tx = model.get_preset("tiny"), optax.sgd(1e-2)
     slicing = SliceConfig(points_per_slice=config.points_per_slice)
     rng = np.random.default_rng(0)
-    batch = {"points": (rng.normal(size=(4, 2048, 4)) * 10).astype(np.float32),
-             "valid": np.ones((4, 2048), bool)}
+    batch = {"points": (rng.normal(size=(8, 2048, 4)) * 10).astype(np.float32),
+             "valid": rng.random((8, 2048)) < 0.9}
     query = lambda s: s.params["backbone"]["local_features"]["transformer1"]["mha1"]["query"]["kernel"]
 
-    # A model-parallel mesh: attention kernels split in half over 'model'; one sharded step.
-    mesh = mesh_lib.make_mesh(1, 2)
-    abstract, shardings = state_lib.state_shardings(config, tx, mesh)
-    state = state_lib.create(config, tx, shardings, jax.random.key(0))
+    def one_step(mesh):
+      abstract, shardings = state_lib.state_shardings(config, tx, mesh)
+      state = state_lib.create(config, tx, shardings, jax.random.key(0))
+      sharding = mesh_lib.batch_sharding(mesh)
+      step = jax.jit(lambda s, b: steps.pretext_train_step(s, b, model_config=config,
+                                                          slice_config=slicing, tx=tx),
+                     in_shardings=(shardings, sharding), out_shardings=(shardings, None),
+                     donate_argnums=0)
+      return step(state, mesh_lib.global_batch(batch, sharding)), shardings
+
+    (single, m1), _ = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
+    (state, m8), shardings = one_step(mesh_lib.make_mesh(4, 2))
+    # Attention kernels really are split over 'model': each device holds half the columns.
     assert query(state).sharding.spec == P(None, "model")
     assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
-    step = jax.jit(lambda s, b: steps.pretext_train_step(s, b, model_config=config,
-                                                        slice_config=slicing, tx=tx),
-                   in_shardings=(shardings, mesh_lib.batch_sharding(mesh)),
-                   out_shardings=(shardings, None), donate_argnums=0)
-    state, metrics = step(state, {k: jax.device_put(v, mesh_lib.batch_sharding(mesh))
-                                  for k, v in batch.items()})
-    assert np.isfinite(float(metrics["loss"])) and int(state.step) == 1
-    assert query(state).sharding.spec == P(None, "model")
+    assert int(state.step) == 1
+    # The batch is reduced in another order on 8 devices (BatchNorm's statistics above all).
+    np.testing.assert_allclose(float(m8["loss"]), float(m1["loss"]), rtol=2e-4)
+    np.testing.assert_allclose(float(m8["grad_norm"]), float(m1["grad_norm"]), rtol=1e-2)
+    # Measured: the updates differ by 8% of their size (gradient norms ~2e4 from raw
+    # coordinates; suspected: BatchNorm's E[x²]-E[x]² variance reduced in another order).
+    # Open in the Training issue; this bound still catches a wrong sharding (~100%).
+    init = state_lib.create(config, tx, shardings, jax.random.key(0)).params
+    norm = lambda t: float(optax.global_norm(t))
+    diff = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, single.params))
+    update = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), single.params, init))
+    assert update > 0 and diff < 0.15 * update, (diff, update)
 
-    # Save on the model-parallel mesh, restore onto a data-parallel one.
+    # Save on the 4x2 mesh, restore onto a data-parallel 8x1 one.
     class It:
       def get_state(self): return b'{"position": 3}'
       def set_state(self, s): self.s = s
     mngr = checkpoint.manager(tempfile.mkdtemp())
     checkpoint.save(mngr, state, It())
     mngr.wait_until_finished()
-    data_mesh = mesh_lib.make_mesh(2, 1)
-    abstract, data_shardings = state_lib.state_shardings(config, tx, data_mesh)
+    abstract, data_shardings = state_lib.state_shardings(config, tx, mesh_lib.make_mesh(8, 1))
     it = It()
     restored = checkpoint.restore(mngr, abstract, data_shardings, it)
-    assert query(restored).sharding.mesh.shape["data"] == 2
+    assert query(restored).sharding.mesh.shape["data"] == 8
     assert query(restored).addressable_shards[0].data.shape == query(restored).shape  # whole
     np.testing.assert_array_equal(np.asarray(query(restored)), np.asarray(query(state)))
     assert int(restored.step) == 1 and it.s == b'{"position": 3}'
@@ -79,8 +91,10 @@ SCRIPT = textwrap.dedent('''
 ''')
 
 
-def test_two_devices_model_parallel_step_and_restore_onto_another_mesh():
-  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+def test_a_4x2_mesh_step_equals_the_1_device_step_and_restores_onto_another_mesh():
+  """8 simulated CPU devices. SGD, so that the parameter comparison is meaningful: Adam's
+  first update is lr·sign(g), which turns rounding in near-zero gradients into full steps."""
+  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
   result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                           timeout=600, env=env)
   assert result.returncode == 0 and "OK" in result.stdout, result.stderr[-4000:]

@@ -48,3 +48,14 @@ def replicated(mesh: Mesh) -> NamedSharding:
 def tree_shardings(mesh: Mesh, logical_specs: Any) -> Any:
   """NamedShardings for a tree of logical PartitionSpecs (``model.logical_axes``)."""
   return nn.logical_to_mesh_sharding(logical_specs, mesh, LOGICAL_RULES)
+
+
+def global_batch(local: dict[str, Any], sharding: NamedSharding,
+                 keys: tuple[str, ...] | None = None) -> dict[str, jax.Array]:
+  """This process's rows of the batch -> global arrays sharded by ``sharding``.
+
+  Every process passes its own (B / processes, ...) shard, in process order; with one
+  process it is the whole batch. ``keys`` picks the features to send (default: all).
+  """
+  keys = tuple(local) if keys is None else keys
+  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(local[k])) for k in keys}

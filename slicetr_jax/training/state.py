@@ -59,3 +59,11 @@ def create(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation
   full copy on one device first."""
   init = _init_fn(model_config, tx)
   return jax.jit(lambda k: nn.unbox(init(k)), out_shardings=shardings)(key)
+
+
+def with_backbone(state: TrainState, params: Any, batch_stats: Any) -> TrainState:
+  """``state`` with its ``backbone`` params and BatchNorm statistics replaced (fine-tuning from
+  a pretext run: :func:`slicetr_jax.training.checkpoint.load_backbone`); heads and optimizer
+  state stay as they are."""
+  return state.replace(params={**state.params, "backbone": params["backbone"]},
+                       batch_stats={**state.batch_stats, "backbone": batch_stats["backbone"]})

@@ -384,7 +384,10 @@ def scan(town: Town, pose: np.ndarray, sensor: SensorConfig = HDL64,
 
   rays = np.flatnonzero(~ego_mask(sensor, d_sensor))
   transform = pose_matrix(pose)
-  d_world = d_sensor[rays] @ transform[:3, :3].T
+  # Written out, not `@`: a multi-threaded BLAS call here is ~50x slower on a busy CPU.
+  d = d_sensor[rays]
+  rot = transform[:3, :3]
+  d_world = d[:, :1] * rot[:, 0] + d[:, 1:2] * rot[:, 1] + d[:, 2:3] * rot[:, 2]
   hits = cast_rays(town, transform[:3, 3], d_world, sensor.max_range, dynamic, cull=cull)
   r = hits.t + noise[rays]
   ok = (np.isfinite(hits.t) & ~lost[rays] & (r >= sensor.min_range) & (r <= sensor.max_range))

@@ -1,0 +1,72 @@
+"""The fields every recipe in ``configs/`` shares, with their defaults. Each recipe file starts
+from :func:`base` and sets what is its own (DESIGN.md, "Training recipes").
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = ("paper", "tiny")
+
+
+def check_variant(recipe: str, arg: str | None) -> str:
+  """The variant named by ``--config=<recipe>:<arg>``; 'paper' when none is given."""
+  variant = arg or "paper"
+  if variant not in VARIANTS:
+    raise ValueError(f"configs/{recipe}.py: unknown variant {variant!r}; expected one of "
+                     f"{', '.join(map(repr, VARIANTS))}")
+  return variant
+
+
+def base(task: str, variant: str) -> ml_collections.ConfigDict:
+  """The shared fields. ``variant`` 'tiny' is the CPU quickstart, 'paper' the published recipe."""
+  tiny = variant == "tiny"
+  placeholder = ml_collections.config_dict.placeholder
+  c = ml_collections.ConfigDict()
+  c.task = task
+  c.variant = variant
+  c.seed = 0
+
+  # Data: a TFDS name ("builder/config"); data_dir None is TFDS's default (~/tensorflow_datasets).
+  c.dataset = "synthetic_town/tiny" if tiny else "synthetic_town/default"
+  c.data_dir = placeholder(str)
+  c.train_split = "train"
+  c.eval_split = "test"
+  c.max_points = 16384 if tiny else 131072  # Nmax: every example is padded/subsampled to it
+
+  # Slicing geometry (slicetr_jax.slicing.SliceConfig); D must equal the model preset's.
+  # sort 'auto' sorts on the host on CPU (faster), with lax.sort elsewhere; 'xla' always
+  # lax.sort (a step without host callbacks, which the persistent compilation cache can keep).
+  c.slicing = ml_collections.ConfigDict(dict(
+      num_slices=36, width=30.0, stride=10.0, max_radius=70.0, min_radius=0.0,
+      points_per_slice=64 if tiny else 2048, sort="auto"))
+
+  # Model: a preset of slicetr_jax.model.PRESETS; dtype 'bfloat16' on GPU/TPU; attention
+  # None (JAX picks), 'xla' or 'cudnn'.
+  c.model = "tiny" if tiny else "paper"
+  c.dtype = "float32"
+  c.attention = placeholder(str)
+  # A pretext --workdir: its backbone initializes this run; the heads start fresh.
+  c.init_from = placeholder(str)
+
+  # Adam; weight_decay is L2 added to the gradient (torch's Adam); the learning rate is
+  # multiplied by decay_rate once per epoch; clip_norm clips the global gradient norm first
+  # (not in the paper: it speeds up the tiny CPU runs, docs/training.md).
+  c.optimizer = ml_collections.ConfigDict(dict(
+      name="adam", learning_rate=1e-3, b1=0.9, b2=0.999, weight_decay=0.0, decay_rate=1.0,
+      clip_norm=1.0 if tiny else placeholder(float)))
+  c.batch_size = 8  # global, over all processes
+  c.eval_batch_size = 8
+  c.num_epochs = 100
+  c.num_steps = placeholder(int)  # a step budget; overrides num_epochs when set
+
+  # Mesh: data × model devices; -1 takes every device left.
+  c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
+
+  c.log_every = 5 if tiny else 100
+  c.eval_every = 150 if tiny else 5000
+  c.eval_batches = -1  # -1: the whole eval split
+  c.checkpoint_every = 300 if tiny else 5000
+  c.keep_checkpoints = 3
+  c.tensorboard = True  # event files in <workdir>/tensorboard when tensorboardX is installed
+  return c
