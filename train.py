@@ -158,11 +158,12 @@ def main(argv: list[str]) -> None:
 
   # --- Data -----------------------------------------------------------------------------------
   try:
-    train_source = datasets.open_split(config.dataset, config.train_split, config.data_dir)
-    eval_source = datasets.open_split(config.dataset, config.eval_split, config.data_dir)
+    builder = datasets.prepare(config.dataset, config.data_dir)
+    train_source = datasets.open_split(builder, config.train_split)
+    eval_source = datasets.open_split(builder, config.eval_split)
   except ValueError as e:
     raise app.UsageError(f"train.py: {e}") from None
-  info = datasets.prepare(config.dataset, config.data_dir).info
+  info = builder.info
   for name, want in (("pose", task == "localize"), ("label", task == "classify")):
     if want and name not in info.features:
       raise app.UsageError(f"train.py: task {task!r} needs a {name!r} feature; "
@@ -228,9 +229,9 @@ def main(argv: list[str]) -> None:
   if task == "localize":
     task_args["stats"] = stats
   train_extra = {"yaw_jitter": float(np.deg2rad(config.yaw_jitter_deg))} if task == "pretext" else {}
-  train_step = jax.jit(
-      functools.partial(steps.TRAIN_STEPS[task], tx=tx, **task_args, **train_extra),
-      in_shardings=(shardings, batch_sharding), out_shardings=(shardings, None), donate_argnums=0)
+  train_step = steps.jit_train_step(
+      functools.partial(steps.TRAIN_STEPS[task], tx=tx, **task_args, **train_extra), shardings,
+      batch_sharding)
   eval_step = jax.jit(functools.partial(steps.EVAL_STEPS[task], **task_args),
                       in_shardings=(shardings, batch_sharding, None))
   run_eval = lambda: evaluate(eval_step, state, eval_loader, batch_sharding, keys,

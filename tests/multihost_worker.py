@@ -31,10 +31,8 @@ mesh = mesh_lib.make_mesh()  # data over every process's devices
 _, shardings = state_lib.state_shardings(config, tx, mesh)
 state = state_lib.create(config, tx, shardings, jax.random.key(0))
 sharding = mesh_lib.batch_sharding(mesh)
-step = jax.jit(lambda s, b: steps.pretext_train_step(s, b, model_config=config,
-                                                    slice_config=slicing, tx=tx),
-               in_shardings=(shardings, sharding), out_shardings=(shardings, None),
-               donate_argnums=0)
+step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
+    s, b, model_config=config, slice_config=slicing, tx=tx), shardings, sharding)
 losses = []
 for i in range(3):
   rng = np.random.default_rng(i)

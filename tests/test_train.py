@@ -117,7 +117,7 @@ def test_unknown_dataset_or_split_is_refused_with_the_known_ones(env):
   with pytest.raises(ValueError, match="has no config 'huge'"):
     datasets.prepare("synthetic_town/huge", env["data_dir"])
   with pytest.raises(ValueError, match="no split 'val'.*test"):
-    datasets.open_split("synthetic_town/tiny", "train+val", env["data_dir"])
+    datasets.open_split(datasets.prepare("synthetic_town/tiny", env["data_dir"]), "train+val")
 
 
 # --- pretext: resume, divergence ---------------------------------------------------------------

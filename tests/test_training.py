@@ -49,10 +49,8 @@ SCRIPT = textwrap.dedent('''
       abstract, shardings = state_lib.state_shardings(config, tx, mesh)
       state = state_lib.create(config, tx, shardings, jax.random.key(0))
       sharding = mesh_lib.batch_sharding(mesh)
-      step = jax.jit(lambda s, b: steps.pretext_train_step(s, b, model_config=config,
-                                                          slice_config=slicing, tx=tx),
-                     in_shardings=(shardings, sharding), out_shardings=(shardings, None),
-                     donate_argnums=0)
+      step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
+          s, b, model_config=config, slice_config=slicing, tx=tx), shardings, sharding)
       return step(state, mesh_lib.global_batch(batch, sharding)), shardings
 
     (single, m1), _ = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))

@@ -1,6 +1,7 @@
 """Datasets by TFDS name (``builder/config``): preparing the built-in ones, opening any split.
 
-    source = open_split("synthetic_town/tiny", "train+unlabeled", data_dir=None)
+    builder = prepare("synthetic_town/tiny", data_dir=None)
+    source = open_split(builder, "train+unlabeled")
 
 The built-in datasets are generated on first use; a split string may combine splits as TFDS
 allows (``"train+unlabeled"``, ``"train[:80%]"``).
@@ -41,17 +42,17 @@ def prepare(name: str, data_dir: str | os.PathLike | None = None) -> tfds.core.D
   return builder
 
 
-def open_split(name: str, split: str, data_dir: str | os.PathLike | None = None) -> Any:
-  """A random-access source (``tfds.data_source``) of one split of a prepared dataset.
+def open_split(builder: tfds.core.DatasetBuilder, split: str) -> Any:
+  """A random-access source (``tfds.data_source``) of one split of a prepared ``builder``.
 
   Raises:
     ValueError: for an unknown split, naming the splits there are.
   """
-  builder = prepare(name, data_dir)
   known = set(builder.info.splits)
   for part in split.split("+"):
     base = part.split("[", 1)[0]
     if base not in known:
-      raise ValueError(f"dataset {name!r} has no split {base!r}; its splits: "
-                       f"{', '.join(sorted(known))}")
-  return tfds.data_source(name, split=split, data_dir=builder.data_dir_root)
+      raise ValueError(f"dataset {builder.name}/{builder.builder_config.name} has no split "
+                       f"{base!r}; its splits: {', '.join(sorted(known))}")
+  return tfds.data_source(f"{builder.name}/{builder.builder_config.name}", split=split,
+                          data_dir=builder.data_dir_root)

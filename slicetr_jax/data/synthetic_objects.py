@@ -51,10 +51,9 @@ import numpy as np
 import tensorflow_datasets as tfds
 import tqdm
 
-from slicetr_jax.data import synthetic
+from slicetr_jax.data import builders, synthetic
 from slicetr_jax.data.synthetic import town as town_lib
 from slicetr_jax.data.synthetic.primitives import Material
-from slicetr_jax.data.synthetic_town import check_data_dir
 
 CLASSES = ("car", "pedestrian", "light_pole", "traffic_sign", "tree", "bush", "wall",
            "building")
@@ -361,24 +360,11 @@ class SyntheticObjects(tfds.core.GeneratorBasedBuilder):
 def builder(config: str | SyntheticObjectsConfig = "tiny",
             data_dir: str | os.PathLike | None = None) -> SyntheticObjects:
   """The builder for a config name (``'tiny'``, ``'default'``) or a custom config."""
-  if isinstance(config, str) and config not in CONFIGS:
-    raise ValueError(f"synthetic_objects has no config {config!r}; expected one of "
-                     f"{sorted(CONFIGS)}")
-  kwargs = {} if data_dir is None else {"data_dir": str(check_data_dir(data_dir))}
-  return SyntheticObjects(config=config, file_format="array_record", **kwargs)
+  return builders.make(SyntheticObjects, CONFIGS, config, data_dir)
 
 
 def main(argv: list[str]) -> int:
-  import argparse
-  parser = argparse.ArgumentParser(description="Generate synthetic_objects as array_record files.")
-  parser.add_argument("--config", default="tiny", help=f"one of {sorted(CONFIGS)}")
-  parser.add_argument("--data_dir", default=None, help="TFDS data_dir (default: TFDS's own)")
-  args = parser.parse_args(argv)
-  b = builder(args.config, args.data_dir)
-  b.download_and_prepare()
-  print(f"synthetic_objects/{args.config} is in {b.data_dir}: "
-        + ", ".join(f"{k} {v.num_examples}" for k, v in b.info.splits.items()))
-  return 0
+  return builders.main(SyntheticObjects, CONFIGS, argv)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from typing import Iterator
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import pointmap, synthetic
+from slicetr_jax.data import builders, pointmap, synthetic
 
 MAP_FILE = "map.npy"
 _SEED_BASE = {"train": 1000, "test_far": 2000, "unlabeled": 3000}
@@ -194,26 +194,10 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
       np.save(map_path, world_map.result())
 
 
-def check_data_dir(data_dir: str | os.PathLike) -> pathlib.Path:
-  """The data_dir as a Path, or a clear error if it cannot hold a dataset."""
-  path = pathlib.Path(data_dir).expanduser()
-  probe = path
-  while not probe.exists():
-    probe = probe.parent
-  if not probe.is_dir():
-    raise NotADirectoryError(f"data_dir {path}: {probe} exists and is not a directory")
-  if not os.access(probe, os.W_OK | os.X_OK):
-    raise PermissionError(f"data_dir {path}: {probe} is not writable")
-  return path
-
-
 def builder(config: str | SyntheticTownConfig = "tiny",
             data_dir: str | os.PathLike | None = None) -> SyntheticTown:
   """The builder for a config name (``'tiny'``, ``'default'``) or a custom config."""
-  if isinstance(config, str) and config not in CONFIGS:
-    raise ValueError(f"synthetic_town has no config {config!r}; expected one of {sorted(CONFIGS)}")
-  kwargs = {} if data_dir is None else {"data_dir": str(check_data_dir(data_dir))}
-  return SyntheticTown(config=config, file_format="array_record", **kwargs)
+  return builders.make(SyntheticTown, CONFIGS, config, data_dir)
 
 
 def load_map(data_dir: str | os.PathLike, config: str | SyntheticTownConfig = "tiny") -> np.ndarray:
@@ -227,16 +211,7 @@ def load_map(data_dir: str | os.PathLike, config: str | SyntheticTownConfig = "t
 
 
 def main(argv: list[str]) -> int:
-  import argparse
-  parser = argparse.ArgumentParser(description="Generate synthetic_town as array_record files.")
-  parser.add_argument("--config", default="tiny", help=f"one of {sorted(CONFIGS)}")
-  parser.add_argument("--data_dir", default=None, help="TFDS data_dir (default: TFDS's own)")
-  args = parser.parse_args(argv)
-  b = builder(args.config, args.data_dir)
-  b.download_and_prepare()
-  print(f"synthetic_town/{args.config} is in {b.data_dir}: "
-        + ", ".join(f"{k} {v.num_examples}" for k, v in b.info.splits.items()))
-  return 0
+  return builders.main(SyntheticTown, CONFIGS, argv)
 
 
 if __name__ == "__main__":

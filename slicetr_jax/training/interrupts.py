@@ -66,7 +66,3 @@ class StopRequest:
     got = multihost_utils.process_allgather(np.int32(self.signum or 0))
     got = [int(s) for s in np.ravel(got) if s]
     return got[0] if got else None
-
-  @property
-  def name(self) -> str:
-    return signal.Signals(self.signum).name if self.signum else ""

@@ -34,6 +34,27 @@ def _train_apply(state: TrainState, params, slices: jax.Array, model_config, key
                          model_config=model_config, train=True, rngs={"dropout": key})
 
 
+def _cross_entropy_update(state: TrainState, tx: optax.GradientTransformation, slices: jax.Array,
+                          labels: jax.Array, model_config, k_drop: jax.Array, key: jax.Array
+                          ) -> tuple[TrainState, Metrics]:
+  """One optimizer step on the cross-entropy of (B, S, D, 3) slices against (B,) labels."""
+  def loss_fn(params):
+    outputs, batch_stats = _train_apply(state, params, slices, model_config, k_drop)
+    return losses.softmax_cross_entropy(outputs["logits"], labels), (batch_stats, outputs)
+
+  (loss, (batch_stats, outputs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+  metrics = {"loss": loss, "accuracy": losses.accuracy(outputs["logits"], labels),
+             "grad_norm": optax.global_norm(grads)}
+  return _apply_gradients(state, tx, grads, batch_stats, key), metrics
+
+
+def jit_train_step(step: Callable[..., tuple[TrainState, Metrics]], state_shardings: TrainState,
+                   batch_sharding: jax.sharding.Sharding):
+  """``step(state, batch)`` jitted with the run's shardings, the state donated."""
+  return jax.jit(step, in_shardings=(state_shardings, batch_sharding),
+                 out_shardings=(state_shardings, None), donate_argnums=0)
+
+
 # --- pretext ---------------------------------------------------------------------------------
 
 def pretext_train_step(state: TrainState, batch: dict[str, jax.Array], *,
@@ -48,15 +69,7 @@ def pretext_train_step(state: TrainState, batch: dict[str, jax.Array], *,
     points, _ = pretext.random_yaw(k_yaw, points, max_angle=yaw_jitter)
   slices, _ = slice_frames(points, batch["valid"], slice_config, key=k_slice)
   shuffled, labels = pretext.make_pretext_batch(k_label, slices)
-
-  def loss_fn(params):
-    outputs, batch_stats = _train_apply(state, params, shuffled, model_config, k_drop)
-    return losses.softmax_cross_entropy(outputs["logits"], labels), (batch_stats, outputs)
-
-  (loss, (batch_stats, outputs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-  metrics = {"loss": loss, "accuracy": losses.accuracy(outputs["logits"], labels),
-             "grad_norm": optax.global_norm(grads)}
-  return _apply_gradients(state, tx, grads, batch_stats, key), metrics
+  return _cross_entropy_update(state, tx, shuffled, labels, model_config, k_drop, key)
 
 
 def pretext_eval_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
@@ -150,15 +163,7 @@ def classify_train_step(state: TrainState, batch: dict[str, jax.Array], *,
   key, k_slice, k_drop = jax.random.split(key, 3)
   slices = object_slices(batch, slice_config, k_slice)
   labels = batch["label"].astype(jnp.int32)
-
-  def loss_fn(params):
-    outputs, batch_stats = _train_apply(state, params, slices, model_config, k_drop)
-    return losses.softmax_cross_entropy(outputs["logits"], labels), (batch_stats, outputs)
-
-  (loss, (batch_stats, outputs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-  metrics = {"loss": loss, "accuracy": losses.accuracy(outputs["logits"], labels),
-             "grad_norm": optax.global_norm(grads)}
-  return _apply_gradients(state, tx, grads, batch_stats, key), metrics
+  return _cross_entropy_update(state, tx, slices, labels, model_config, k_drop, key)
 
 
 def classify_eval_step(state: TrainState, batch: dict[str, jax.Array], key: jax.Array, *,
