@@ -48,13 +48,14 @@ SCRIPT = textwrap.dedent('''
     def one_step(mesh):
       abstract, shardings = state_lib.state_shardings(config, tx, mesh)
       state = state_lib.create(config, tx, shardings, jax.random.key(0))
+      init = jax.tree_util.tree_map(np.asarray, state.params)  # before the donating step
       sharding = mesh_lib.batch_sharding(mesh)
       step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
           s, b, model_config=config, slice_config=slicing, tx=tx), shardings, sharding)
-      return step(state, mesh_lib.global_batch(batch, sharding)), shardings
+      return step(state, mesh_lib.global_batch(batch, sharding)), init
 
-    (single, m1), _ = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
-    (state, m8), shardings = one_step(mesh_lib.make_mesh(4, 2))
+    (single, m1), init = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
+    (state, m8), _ = one_step(mesh_lib.make_mesh(4, 2))
     # Attention kernels really are split over 'model': each device holds half the columns.
     assert query(state).sharding.spec == P(None, "model")
     assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
@@ -62,10 +63,9 @@ SCRIPT = textwrap.dedent('''
     # The batch is reduced in another order on 8 devices (BatchNorm's statistics above all).
     np.testing.assert_allclose(float(m8["loss"]), float(m1["loss"]), rtol=2e-4)
     np.testing.assert_allclose(float(m8["grad_norm"]), float(m1["grad_norm"]), rtol=1e-2)
-    # Measured: the updates differ by 8% of their size (gradient norms ~2e4 from raw
-    # coordinates; suspected: BatchNorm's E[x²]-E[x]² variance reduced in another order).
-    # Open in the Training issue; this bound still catches a wrong sharding (~100%).
-    init = state_lib.create(config, tx, shardings, jax.random.key(0)).params
+    # The updates differ by 8% of their size, no more than rounding alone moves this step: on
+    # one device, switching BatchNorm's variance between its two exact formulas moves the
+    # update by 8.7% (docs/training.md). A wrong sharding would be off by ~100%.
     norm = lambda t: float(optax.global_norm(t))
     diff = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, single.params))
     update = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), single.params, init))
