@@ -2,7 +2,14 @@
 
     python bench/train_step.py [--presets=tiny,small,paper] [--batch=8] [--steps=10]
         [--warmup=2] [--task=pretext|localize] [--dtype=float32|bfloat16] [--sort=xla]
-        [--max_points=N] [--max_rss_gb=G] [--out=results.json]
+        [--variants='base;remat=blocks;dtype=bfloat16'] [--max_points=N] [--max_rss_gb=G]
+        [--out=results.json]
+
+``--variants`` gives one row per preset and variant, in one run: ``base``, or comma-separated
+``key=value`` of ``sort``, ``dtype``, ``donate`` or any ``ModelConfig`` field. Each row's MFU
+is against the matmul peak of its own compute dtype. For before/after comparisons of one
+preset, ``bench/ab_step.py`` interleaves the variants in one process, which cancels the
+machine's drift.
 
 For each preset (``slicetr_jax.model.PRESETS``) it measures, in a fresh subprocess:
 
@@ -40,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import datetime
 import functools
 import json
@@ -105,9 +113,11 @@ def child_matmul(args: argparse.Namespace) -> dict[str, Any]:
   # Not capped: two 4096² matrices are small, and a tight --max_rss_gb is for the presets.
   result = _device_info()
   result["matmul"] = {}
-  for n in MATMUL_SIZES:
-    result["matmul"][str(n)] = m.matmul_rate(n, args.dtype)
-    _progress("matmul", f"{n}×{n} {args.dtype}: {result['matmul'][str(n)] / 1e9:.1f} GFLOP/s")
+  for dtype in args.matmul_dtypes.split(","):
+    rates = result["matmul"][dtype] = {}
+    for n in MATMUL_SIZES:
+      rates[str(n)] = m.matmul_rate(n, dtype)
+      _progress("matmul", f"{n}×{n} {dtype}: {rates[str(n)] / 1e9:.1f} GFLOP/s")
   return result
 
 
@@ -147,19 +157,33 @@ def time_forward(variables, slices: jax.Array, model_config, args: argparse.Name
   return out
 
 
-def child_preset(args: argparse.Namespace, name: str) -> None:
-  """Measures one preset, emitting the result after every phase; raises on failure."""
-  _maybe_limit_memory(args)
-  device = jax.devices()[0]
-  result: dict[str, Any] = {"preset": name, **_device_info(), "phase": "setup"}
+@dataclasses.dataclass
+class Run:
+  """One preset's train step, built as ``train.py`` builds it, and its inputs."""
+  config: Any  # the recipe's ConfigDict
+  model_config: model_lib.ModelConfig
+  slice_config: SliceConfig
+  tx: optax.GradientTransformation
+  state: state_lib.TrainState
+  host_batch: dict[str, np.ndarray]
+  batch: dict[str, jax.Array]
+  train_step: Any  # jitted, the state donated
+  step_fn: Any  # the same step, not jitted: its arguments bound
+  max_points: int
 
-  # --- Build the run as train.py does ------------------------------------------------------
-  config = recipe.load(f"{args.task}:{'tiny' if name == 'tiny' else 'paper'}", CONFIGS_DIR)
+
+def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: str = "float32",
+              sort: str = "xla", max_points: int = 0, donate: bool = True,
+              overrides: dict[str, Any] | None = None) -> Run:
+  """The train step of preset ``name`` on a synthetic batch. ``overrides`` are ModelConfig
+  fields (``remat``, ``attention``, ...), applied after the recipe's; ``donate=False`` jits the
+  step without donating the state (the "before" of buffer donation)."""
+  config = recipe.load(f"{task}:{'tiny' if name == 'tiny' else 'paper'}", CONFIGS_DIR)
   config.model = name
-  config.dtype = args.dtype
-  model_config = recipe.model_config(config)
-  max_points = args.max_points or config.max_points
-  slice_config = SliceConfig(**{**config.slicing.to_dict(), "sort": args.sort,
+  config.dtype = dtype
+  model_config = recipe.model_config(config).replace(**(overrides or {}))
+  max_points = max_points or config.max_points
+  slice_config = SliceConfig(**{**config.slicing.to_dict(), "sort": sort,
                                 "points_per_slice": model_config.points_per_slice})
   tx = optim.make_optimizer(config.optimizer, STEPS_PER_EPOCH)
   mesh = mesh_lib.make_mesh(config.mesh.data, config.mesh.model)
@@ -168,22 +192,72 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   state = state_lib.create(model_config, tx, shardings, jax.random.key(config.seed))
 
   rng = np.random.default_rng(0)
-  host_batch = synthetic_batch(rng, args.batch, max_points, args.task)
-  keys = ("points", "valid", "pose") if args.task == "localize" else ("points", "valid")
+  host_batch = synthetic_batch(rng, batch_size, max_points, task)
+  keys = ("points", "valid", "pose") if task == "localize" else ("points", "valid")
   batch = mesh_lib.global_batch(host_batch, batch_sharding, keys)
   task_args: dict[str, Any] = dict(model_config=model_config, slice_config=slice_config)
-  if args.task == "localize":  # train.py reads these off the training split; here, the batch
+  if task == "localize":  # train.py reads these off the training split; here, the batch
     task_args["stats"] = losses.TranslationStats.from_poses(host_batch["pose"])
   extra = ({"yaw_jitter": float(np.deg2rad(config.yaw_jitter_deg))}
-           if args.task == "pretext" else {})
-  train_step = steps.jit_train_step(
-      functools.partial(steps.TRAIN_STEPS[args.task], tx=tx, **task_args, **extra), shardings,
-      batch_sharding)
+           if task == "pretext" else {})
+  step_fn = functools.partial(steps.TRAIN_STEPS[task], tx=tx, **task_args, **extra)
+  train_step = (steps.jit_train_step(step_fn, shardings, batch_sharding) if donate else
+                jax.jit(step_fn, in_shardings=(shardings, batch_sharding),
+                        out_shardings=(shardings, None)))
+  return Run(config, model_config, slice_config, tx, state, host_batch, batch, train_step,
+             step_fn, max_points)
+
+
+RUN_KEYS = ("sort", "dtype", "donate")  # variant keys of the run; the rest are ModelConfig's
+
+
+def parse_variant(text: str) -> dict[str, Any]:
+  """'remat=block,attention=einsum' -> {'remat': 'block', 'attention': 'einsum'}; 'base' -> {}.
+  Values 'none', 'true' and 'false' read as None, True and False. Keys are :data:`RUN_KEYS`
+  or fields of ``ModelConfig``."""
+  out: dict[str, Any] = {}
+  for item in text.split(","):
+    item = item.strip()
+    if not item or item == "base":
+      continue
+    if "=" not in item:
+      raise ValueError(f"variant {text!r}: expected key=value items, got {item!r}")
+    key, value = (x.strip() for x in item.split("=", 1))
+    fields = {f.name for f in dataclasses.fields(model_lib.ModelConfig)}
+    if key not in fields and key not in RUN_KEYS:
+      raise ValueError(f"variant {text!r}: unknown key {key!r}; expected one of "
+                       f"{', '.join(RUN_KEYS)} or a ModelConfig field ({', '.join(sorted(fields))})")
+    out[key] = {"none": None, "true": True, "false": False}.get(value.lower(), value)
+  return out
+
+
+def variant_settings(args: argparse.Namespace, variant: str) -> tuple[dict[str, Any], dict[str, Any]]:
+  """(run settings: sort, dtype, donate; ModelConfig overrides) of ``variant`` over the flags."""
+  overrides = parse_variant(variant)
+  run = {"sort": args.sort, "dtype": args.dtype, "donate": True}
+  run.update({k: overrides.pop(k) for k in RUN_KEYS if k in overrides})
+  return run, overrides
+
+
+def child_preset(args: argparse.Namespace, name: str) -> None:
+  """Measures one preset, emitting the result after every phase; raises on failure."""
+  _maybe_limit_memory(args)
+  device = jax.devices()[0]
+  label = name if args.variant == "base" else f"{name}, {args.variant}"
+  result: dict[str, Any] = {"preset": name, "variant": args.variant, **_device_info(),
+                            "phase": "setup"}
+
+  # --- Build the run as train.py does ------------------------------------------------------
+  settings, overrides = variant_settings(args, args.variant)
+  run = build_run(name, task=args.task, batch_size=args.batch, max_points=args.max_points,
+                  overrides=overrides, **settings)
+  model_config, slice_config, state, batch = run.model_config, run.slice_config, run.state, run.batch
+  train_step, max_points = run.train_step, run.max_points
   result.update(max_points=max_points, params=model_lib.param_count(model_config),
                 analytic_forward_flops_per_frame=float(summary.total_flops(model_config)))
   result["phase"] = "compile"  # the phase under way: a child that dies in it leaves this
   _emit(result)
-  _progress(name, f"{result['params'] / 1e6:.1f} M params, Nmax={max_points}, "
+  _progress(label, f"{result['params'] / 1e6:.1f} M params, Nmax={max_points}, "
                   f"D={model_config.points_per_slice}; compiling the train step")
 
   # --- Compile the train step --------------------------------------------------------------
@@ -198,7 +272,7 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   result["phase"] = "forward"
   _emit(result)
   planned = result["train_planned_bytes"]
-  _progress(name, f"train step lowered in {result['lower_s']:.1f} s, compiled in "
+  _progress(label, f"train step lowered in {result['lower_s']:.1f} s, compiled in "
                   f"{result['compile_s']:.1f} s"
                   + (f"; XLA plans {planned / m.GIB:.2f} GiB" if planned else ""))
 
@@ -210,7 +284,7 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   result.update(time_forward(state.variables, slices, model_config, args))
   result["phase"] = "train"
   _emit(result)
-  _progress(name, f"forward timed: {args.batch / result['forward_s']:.1f} frames/s at batch "
+  _progress(label, f"forward timed: {args.batch / result['forward_s']:.1f} frames/s at batch "
                   f"{args.batch}, {result['latency_s'] * 1e3:.1f} ms at batch 1")
 
   # --- Train steps -------------------------------------------------------------------------
@@ -225,21 +299,29 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   result["step_s"] = m.median_call_seconds(one_step, args.steps, args.warmup)
   result["final_loss"] = float(losses_seen[-1])
   result["peak_bytes"], result["peak_what"] = m.peak_memory(device)
+  if model_config.remat:
+    # MFU counts the model's FLOPs, not the recomputed ones: XLA's count of the same step
+    # without rematerialization, compiled (never run) after the peak memory was read.
+    plain = functools.partial(run.step_fn.func, **{**run.step_fn.keywords,
+                                                   "model_config": model_config.replace(remat=None)})
+    result["model_train_flops_per_step"] = m.xla_flops(
+        jax.jit(plain).lower(box["state"], batch).compile())
   result["phase"] = "done"
   _emit(result)
-  _progress(name, f"train timed: {result['step_s'] * 1e3:.1f} ms/step, "
+  _progress(label, f"train timed: {result['step_s'] * 1e3:.1f} ms/step, "
                   f"{args.batch / result['step_s']:.1f} frames/s, loss {result['final_loss']:.3g}")
 
 
 # --- parent: run the children, print the table -----------------------------------------------
 
-def run_child(args: argparse.Namespace, child: str, label: str, sort: str = "xla"
+def run_child(args: argparse.Namespace, child: str, label: str, variant: str = "base"
               ) -> tuple[dict[str, Any] | None, int, str]:
-  """(last JSON result, return code, stderr tail) of ``--_child=child`` with slicing ``sort``.
+  """(last JSON result, return code, stderr tail) of ``--_child=child`` under ``variant``.
   Progress lines of the child pass through to stderr as they come."""
   argv = [sys.executable, str(pathlib.Path(__file__).resolve()), f"--_child={child}",
           f"--batch={args.batch}", f"--steps={args.steps}", f"--warmup={args.warmup}",
-          f"--task={args.task}", f"--dtype={args.dtype}", f"--sort={sort}",
+          f"--task={args.task}", f"--dtype={args.dtype}", f"--sort={args.sort}",
+          f"--variant={variant}", f"--matmul_dtypes={args.matmul_dtypes}",
           f"--max_points={args.max_points}", f"--max_rss_gb={args.max_rss_gb}"]
   proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           cwd=ROOT)
@@ -293,7 +375,8 @@ def derive(result: dict[str, Any], peak: float, batch: int) -> dict[str, Any]:
   fwd_analytic = result.get("analytic_forward_flops_per_frame")
   d["train_gflop_analytic"] = 3 * fwd_analytic / 1e9 if fwd_analytic else None
   d["fwd_gflop_analytic"] = fwd_analytic / 1e9 if fwd_analytic else None
-  xla_train = result.get("train_flops_per_step")
+  # Rematerialized rows: the model's FLOPs (the step without remat), not the hardware's.
+  xla_train = result.get("model_train_flops_per_step") or result.get("train_flops_per_step")
   d["train_gflop_xla"] = xla_train / batch / 1e9 if xla_train else None
   xla_fwd = result.get("forward_flops_per_call")
   d["fwd_gflop_xla"] = xla_fwd / batch / 1e9 if xla_fwd else None
@@ -336,7 +419,8 @@ def table_row(name: str, result: dict[str, Any] | None, d: dict[str, Any], error
   cells = [name, m.fmt(r["params"] / 1e6 if r.get("params") else None, ".1f"),
            m.fmt(r.get("max_points"), ","), *train_cells, gflop("fwd"),
            m.fmt(d.get("fwd_fps"), ".1f"), mfu("fwd"), ms("latency_s"), m.fmt(compile_s, ".1f"),
-           m.fmt(r["peak_bytes"] / m.GIB if r.get("peak_bytes") else None, ".2f")]
+           m.fmt(r["peak_bytes"] / m.GIB if r.get("peak_bytes") else None, ".2f"),
+           m.fmt(r["train_planned_bytes"] / m.GIB if r.get("train_planned_bytes") else None, ".2f")]
   if error and "step_s" in r:  # failed after the timing: say so, keep the numbers
     cells[0] += f" ({error})"
   return "| " + " | ".join(cells) + " |"
@@ -353,8 +437,13 @@ def main() -> int:
   parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                       help="the model's compute dtype and the matmul peak's dtype")
   parser.add_argument("--sort", default="xla",
-                      help="slicing sort, xla|auto|host ('auto' is a host callback on the CPU); "
-                           "a comma-separated list gives one row per sort, in one run")
+                      help="slicing sort, xla|auto|host ('auto' is a host callback on the CPU)")
+  parser.add_argument("--variants", default="base",
+                      help="';'-separated variants, one row each per preset, in one run: 'base' "
+                           "or comma-separated key=value of sort, dtype, donate or any ModelConfig "
+                           "field, e.g. 'base;sort=auto;remat=block;donate=false'")
+  parser.add_argument("--variant", default="base", help=argparse.SUPPRESS)
+  parser.add_argument("--matmul_dtypes", default="float32", help=argparse.SUPPRESS)
   parser.add_argument("--max_points", type=int, default=0,
                       help="Nmax; 0 takes the recipe's (16384 tiny, 131072 otherwise)")
   parser.add_argument("--max_rss_gb", type=float,
@@ -371,12 +460,19 @@ def main() -> int:
       child_preset(args, args._child)
     return 0
 
-  if set(x.strip() for x in args.sort.split(",")) - {"xla", "auto", "host"}:
-    parser.error(f"--sort: expected xla, auto or host, or a list of them; got {args.sort!r}")
+  if args.sort not in ("xla", "auto", "host"):
+    parser.error(f"--sort: expected xla, auto or host; got {args.sort!r}")
   presets = [p.strip() for p in args.presets.split(",") if p.strip()]
   unknown = sorted(set(presets) - set(PRESET_NAMES))
   if unknown:
     parser.error(f"--presets: unknown {unknown}; expected some of {', '.join(PRESET_NAMES)}")
+  # Several variants (--variants='base;remat=block') compare changes in one run, a row each.
+  variants = [v.strip() for v in args.variants.split(";") if v.strip()] or ["base"]
+  try:
+    settings = {v: variant_settings(args, v)[0] for v in variants}
+  except ValueError as e:
+    parser.error(f"--variants: {e}")
+  args.matmul_dtypes = ",".join(sorted({s["dtype"] for s in settings.values()}))
   started = datetime.datetime.now(datetime.timezone.utc)
 
   machine, rc, tail = run_child(args, "matmul", "matmul")
@@ -384,57 +480,60 @@ def main() -> int:
     print(f"train_step.py: measuring the matmul peak failed: {m.last_line(tail)}",
           file=sys.stderr)
     return 1
-  peak = max(machine["matmul"].values())
-  # The step and the forward pass run data-parallel over every device of the mesh.
-  peak_all = peak * machine["device_count"]
+  # Each row's MFU is against the matmul peak of its own compute dtype; the step and the
+  # forward pass run data-parallel over every device of the mesh.
+  peaks = {dtype: max(rates.values()) for dtype, rates in machine["matmul"].items()}
 
-  # Several sorts (--sort=xla,auto) compare the slicing paths in one run, one row each.
-  sorts = [x.strip() for x in args.sort.split(",") if x.strip()]
   rows, raw = [], {}
   for name in presets:
-    for sort in sorts:
-      label = name if len(sorts) == 1 else f"{name}, sort={sort}"
-      result, rc, tail = run_child(args, name, label, sort)
+    for variant in variants:
+      label = name if variant == "base" else f"{name}, {variant}"
+      result, rc, tail = run_child(args, name, label, variant)
       error = None if rc == 0 and result and result.get("phase") == "done" else \
           failure_text(result, rc, tail, args, machine["platform"])
       if error:
         print(f"[{label}] failed: {error}", file=sys.stderr)
-      d = derive(result or {}, peak_all, args.batch)
-      raw[label] = {"result": result, "derived": d, "error": error}
+      dtype = settings[variant]["dtype"]
+      d = derive(result or {}, peaks[dtype] * machine["device_count"], args.batch)
+      raw[label] = {"result": result, "derived": d, "error": error, "variant": variant,
+                    "settings": settings[variant]}
       rows.append(table_row(label, result, d, error))
 
   load = os.getloadavg()
-  sizes = ", ".join(f"{n}: {v / 1e9:,.1f}" for n, v in machine["matmul"].items())
+  sizes = "; ".join(f"{dtype} " + ", ".join(f"{n}: {v / 1e9:,.1f}" for n, v in rates.items())
+                    + f" → {peaks[dtype] / 1e9:,.1f}" for dtype, rates in machine["matmul"].items())
   header = [
       f"# Train step ({args.task}), forward and latency per preset: batch {args.batch}, "
-      f"{args.dtype}, slicing sort={args.sort}; median of {args.steps} after {args.warmup} "
-      "warm-up",
+      f"{args.dtype}, slicing sort={args.sort} unless a row says otherwise; median of "
+      f"{args.steps} after {args.warmup} warm-up",
       f"# {started:%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, {os.cpu_count()} cores (load "
       f"{load[0]:.1f} at the end); {machine['device_count']} × {machine['platform']} "
       f"({machine['device_kind']}); jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
       f"flax {flax.__version__}, optax {optax.__version__}",
-      f"# {args.dtype} matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes} → MFU "
-      f"denominator {peak / 1e9:,.1f} GFLOP/s"
+      f"# matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes}; each row's MFU "
+      "denominator is the peak of its compute dtype"
       + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),
       "# GFLOP/frame: XLA's count of the compiled executable (analytic matmul count of "
-      "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic)",
+      "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic); with remat, "
+      "the model's FLOPs (the step without remat), so recomputation does not count",
       "",
       "| preset | params (M) | Nmax | train frames/s | step ms | train GFLOP/frame | "
       "train GFLOP/s | train MFU | fwd GFLOP/frame | fwd frames/s | fwd MFU | "
-      "batch-1 latency ms | compile s | peak mem GiB |",
-      "| --- |" + " ---: |" * 13,
+      "batch-1 latency ms | compile s | peak mem GiB | XLA plan GiB |",
+      "| --- |" + " ---: |" * 14,
   ]
   mem_kinds = {r["result"].get("peak_what") for r in raw.values() if r["result"]} - {None}
   footer = [f"\nPeak memory: {', '.join(sorted(mem_kinds)) or '—'}"
             + (f"; children capped at {args.max_rss_gb:g} GiB of address space"
-               if machine["platform"] == "cpu" and args.max_rss_gb > 0 else "") + "."]
+               if machine["platform"] == "cpu" and args.max_rss_gb > 0 else "")
+            + ". XLA plan: arguments + outputs + temporaries of one train step (donated buffers "
+            "once), exact per variant."]
   text = "\n".join(header + rows + footer)
   print(text)
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(
         {"args": vars(args), "started": started.isoformat(), "machine": machine,
-         "cpu": m.cpu_name(), "cores": os.cpu_count(), "matmul_peak_flops": peak,
-         "mfu_denominator_flops": peak_all,
+         "cpu": m.cpu_name(), "cores": os.cpu_count(), "matmul_peak_flops": peaks,
          "versions": {"jax": jax.__version__, "jaxlib": jaxlib.__version__,
                       "flax": flax.__version__, "optax": optax.__version__},
          "presets": raw, "table": text}, indent=2))

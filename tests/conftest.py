@@ -22,6 +22,7 @@ def kitti_dir() -> pathlib.Path:
 # `--dist loadfile` hands out whole files in collection order, and a long file collected last
 # would run alone at the end.
 SLOW_FIRST = ("test_train.py", "test_train_tasks.py", "test_model.py", "test_eval.py",
+              "test_model_options.py",
               "test_distributed.py", "test_training.py", "test_notebook.py")
 
 

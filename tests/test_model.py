@@ -75,6 +75,8 @@ def test_analytic_flops_match_xla_cost_analysis(task):
     (dict(num_classes=10), "num_classes"),  # pretext has 24
     (dict(dropout_rate=1.0), "dropout_rate"),
     (dict(dtype="int8"), "dtype"),
+    (dict(attention="flash"), "attention"),
+    (dict(remat="everything"), "remat"),
 ])
 def test_bad_presets_raise(kwargs, field):
   with pytest.raises(ValueError, match=f"ModelConfig.{field}"):

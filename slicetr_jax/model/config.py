@@ -13,6 +13,8 @@ import jax.numpy as jnp
 
 TASKS = ("pretext", "classify", "localize")
 NUM_PRETEXT_CLASSES = 24
+ATTENTIONS = (None, "xla", "cudnn", "einsum")
+REMATS = (None, "blocks", "dots")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,7 +31,15 @@ class ModelConfig:
     init_s_t, init_s_r: initial log-variances of the pose loss (localize only).
     dtype: compute dtype (float32, or bfloat16 on GPU/TPU); parameters stay float32.
     attention: ``jax.nn.dot_product_attention``'s ``implementation``: None lets JAX choose
-      (today always its XLA path), 'cudnn' asks for the fused GPU kernel (fp16/bf16 only).
+      (today always its XLA path), 'cudnn' asks for the fused GPU kernel (fp16/bf16 only);
+      'einsum' writes the attention out in einsums (the reference it is measured against).
+    remat: rematerialization of the backbone in the backward pass, to trade compute for
+      activation memory. None keeps every activation; 'blocks' keeps only the inputs of each
+      Slice Transformer and MLP block of the local feature block and recomputes the rest;
+      'dots' keeps the matmul outputs and recomputes normalizations and activations.
+    fused_bn: every BatchNorm + ReLU pair as one op with a hand-written backward pass
+      (``layers.BatchNormReLU``); False uses flax's BatchNorm then ReLU. Same variables, same
+      results to rounding.
   """
 
   num_slices: int = 36
@@ -42,6 +52,8 @@ class ModelConfig:
   init_s_r: float = -3.0
   dtype: str = "float32"
   attention: str | None = None
+  remat: str | None = None
+  fused_bn: bool = True
 
   def __post_init__(self):
     def fail(field, expected):
@@ -63,8 +75,10 @@ class ModelConfig:
       fail("dropout_rate", "a rate in [0, 1)")
     if self.dtype not in ("float32", "bfloat16", "float16"):
       fail("dtype", "'float32', 'bfloat16' or 'float16'")
-    if self.attention not in (None, "xla", "cudnn"):
-      fail("attention", "None, 'xla' or 'cudnn'")
+    if self.attention not in ATTENTIONS:
+      fail("attention", "None, 'xla', 'cudnn' or 'einsum'")
+    if self.remat not in REMATS:
+      fail("remat", "None, 'blocks' or 'dots'")
     if self.attention == "cudnn" and self.dtype == "float32":
       fail("attention", "'xla' or None with float32 (cuDNN attention needs fp16/bf16)")
 

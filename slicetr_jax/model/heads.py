@@ -6,7 +6,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from slicetr_jax.model.layers import ConvStack, batch_norm, dense, layer_norm
+from slicetr_jax.model.layers import ConvStack, bn_relu, dense, layer_norm
 
 _xavier = nn.initializers.xavier_uniform()
 
@@ -21,16 +21,18 @@ class ClassificationHead(nn.Module):
   num_classes: int
   dropout_rate: float = 0.5
   dtype: jnp.dtype = jnp.float32
+  fused_bn: bool = True
 
   @nn.compact
   def __call__(self, features: jax.Array, train: bool) -> jax.Array:
     axes = (("slices", "channels"), ("channels_in", "channels"), ("channels_in", "channels"),
             ("channels", "hidden"), ("hidden_in", "hidden"))
-    x = ConvStack((64, 128, 256, 512, 1024), axes, dtype=self.dtype, name="convs")(
+    x = ConvStack((64, 128, 256, 512, 1024), axes, dtype=self.dtype, fused_bn=self.fused_bn,
+                  name="convs")(
         jnp.swapaxes(features, 1, 2), train)  # (B, D, 1024)
     x = jnp.max(x, axis=1)  # (B, 1024)
     x = dense(512, ("hidden_in", "hidden"), dtype=self.dtype, name="fc1")(x)
-    x = nn.relu(batch_norm(train, "hidden", dtype=self.dtype, name="bn_fc1")(x))
+    x = bn_relu(train, "hidden", dtype=self.dtype, fused=self.fused_bn, name="bn_fc1")(x)
     x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
     logits = dense(self.num_classes, ("hidden", "classes"), dtype=self.dtype, name="fc2")(x)
     return logits.astype(jnp.float32)

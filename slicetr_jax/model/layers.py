@@ -17,6 +17,7 @@ shard wide kernels over a ``model`` mesh axis through rules alone:
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, Sequence
 
 import flax.linen as nn
@@ -50,6 +51,89 @@ def layer_norm(axis_name: str, *, dtype, name: str | None = None) -> nn.LayerNor
       bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)))
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _normalize_relu(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float
+                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """(relu(BatchNorm_train(x)), mean, var): statistics over all axes but the last, in float32.
+  (..., C) -> ((..., C), (C,), (C,))."""
+  return _normalize_relu_fwd(x, scale, bias, eps)[0]
+
+
+def _normalize_relu_fwd(x, scale, bias, eps):
+  axes = tuple(range(x.ndim - 1))
+  x32 = x.astype(jnp.float32)
+  mean = jnp.mean(x32, axes)
+  # One pass, as flax's use_fast_variance; clipped, since rounding can make it negative.
+  var = jnp.maximum(jnp.mean(jnp.square(x32), axes) - jnp.square(mean), 0.0)
+  inv = jax.lax.rsqrt(var + eps)
+  a = scale * inv
+  y = jnp.maximum(x32 * a + (bias - mean * a), 0.0).astype(x.dtype)
+  return (y, mean, var), (x, y, mean, inv, scale)
+
+
+def _normalize_relu_bwd(eps, residuals, cotangents):
+  del eps
+  x, y, mean, inv, scale = residuals
+  dy, dmean, dvar = cotangents  # dmean, dvar: zeros unless the statistics feed the loss
+  axes = tuple(range(x.ndim - 1))
+  n = x.size // x.shape[-1]
+  g = jnp.where(y > 0, dy, 0).astype(jnp.float32)  # through the ReLU
+  centred = x.astype(jnp.float32) - mean
+  xhat = centred * inv
+  dbias, dscale = jnp.sum(g, axes), jnp.sum(g * xhat, axes)
+  # The batch-statistics terms of d/dx, folded into the one elementwise pass.
+  dx = (scale * inv) * (g - (dbias + xhat * dscale) / n) + (dmean + 2.0 * dvar * centred) / n
+  return dx.astype(x.dtype), dscale, dbias
+
+
+_normalize_relu.defvjp(_normalize_relu_fwd, _normalize_relu_bwd)
+
+
+class BatchNormReLU(nn.Module):
+  """relu(BatchNorm(x)) over the last axis, one fused op with a hand-written backward pass.
+
+  The same variables as ``relu(batch_norm(...)(x))`` (params ``scale``, ``bias``; batch_stats
+  ``mean``, ``var``), the same momentum, epsilon and one-pass variance, so checkpoints load
+  either way. Autodiff of the unfused pair makes XLA run separate passes for the centring,
+  the affine map, the ReLU and their gradients; this makes one reduction and one elementwise
+  pass each way (docs/performance.md measures it).
+  """
+
+  train: bool
+  axis_name: str
+  dtype: jnp.dtype = jnp.float32
+  epsilon: float = 1e-5
+  momentum: float = 0.9
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    c = x.shape[-1]
+    scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(),
+                                                             (self.axis_name,)), (c,), jnp.float32)
+    bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros_init(),
+                                                           (self.axis_name,)), (c,), jnp.float32)
+    ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+    ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+    x = x.astype(self.dtype)
+    if not self.train:
+      a = scale * jax.lax.rsqrt(ra_var.value + self.epsilon)
+      y = jnp.maximum(x.astype(jnp.float32) * a + (bias - ra_mean.value * a), 0.0)
+      return y.astype(self.dtype)
+    y, mean, var = _normalize_relu(x, scale, bias, self.epsilon)
+    if not self.is_initializing():
+      ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+      ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+    return y
+
+
+def bn_relu(train: bool, axis_name: str, *, dtype, fused: bool, name: str):
+  """relu(BatchNorm(x)): the fused :class:`BatchNormReLU`, or flax's BatchNorm then ReLU."""
+  if fused:
+    return BatchNormReLU(train, axis_name, dtype=dtype, name=name)
+  norm = batch_norm(train, axis_name, dtype=dtype, name=name)
+  return lambda x: nn.relu(norm(x))
+
+
 class ConvStack(nn.Module):
   """1×1 convs on the last (channel) axis, BN + ReLU after each but optionally the last.
 
@@ -60,6 +144,7 @@ class ConvStack(nn.Module):
   axes: Sequence[tuple[str, str]]
   linear_last: bool = False
   dtype: jnp.dtype = jnp.float32
+  fused_bn: bool = True
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -67,7 +152,7 @@ class ConvStack(nn.Module):
       x = dense(width, axes, dtype=self.dtype, name=f"conv{i}")(x)
       if self.linear_last and i == len(self.widths) - 1:
         break
-      x = nn.relu(batch_norm(train, axes[1], dtype=self.dtype, name=f"bn{i}")(x))
+      x = bn_relu(train, axes[1], dtype=self.dtype, fused=self.fused_bn, name=f"bn{i}")(x)
     return x
 
 
@@ -78,13 +163,15 @@ class SliceMLP(nn.Module):
   """
 
   dtype: jnp.dtype = jnp.float32
+  fused_bn: bool = True
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
     s = x.shape[1]
     widths = (64, 64, 128, 128, 128, s)
     axes = (("slices", "channels"),) + (("channels_in", "channels"),) * 4 + (("channels", "slices"),)
-    y = ConvStack(widths, axes, linear_last=True, dtype=self.dtype, name="convs")(
+    y = ConvStack(widths, axes, linear_last=True, dtype=self.dtype, fused_bn=self.fused_bn,
+                  name="convs")(
         jnp.swapaxes(x, 1, 2), train)
     return jnp.swapaxes(y, 1, 2)
 
@@ -94,7 +181,9 @@ class SliceAttention(nn.Module):
 
   Input and output (B, S, D); heads × head_dim = D. The attention itself is
   ``jax.nn.dot_product_attention`` with ``implementation`` (None: JAX's choice, today its XLA
-  path; 'cudnn': the fused GPU kernel, which needs fp16/bf16).
+  path; 'cudnn': the fused GPU kernel, which needs fp16/bf16), or with 'einsum' the textbook
+  softmax(QKᵀ/√d)·V written out, kept as the reference that bench/train_step.py measures
+  against (docs/performance.md).
   """
 
   num_heads: int
@@ -109,5 +198,15 @@ class SliceAttention(nn.Module):
     q, k, v = (split(dense(d, ("embed", "heads"), dtype=self.dtype, name=n)(h))
                for n in ("query", "key", "value"))
     # (B, S, heads, head_dim), scaled by 1/sqrt(head_dim).
-    out = jax.nn.dot_product_attention(q, k, v, implementation=self.implementation)
+    if self.implementation == "einsum":
+      out = einsum_attention(q, k, v)
+    else:
+      out = jax.nn.dot_product_attention(q, k, v, implementation=self.implementation)
     return dense(d, ("heads", "embed"), dtype=self.dtype, name="out")(out.reshape(b, s, d))
+
+
+def einsum_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+  """softmax(q·kᵀ/√head_dim)·v per head, the softmax in float32. (B, S, H, Dh) each -> (B, S, H, Dh)."""
+  logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(q.shape[-1]).astype(q.dtype)
+  weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+  return jnp.einsum("bhqk,bkhd->bqhd", weights, v)

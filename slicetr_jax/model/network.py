@@ -44,12 +44,13 @@ class SliceTransformerNet(nn.Module):
   @nn.compact
   def __call__(self, slices: jax.Array, train: bool = False) -> dict[str, jax.Array]:
     c = self.config
-    features = Backbone(c.num_heads, c.compute_dtype, c.attention, name="backbone")(slices, train)
+    features = Backbone(c.num_heads, c.compute_dtype, c.attention, c.remat, c.fused_bn,
+                        name="backbone")(slices, train)
     if c.task == "localize":
       pose = LocalizationHead(c.compute_dtype, name="localization_head")(features)
       s_t, s_r = PoseLossWeights(c.init_s_t, c.init_s_r, name="pose_loss_weights")()
       return {"pose": pose, "s_t": s_t, "s_r": s_r}
-    logits = ClassificationHead(c.num_classes, c.dropout_rate, c.compute_dtype,
+    logits = ClassificationHead(c.num_classes, c.dropout_rate, c.compute_dtype, c.fused_bn,
                                 name="classification_head")(features, train)
     return {"logits": logits}
 

@@ -47,17 +47,21 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.prefetch = 2
 
   # Slicing geometry (slicetr_jax.slicing.SliceConfig); D must equal the model preset's.
-  # sort 'auto' sorts on the host on CPU (faster), with lax.sort elsewhere; 'xla' always
-  # lax.sort (a step without host callbacks, which the persistent compilation cache can keep).
+  # sort 'auto' sorts on the host on CPU, with lax.sort elsewhere; 'xla' always lax.sort (a
+  # step without host callbacks, which the persistent compilation cache can keep). Measured
+  # inside the train step on the CPU (docs/performance.md): the host sort pays off for
+  # 131,072-point frames, but costs tiny's 16,384-point step 16%, so tiny uses 'xla'.
   c.slicing = ml_collections.ConfigDict(dict(
       num_slices=36, width=30.0, stride=10.0, max_radius=70.0, min_radius=0.0,
-      points_per_slice=64 if tiny else 2048, sort="auto"))
+      points_per_slice=64 if tiny else 2048, sort="xla" if tiny else "auto"))
 
   # Model: a preset of slicetr_jax.model.PRESETS; dtype 'bfloat16' on GPU/TPU; attention
-  # None (JAX picks), 'xla' or 'cudnn'.
+  # None (JAX picks), 'xla', 'cudnn' or 'einsum'; remat None, 'blocks' or 'dots' trades
+  # compute for activation memory (docs/performance.md).
   c.model = "tiny" if tiny else "paper"
   c.dtype = "float32"
   c.attention = placeholder(str)
+  c.remat = placeholder(str)
   # A pretext --workdir: its backbone initializes this run; the heads start fresh.
   c.init_from = placeholder(str)
 
@@ -141,7 +145,8 @@ def resolve_argv(argv: list[str], configs_dir: str | pathlib.Path, prog: str) ->
 def model_config(config: ml_collections.ConfigDict, num_classes: int | None = None
                  ) -> model_lib.ModelConfig:
   """The network of a recipe: its preset, the task's head, and the config's options."""
-  overrides = dict(task=config.task, dtype=config.dtype, attention=config.attention)
+  overrides = dict(task=config.task, dtype=config.dtype, attention=config.attention,
+                   remat=config.get("remat"))
   if config.task == "classify":
     overrides["num_classes"] = num_classes
   if config.task == "localize":

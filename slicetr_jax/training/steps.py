@@ -24,9 +24,11 @@ Metrics = dict[str, jax.Array]
 
 def _apply_gradients(state: TrainState, tx: optax.GradientTransformation, grads, batch_stats,
                      key: jax.Array) -> TrainState:
-  updates, opt_state = tx.update(grads, state.opt_state, state.params)
-  return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
-                       batch_stats=batch_stats, opt_state=opt_state, rng=jax.random.key_data(key))
+  with jax.named_scope("optimizer"):  # the scopes name the phases in profiles
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+  return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats,
+                       opt_state=opt_state, rng=jax.random.key_data(key))
 
 
 def _train_apply(state: TrainState, params, slices: jax.Array, model_config, key: jax.Array):
@@ -64,11 +66,12 @@ def pretext_train_step(state: TrainState, batch: dict[str, jax.Array], *,
   """Slice (training mode), shuffle quadrants with per-example labels, one optimizer step."""
   key = jax.random.wrap_key_data(state.rng)
   key, k_yaw, k_slice, k_label, k_drop = jax.random.split(key, 5)
-  points = batch["points"]
-  if yaw_jitter > 0:
-    points, _ = pretext.random_yaw(k_yaw, points, max_angle=yaw_jitter)
-  slices, _ = slice_frames(points, batch["valid"], slice_config, key=k_slice)
-  shuffled, labels = pretext.make_pretext_batch(k_label, slices)
+  with jax.named_scope("slicing"):
+    points = batch["points"]
+    if yaw_jitter > 0:
+      points, _ = pretext.random_yaw(k_yaw, points, max_angle=yaw_jitter)
+    slices, _ = slice_frames(points, batch["valid"], slice_config, key=k_slice)
+    shuffled, labels = pretext.make_pretext_batch(k_label, slices)
   return _cross_entropy_update(state, tx, shuffled, labels, model_config, k_drop, key)
 
 
@@ -116,7 +119,8 @@ def localize_train_step(state: TrainState, batch: dict[str, jax.Array], *,
   """Slice (training mode), regress the pose with the learnable-weight pose loss."""
   key = jax.random.wrap_key_data(state.rng)
   key, k_slice, k_drop = jax.random.split(key, 3)
-  slices, _ = slice_frames(batch["points"], batch["valid"], slice_config, key=k_slice)
+  with jax.named_scope("slicing"):
+    slices, _ = slice_frames(batch["points"], batch["valid"], slice_config, key=k_slice)
   target = pose_target(batch["pose"], stats)
 
   def loss_fn(params):
@@ -161,7 +165,8 @@ def classify_train_step(state: TrainState, batch: dict[str, jax.Array], *,
   """Normalize and slice the objects (training mode), cross-entropy on the labels."""
   key = jax.random.wrap_key_data(state.rng)
   key, k_slice, k_drop = jax.random.split(key, 3)
-  slices = object_slices(batch, slice_config, k_slice)
+  with jax.named_scope("slicing"):
+    slices = object_slices(batch, slice_config, k_slice)
   labels = batch["label"].astype(jnp.int32)
   return _cross_entropy_update(state, tx, slices, labels, model_config, k_drop, key)
 

@@ -1,0 +1,126 @@
+"""The network's performance options compute the same network: fused BatchNorm + ReLU,
+einsum attention, rematerialization (docs/performance.md measures their speed)."""
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from slicetr_jax import losses, model
+from slicetr_jax.model import layers
+
+TINY = model.get_preset("tiny")
+
+
+def _reference_bn_relu(x, scale, bias, eps=1e-5):
+  axes = tuple(range(x.ndim - 1))
+  mean = x.mean(axis=axes)
+  var = jnp.square(x - mean).mean(axis=axes)
+  return jnp.maximum((x - mean) / jnp.sqrt(var + eps) * scale + bias, 0.0), mean, var
+
+
+def test_fused_bn_relu_gradient_matches_autodiff_of_the_formula():
+  x = jax.random.normal(jax.random.key(0), (4, 50, 16)) * 3.0 + 1.0
+  scale = jax.random.normal(jax.random.key(1), (16,))
+  bias = jax.random.normal(jax.random.key(2), (16,))
+  # Cotangents for the output and for the statistics (which feed the running averages).
+  dy = (jax.random.normal(jax.random.key(3), x.shape), jax.random.normal(jax.random.key(4), (16,)),
+        jax.random.normal(jax.random.key(5), (16,)))
+  out, vjp = jax.vjp(lambda *a: layers._normalize_relu(*a, 1e-5), x, scale, bias)
+  out_ref, vjp_ref = jax.vjp(_reference_bn_relu, x, scale, bias)
+  for got, want in zip(out, out_ref):
+    np.testing.assert_allclose(got, want, atol=1e-5)
+  assert 0.2 < float(jnp.mean(out[0] > 0)) < 0.8  # the ReLU's mask matters in the test
+  for cotangent in (dy, (dy[0], jnp.zeros(16), jnp.zeros(16))):
+    for got, want in zip(vjp(cotangent), vjp_ref(cotangent)):
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_fused_bn_relu_module_matches_flax_batch_norm_then_relu(train):
+  x = jax.random.normal(jax.random.key(0), (3, 20, 8)) * 2.0 - 0.5
+  fused = layers.BatchNormReLU(train, "channels")
+  plain = nn.Sequential([layers.batch_norm(train, "channels", dtype=jnp.float32), nn.relu])
+  v = nn.unbox(plain.init(jax.random.key(1), x))
+  v_fused = nn.unbox(fused.init(jax.random.key(1), x))
+  assert jax.tree_util.tree_structure(v_fused) == jax.tree_util.tree_structure(
+      {"params": v["params"]["layers_0"], "batch_stats": v["batch_stats"]["layers_0"]})
+  # Trained-looking statistics and affine parameters, the same in both.
+  p = {"scale": jnp.linspace(0.5, 2.0, 8), "bias": jnp.linspace(-1.0, 1.0, 8)}
+  stats = {"mean": jnp.linspace(-0.3, 0.3, 8), "var": jnp.linspace(0.5, 3.0, 8)}
+  y, new = fused.apply({"params": p, "batch_stats": stats}, x, mutable=["batch_stats"])
+  y_ref, new_ref = plain.apply({"params": {"layers_0": p}, "batch_stats": {"layers_0": stats}}, x,
+                               mutable=["batch_stats"])
+  np.testing.assert_allclose(y, y_ref, atol=1e-5)
+  for k in ("mean", "var"):
+    np.testing.assert_allclose(new["batch_stats"][k], new_ref["batch_stats"]["layers_0"][k],
+                               atol=1e-6)
+    assert train != bool(np.allclose(new["batch_stats"][k], stats[k]))  # updated when training
+
+
+def test_einsum_attention_matches_dot_product_attention():
+  q, k, v = (jax.random.normal(jax.random.key(i), (2, 36, 4, 16)) for i in range(3))
+  np.testing.assert_allclose(layers.einsum_attention(q, k, v),
+                             jax.nn.dot_product_attention(q, k, v), atol=1e-5)
+
+
+X = jax.random.normal(jax.random.key(7), (4, 36, 64, 3)) * 10.0
+
+
+@functools.lru_cache(maxsize=None)
+def _variables():
+  return model.init(TINY, jax.random.key(0))
+
+
+@functools.lru_cache(maxsize=None)
+def _loss_and_grads(model_config):
+  """Train-mode loss and gradients of the shared variables, and eval-mode logits."""
+  v = _variables()
+
+  def loss(params):
+    out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, X,
+                         model_config=model_config, train=True, rngs={"dropout": jax.random.key(1)})
+    return losses.softmax_cross_entropy(out["logits"], jnp.arange(X.shape[0]) % 24)
+
+  value, grads = jax.jit(jax.value_and_grad(loss))(v["params"])
+  flat = jnp.concatenate([g.ravel() for g in jax.tree_util.tree_leaves(grads)])
+  return float(value), flat
+
+
+@pytest.mark.parametrize("changes", [dict(fused_bn=False),
+                                     dict(remat="blocks"),
+                                     dict(remat="dots", attention="einsum")])
+def test_options_keep_variables_loss_and_gradients(changes):
+  """The same variable tree (checkpoints load either way), the same loss, and the same
+  gradients up to float32 rounding. (At initialization the 24 residual blocks amplify
+  rounding: perturbing the parameters by 1e-6 moves the gradient as much, a cosine of 0.998.)"""
+  other = TINY.replace(**changes)
+  tree = lambda c: jax.tree_util.tree_structure(
+      jax.eval_shape(functools.partial(model.init, c), jax.random.key(0)))
+  assert tree(other) == tree(TINY)
+  loss, grads = _loss_and_grads(TINY)
+  loss_other, grads_other = _loss_and_grads(other)
+  np.testing.assert_allclose(loss_other, loss, rtol=1e-3)
+  cosine = float(grads @ grads_other / (jnp.linalg.norm(grads) * jnp.linalg.norm(grads_other)))
+  assert cosine > 0.99
+
+
+def test_remat_saves_fewer_residuals():
+  """The backward pass keeps fewer bytes of activations with remat: the residuals that
+  ``jax.vjp`` holds (the leaves of its backward function), counted abstractly."""
+  v = _variables()
+
+  def residual_bytes(model_config):
+    def backward(params):
+      return jax.vjp(lambda p: model.apply(
+          {"params": p, "batch_stats": v["batch_stats"]}, X, model_config=model_config,
+          train=True, rngs={"dropout": jax.random.key(0)})[0]["logits"], params)[1]
+    leaves = jax.tree_util.tree_leaves(jax.eval_shape(backward, v["params"]))
+    return sum(np.prod(leaf.shape) * leaf.dtype.itemsize for leaf in leaves)
+
+  plain = residual_bytes(TINY)
+  assert residual_bytes(TINY.replace(remat="blocks")) < 0.6 * plain
+  assert residual_bytes(TINY.replace(remat="dots")) < 0.9 * plain
