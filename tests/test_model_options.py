@@ -90,9 +90,10 @@ def _loss_and_grads(model_config):
   return float(value), flat
 
 
-@pytest.mark.parametrize("changes", [dict(fused_bn=False),
-                                     dict(remat="blocks"),
-                                     dict(remat="dots", attention="einsum")])
+# Two compilations cover the four options: flax's BN with einsum attention, and remat (whose
+# 'dots' policy differs from 'blocks' only in what it saves, which the residual test checks).
+@pytest.mark.parametrize("changes", [dict(fused_bn=False, attention="einsum"),
+                                     dict(remat="blocks")])
 def test_options_keep_variables_loss_and_gradients(changes):
   """The same variable tree (checkpoints load either way), the same loss, and the same
   gradients up to float32 rounding. (At initialization the 24 residual blocks amplify
