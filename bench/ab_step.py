@@ -21,7 +21,6 @@ interquartile ranges are noise.
 from __future__ import annotations
 
 import argparse
-import functools
 import os
 import pathlib
 import statistics
@@ -64,12 +63,8 @@ def main() -> int:
     start = time.perf_counter()
     compiled = run.train_step.lower(run.state, run.batch).compile()
     compile_s = time.perf_counter() - start
-    flops = m.xla_flops(compiled)
-    if run.model_config.remat:  # MFU counts the model's FLOPs, as bench/train_step.py does
-      plain = run.model_config.replace(remat=None)
-      step = functools.partial(run.step_fn.func,
-                               **{**run.step_fn.keywords, "model_config": plain})
-      flops = m.xla_flops(jax.jit(step).lower(run.state, run.batch).compile())
+    flops = ts.model_train_flops(run, run.state) if run.model_config.remat else \
+        m.xla_flops(compiled)
     box = {"state": run.state}
 
     def one_step(box=box, compiled=compiled, batch=run.batch):

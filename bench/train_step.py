@@ -208,6 +208,14 @@ def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: s
              step_fn, max_points)
 
 
+def model_train_flops(run: Run, state: state_lib.TrainState) -> float | None:
+  """XLA's FLOPs of ``run``'s step without rematerialization (compiled, never run): MFU
+  counts the model's FLOPs, not the recomputed ones. ``state`` gives the shapes."""
+  plain = functools.partial(run.step_fn.func, **{**run.step_fn.keywords,
+                                                 "model_config": run.model_config.replace(remat=None)})
+  return m.xla_flops(jax.jit(plain).lower(state, run.batch).compile())
+
+
 RUN_KEYS = ("sort", "dtype", "donate")  # variant keys of the run; the rest are ModelConfig's
 
 
@@ -216,6 +224,7 @@ def parse_variant(text: str) -> dict[str, Any]:
   Values 'none', 'true' and 'false' read as None, True and False. Keys are :data:`RUN_KEYS`
   or fields of ``ModelConfig``."""
   out: dict[str, Any] = {}
+  fields = {f.name for f in dataclasses.fields(model_lib.ModelConfig)}
   for item in text.split(","):
     item = item.strip()
     if not item or item == "base":
@@ -223,7 +232,6 @@ def parse_variant(text: str) -> dict[str, Any]:
     if "=" not in item:
       raise ValueError(f"variant {text!r}: expected key=value items, got {item!r}")
     key, value = (x.strip() for x in item.split("=", 1))
-    fields = {f.name for f in dataclasses.fields(model_lib.ModelConfig)}
     if key not in fields and key not in RUN_KEYS:
       raise ValueError(f"variant {text!r}: unknown key {key!r}; expected one of "
                        f"{', '.join(RUN_KEYS)} or a ModelConfig field ({', '.join(sorted(fields))})")
@@ -299,13 +307,8 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   result["step_s"] = m.median_call_seconds(one_step, args.steps, args.warmup)
   result["final_loss"] = float(losses_seen[-1])
   result["peak_bytes"], result["peak_what"] = m.peak_memory(device)
-  if model_config.remat:
-    # MFU counts the model's FLOPs, not the recomputed ones: XLA's count of the same step
-    # without rematerialization, compiled (never run) after the peak memory was read.
-    plain = functools.partial(run.step_fn.func, **{**run.step_fn.keywords,
-                                                   "model_config": model_config.replace(remat=None)})
-    result["model_train_flops_per_step"] = m.xla_flops(
-        jax.jit(plain).lower(box["state"], batch).compile())
+  if model_config.remat:  # compiled after the peak memory was read, so it does not count
+    result["model_train_flops_per_step"] = model_train_flops(run, box["state"])
   result["phase"] = "done"
   _emit(result)
   _progress(label, f"train timed: {result['step_s'] * 1e3:.1f} ms/step, "

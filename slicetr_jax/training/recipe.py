@@ -146,7 +146,7 @@ def model_config(config: ml_collections.ConfigDict, num_classes: int | None = No
                  ) -> model_lib.ModelConfig:
   """The network of a recipe: its preset, the task's head, and the config's options."""
   overrides = dict(task=config.task, dtype=config.dtype, attention=config.attention,
-                   remat=config.get("remat"))
+                   remat=config.remat)
   if config.task == "classify":
     overrides["num_classes"] = num_classes
   if config.task == "localize":
