@@ -20,9 +20,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from slicetr_jax.data import kitti, paths, synthetic  # noqa: E402
-from slicetr_jax.data.synthetic_town import CONFIGS  # noqa: E402
+from slicetr_jax.data import synthetic  # noqa: E402
+from slicetr_jax.data.real import kitti  # noqa: E402
+from slicetr_jax.data.synthetic.synthetic_town import CONFIGS  # noqa: E402
 from slicetr_jax.slicing import SliceConfig, slice_frame  # noqa: E402
+
+# The data-path helper is test code in tests/, not in the package.
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+import data_paths  # noqa: E402
 
 RANGE_BINS = (0, 10, 20, 40, 70, 120)
 
@@ -55,7 +60,7 @@ def main() -> int:
   sim, labels = synthetic.scan(town, pose, synthetic.HDL64, rng=0, dynamic=clutter,
                                return_labels=True)
   columns = {"simulated HDL64": stats(sim, synthetic.HDL64.mount_height)}
-  scans = paths.kitti_fixture_scans()
+  scans = data_paths.kitti_fixture_scans()
   real = kitti.read_velodyne_bin(scans[0]) if scans else None
   if real is not None:
     columns[f"KITTI {scans[0].stem}"] = stats(real, 1.73)

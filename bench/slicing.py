@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import pathlib
 import statistics
 import sys
 import time
@@ -22,11 +23,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicetr_jax import geometry
-from slicetr_jax.data import kitti, paths
+from slicetr_jax.data.real import kitti
 from slicetr_jax.slicing import SliceConfig, slice_frames, sort_keys
-from slicetr_jax.slicing_numpy import slice_frame_numpy
 
-from _measure import cpu_name  # bench/ is on sys.path when a script of it runs
+# The data-path helper and the NumPy slicer are test code in tests/, not in the package.
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+
+import data_paths  # noqa: E402
+from _measure import cpu_name  # noqa: E402  (bench/ is on sys.path when a script of it runs)
+from slicing_numpy import slice_frame_numpy  # noqa: E402
 
 
 def median_seconds(fn, repeats: int) -> float:
@@ -45,10 +50,10 @@ def main() -> int:
   parser.add_argument("--nmax", type=int, default=131072)
   args = parser.parse_args()
 
-  scans = paths.kitti_fixture_scans()
+  scans = data_paths.kitti_fixture_scans()
   if not scans:
-    print(f"no KITTI scans under {paths.data_dir()}/kitti/sequences/00/velodyne; "
-          f"set {paths.ENV_VAR}", file=sys.stderr)
+    print(f"no KITTI scans under {data_paths.data_dir()}/kitti/sequences/00/velodyne; "
+          f"set {data_paths.ENV_VAR}", file=sys.stderr)
     return 2
   frames = [kitti.read_velodyne_bin(p) for p in scans]
   points = np.zeros((8, args.nmax, 4), np.float32)

@@ -73,12 +73,10 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import _measure as m  # noqa: E402
-from slicetr_jax import losses  # noqa: E402
-from slicetr_jax import model as model_lib  # noqa: E402
+from slicetr_jax import model as model_lib, tasks  # noqa: E402
 from slicetr_jax.model import summary  # noqa: E402
 from slicetr_jax.slicing import SliceConfig, slice_frames  # noqa: E402
-from slicetr_jax.training import (mesh as mesh_lib, optim, recipe,  # noqa: E402
-                                  state as state_lib, steps)
+from slicetr_jax.training import loop, mesh as mesh_lib, recipe, state as state_lib  # noqa: E402
 
 CONFIGS_DIR = ROOT / "configs"
 PRESET_NAMES = ("tiny", "small", "paper")
@@ -121,10 +119,11 @@ def child_matmul(args: argparse.Namespace) -> dict[str, Any]:
   return result
 
 
-def synthetic_batch(rng: np.random.Generator, batch: int, max_points: int, task: str
-                    ) -> dict[str, np.ndarray]:
+def synthetic_batch(rng: np.random.Generator, batch: int, max_points: int,
+                    keys: tuple[str, ...] = ("points", "valid")) -> dict[str, np.ndarray]:
   """Padded frames of random points in a disc: 85-100 % of the rows valid, like a real scan
-  padded to Nmax; range uniform in [2 m, DISC_RADIUS], so denser near the sensor."""
+  padded to Nmax; range uniform in [2 m, DISC_RADIUS], so denser near the sensor. With 'pose'
+  in ``keys``, poses over a town too."""
   n = rng.integers(int(0.85 * max_points), max_points + 1, size=batch)
   valid = np.arange(max_points)[None, :] < n[:, None]
   r = rng.uniform(2.0, DISC_RADIUS, (batch, max_points))
@@ -134,7 +133,7 @@ def synthetic_batch(rng: np.random.Generator, batch: int, max_points: int, task:
                      rng.uniform(0.0, 1.0, (batch, max_points))], -1).astype(np.float32)
   points[~valid] = 0.0
   out = {"points": points, "valid": valid}
-  if task == "localize":
+  if "pose" in keys:
     # x, y over a town, z near the ground, small roll and pitch, any yaw.
     out["pose"] = np.concatenate(
         [rng.uniform(-300, 300, (batch, 2)), rng.uniform(-2, 2, (batch, 1)),
@@ -159,7 +158,7 @@ def time_forward(variables, slices: jax.Array, model_config, args: argparse.Name
 
 @dataclasses.dataclass
 class Run:
-  """One preset's train step, built as ``train.py`` builds it, and its inputs."""
+  """One preset's train step, built by ``train.py``'s own ``loop.build``, and its inputs."""
   config: Any  # the recipe's ConfigDict
   model_config: model_lib.ModelConfig
   slice_config: SliceConfig
@@ -175,37 +174,27 @@ class Run:
 def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: str = "float32",
               sort: str = "xla", max_points: int = 0, donate: bool = True,
               overrides: dict[str, Any] | None = None) -> Run:
-  """The train step of preset ``name`` on a synthetic batch. ``overrides`` are ModelConfig
-  fields (``remat``, ``attention``, ...), applied after the recipe's; ``donate=False`` jits the
-  step without donating the state (the "before" of buffer donation)."""
+  """The train step of preset ``name`` on a synthetic batch, from ``loop.build`` (what
+  ``train.py`` runs). ``overrides`` are ModelConfig fields (``remat``, ``attention``, ...),
+  applied after the recipe's; ``donate=False`` jits the step without donating the state (the
+  "before" of buffer donation)."""
   config = recipe.load(f"{task}:{'tiny' if name == 'tiny' else 'paper'}", CONFIGS_DIR)
   config.model = name
   config.dtype = dtype
-  model_config = recipe.model_config(config).replace(**(overrides or {}))
-  max_points = max_points or config.max_points
-  slice_config = SliceConfig(**{**config.slicing.to_dict(), "sort": sort,
-                                "points_per_slice": model_config.points_per_slice})
-  tx = optim.make_optimizer(config.optimizer, STEPS_PER_EPOCH)
-  mesh = mesh_lib.make_mesh(config.mesh.data, config.mesh.model)
-  batch_sharding = mesh_lib.batch_sharding(mesh)
-  _, shardings = state_lib.state_shardings(model_config, tx, mesh)
-  state = state_lib.create(model_config, tx, shardings, jax.random.key(config.seed))
-
+  config.batch_size = batch_size
+  config.max_points = max_points = max_points or config.max_points
+  config.slicing.sort = sort
+  config.slicing.points_per_slice = model_lib.get_preset(name).points_per_slice
+  job = tasks.get(task)
   rng = np.random.default_rng(0)
-  host_batch = synthetic_batch(rng, batch_size, max_points, task)
-  keys = ("points", "valid", "pose") if task == "localize" else ("points", "valid")
-  batch = mesh_lib.global_batch(host_batch, batch_sharding, keys)
-  task_args: dict[str, Any] = dict(model_config=model_config, slice_config=slice_config)
-  if task == "localize":  # train.py reads these off the training split; here, the batch
-    task_args["stats"] = losses.TranslationStats.from_poses(host_batch["pose"])
-  extra = ({"yaw_jitter": float(np.deg2rad(config.yaw_jitter_deg))}
-           if task == "pretext" else {})
-  step_fn = functools.partial(steps.TRAIN_STEPS[task], tx=tx, **task_args, **extra)
-  train_step = (steps.jit_train_step(step_fn, shardings, batch_sharding) if donate else
-                jax.jit(step_fn, in_shardings=(shardings, batch_sharding),
-                        out_shardings=(shardings, None)))
-  return Run(config, model_config, slice_config, tx, state, host_batch, batch, train_step,
-             step_fn, max_points)
+  host_batch = synthetic_batch(rng, batch_size, max_points, job.batch_keys)
+  # train.py reads the task's statistics off the training split; here, off the batch.
+  meta = job.fit_meta([dict(zip(host_batch, row)) for row in zip(*host_batch.values())], False)
+  run = loop.build(config, None, meta=meta, donate=donate, steps_per_epoch=STEPS_PER_EPOCH,
+                   model_overrides=overrides)
+  batch = mesh_lib.global_batch(host_batch, run.batch_sharding, job.batch_keys)
+  return Run(config, run.model_config, run.slice_config, run.tx, run.state, host_batch, batch,
+             run.train_step, run.train_fn, max_points)
 
 
 def model_train_flops(run: Run, state: state_lib.TrainState) -> float | None:

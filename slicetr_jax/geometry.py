@@ -10,10 +10,12 @@ Conventions (design contract):
     further columns (intensity, ...) are carried through untouched.
 
 Every function is batched over leading dimensions, works under `jax.jit` and
-`jax.vmap`, and checks trailing dimensions at trace time (a wrong shape raises
-`ValueError` naming the expected one). Integer or low-precision inputs are cast
-to float32; float32 stays float32 and float64 stays float64 (the latter only
-exists when x64 is enabled; otherwise JAX already turns it into float32).
+`jax.vmap`, and checks trailing dimensions at trace time (chex shape checks; a
+wrong shape raises `ValueError` naming the expected one). Integer or
+low-precision inputs are cast to float32; float32 stays float32 and float64
+stays float64 (the latter only exists when x64 is enabled; otherwise JAX
+already turns it into float32). `wrap_angle` alone also runs on the host:
+NumPy in, NumPy out.
 """
 
 import math
@@ -23,7 +25,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 import numpy as np
 
-from slicetr_jax._arrays import as_float, shape_error
+from slicetr_jax._arrays import as_float, check_shape, shape_error, shape_message
 
 Array = jax.Array
 
@@ -34,14 +36,13 @@ _HIGHEST = jax.lax.Precision.HIGHEST
 
 def _check_trailing(fn: str, x: Array, trailing: tuple[int, ...]) -> None:
   """Checks that `x` ends with exactly the dimensions `trailing`."""
-  n = len(trailing)
-  if x.ndim < n or tuple(x.shape[-n:]) != trailing:
-    expected = "(..., " + ", ".join(str(d) for d in trailing) + ")"
-    raise shape_error(fn, expected, x.shape)
+  expected = "(..., " + ", ".join(str(d) for d in trailing) + ")"
+  check_shape(x, (..., *trailing), shape_message(fn, expected, x.shape))
 
 
 def _check_points(fn: str, points: Array) -> None:
   """Checks a point cloud of shape (..., N, C>=3)."""
+  # By hand: chex's shapes can list allowed sizes but not bound one (C >= 3).
   if points.ndim < 2 or points.shape[-1] < 3:
     raise shape_error(fn, "points of shape (..., N, C>=3)", points.shape)
 
@@ -61,23 +62,51 @@ def _replace_xyz(points: Array, xyz: Array) -> Array:
   return jnp.concatenate([xyz.astype(dtype), rest.astype(dtype)], axis=-1)
 
 
-def wrap_angle(angle: ArrayLike) -> Array:
-  """Wraps angles into [-pi, pi).
+# 2*pi split for `wrap_angle`: _TWO_PI_HI has 13 significant bits, so turns *
+# _TWO_PI_HI is exact in float32 for |turns| < 2**11 (|angle| < 12,800 rad).
+_TWO_PI_HI = 6434 / 1024
+_TWO_PI_LO = 2 * math.pi - _TWO_PI_HI
+
+
+def wrap_angle(angle: ArrayLike) -> Array | np.ndarray:
+  """Wraps angles into [-pi, pi): the one definition, for device and host code.
+
+  NumPy in, NumPy out: a NumPy array or scalar is wrapped with NumPy in its own
+  precision, so host code (metrics, synthetic trajectories) keeps float64 even
+  with x64 off; NumPy ints and low-precision floats become float64. Anything
+  else (jax arrays, tracers, Python numbers, lists) goes through jnp and is cast
+  like every function here. Angles inside [-pi, pi) come back unchanged (all
+  but those within rounding of +pi); others are accurate to about one ulp of
+  pi for |angle| < 12,800 rad.
 
   Args:
     angle: (...) angles in radians.
 
   Returns:
-    (...) the same angles modulo 2*pi, in [-pi, pi).
+    (...) the same angles modulo 2*pi, in [-pi, pi); a NumPy array (or scalar)
+    for NumPy input, a jax.Array otherwise.
   """
-  angle = as_float(angle)
-  pi = jnp.asarray(math.pi, angle.dtype)
-  two_pi = jnp.asarray(2 * math.pi, angle.dtype)
-  out = angle - two_pi * jnp.floor((angle + pi) / two_pi)
-  # Rounding of the quotient/product can leave the result a hair below -pi
-  # (XLA:CPU does for float32(3*pi)) or, rounding the other way, on +pi.
-  out = jnp.where(out >= pi, out - two_pi, out)
-  return jnp.where(out < -pi, out + two_pi, out)
+  if isinstance(angle, (np.ndarray, np.generic)):
+    xp, scalar = np, np.ndim(angle) == 0
+    angle = np.asarray(angle)
+    if angle.dtype not in (np.float32, np.float64):
+      angle = angle.astype(np.float64)
+  else:
+    xp, scalar = jnp, False
+    angle = as_float(angle)
+  pi = xp.asarray(math.pi, angle.dtype)
+  two_pi = xp.asarray(2 * math.pi, angle.dtype)
+  turns = xp.floor((angle + pi) / two_pi)
+  # Cody-Waite: with 2*pi as one rounded constant, turns * 2*pi errs by up to
+  # the input's ulp (3e-5 at 100*pi in float32), and eager and jit (fused)
+  # round it differently. turns * _TWO_PI_HI is exact, so only the small
+  # _TWO_PI_LO term rounds: about one ulp of pi, with or without jit.
+  out = ((angle - turns * xp.asarray(_TWO_PI_HI, angle.dtype))
+         - turns * xp.asarray(_TWO_PI_LO, angle.dtype))
+  # Rounding can still leave the result a hair below -pi or on +pi.
+  out = xp.where(out >= pi, out - two_pi, out)
+  out = xp.where(out < -pi, out + two_pi, out)
+  return out[()] if scalar else out  # np.where makes 0-d arrays of scalars
 
 
 # atan(t)/t ~= P(t²) on |t| <= tan(π/8): a least-squares fit on Chebyshev nodes, made
@@ -385,9 +414,8 @@ def chain_transforms(
     initial @ relative[0] @ ... @ relative[i].
   """
   relative = as_float(relative)
-  if relative.ndim < 3 or relative.shape[-2:] != (4, 4):
-    raise shape_error("chain_transforms", "relative of shape (..., T, 4, 4)",
-                       relative.shape)
+  check_shape(relative, (..., None, 4, 4), shape_message(
+      "chain_transforms", "relative of shape (..., T, 4, 4)", relative.shape))
   if initial is not None:
     initial = as_float(initial)
     _check_trailing("chain_transforms", initial, (4, 4))
@@ -420,7 +448,6 @@ def kitti_camera_to_velodyne(poses_cam: ArrayLike, tr: ArrayLike) -> Array:
   poses_cam = as_float(poses_cam)
   tr = as_float(tr)
   _check_trailing("kitti_camera_to_velodyne", poses_cam, (4, 4))
-  if tr.shape != (4, 4):
-    raise shape_error("kitti_camera_to_velodyne", "tr of shape (4, 4)",
-                       tr.shape)
+  check_shape(tr, (4, 4), shape_message(
+      "kitti_camera_to_velodyne", "tr of shape (4, 4)", tr.shape))
   return _matmul(_matmul(invert_transform(tr), poses_cam), tr)

@@ -29,20 +29,20 @@ optimum exp(-s) = 1/e: exp(-s) is a learned inverse scale of the residual (a
 learned homoscedastic noise level), while the additive s keeps it from
 collapsing to zero. This is the form the equation intends, and the one
 implemented here. `s_t` and `s_r` live in the model's params tree through
-`PoseLossWeights` and are trained with the network; their defaults (0, -3)
-follow Kendall et al.'s initialization for translation and rotation.
+`slicetr_jax.model.PoseLossWeights`, beside the pose head, and are trained with
+the network; their defaults (0, -3) follow Kendall et al.'s initialization for
+translation and rotation.
 """
 
 from typing import NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 import numpy as np
 import optax
 
-from slicetr_jax._arrays import as_float, shape_error
+from slicetr_jax._arrays import as_float, check_shape, check_type, shape_error, shape_message
 
 Array = jax.Array
 
@@ -59,14 +59,11 @@ MIN_STD = 1e-2
 
 def _check_logits_labels(fn: str, logits: Array, labels: Array) -> None:
   """Checks logits (B, C) and integer labels (B,) at trace time."""
-  if logits.ndim != 2:
-    raise shape_error(fn, "logits of shape (B, C)", logits.shape)
-  if labels.ndim != 1 or labels.shape[0] != logits.shape[0]:
-    raise shape_error(
-        fn, f"labels of shape (B,) = ({logits.shape[0]},) matching logits "
-        f"(B, C) = {tuple(logits.shape)}", labels.shape)
-  if not jnp.issubdtype(labels.dtype, jnp.integer):
-    raise TypeError(f"{fn} expects integer labels, got dtype {labels.dtype}")
+  check_shape(logits, (None, None), shape_message(fn, "logits of shape (B, C)", logits.shape))
+  check_shape(labels, (logits.shape[0],), shape_message(
+      fn, f"labels of shape (B,) = ({logits.shape[0]},) matching logits "
+      f"(B, C) = {tuple(logits.shape)}", labels.shape))
+  check_type(labels, int, f"{fn} expects integer labels, got dtype {labels.dtype}")
 
 
 def softmax_cross_entropy(logits: ArrayLike, labels: ArrayLike) -> Array:
@@ -112,32 +109,6 @@ def accuracy(logits: ArrayLike, labels: ArrayLike) -> Array:
 # ----------------------------------------------------------------------------
 
 
-class PoseLossWeights(nn.Module):
-  """Learnable log-variance weights (s_t, s_r) of the pose loss.
-
-  Holding them in a module puts them in the model's params tree (collection
-  'params', names 's_t' and 's_r'), so the optimizer trains them with the
-  network. Initialization is deterministic: the init key is unused.
-
-  Attributes:
-    init_s_t: initial translation log-variance s_t.
-    init_s_r: initial rotation log-variance s_r; -3 weights rotation by
-      exp(3) ~ 20 at the start, since angle residuals are much smaller than
-      normalized translation residuals.
-  """
-  init_s_t: float = 0.0
-  init_s_r: float = -3.0
-
-  @nn.compact
-  def __call__(self) -> tuple[Array, Array]:
-    """Returns the () scalars (s_t, s_r)."""
-    s_t = self.param("s_t", nn.initializers.constant(self.init_s_t), (),
-                     jnp.float32)
-    s_r = self.param("s_r", nn.initializers.constant(self.init_s_r), (),
-                     jnp.float32)
-    return s_t, s_r
-
-
 def pose_loss(
     pred: ArrayLike,
     target: ArrayLike,
@@ -169,15 +140,11 @@ def pose_loss(
   """
   pred, target = as_float(pred), as_float(target)
   s_t, s_r = as_float(s_t), as_float(s_r)
-  if pred.ndim != 2 or pred.shape[-1] != 6:
-    raise shape_error("pose_loss", "pred of shape (B, 6)", pred.shape)
-  if target.shape != pred.shape:
-    raise shape_error(
-        "pose_loss", f"target of shape {tuple(pred.shape)} like pred",
-        target.shape)
+  check_shape(pred, (None, 6), shape_message("pose_loss", "pred of shape (B, 6)", pred.shape))
+  check_shape(target, pred.shape, shape_message(
+      "pose_loss", f"target of shape {tuple(pred.shape)} like pred", target.shape))
   for name, s in (("s_t", s_t), ("s_r", s_r)):
-    if s.ndim != 0:
-      raise shape_error("pose_loss", f"scalar {name} of shape ()", s.shape)
+    check_shape(s, (), shape_message("pose_loss", f"scalar {name} of shape ()", s.shape))
 
   translation_l1 = jnp.mean(jnp.abs(pred[:, :3] - target[:, :3]))
   # 1 - cos is 2*pi periodic, so a yaw of pi - eps against -pi + eps costs
@@ -200,12 +167,10 @@ def pose_loss(
 
 
 def _check_stats(fn: str, t: Array, mean: Array, std: Array) -> None:
-  if t.ndim < 1 or t.shape[-1] != 3:
-    raise shape_error(fn, "t of shape (..., 3)", t.shape)
-  if mean.shape != (3,):
-    raise shape_error(fn, "mean of shape (3,)", mean.shape)
-  if std.shape != (3,):
-    raise shape_error(fn, "std of shape (3,)", std.shape)
+  """Checks translations (..., 3) and per-axis statistics (3,) at trace time."""
+  check_shape(t, (..., 3), shape_message(fn, "t of shape (..., 3)", t.shape))
+  check_shape(mean, (3,), shape_message(fn, "mean of shape (3,)", mean.shape))
+  check_shape(std, (3,), shape_message(fn, "std of shape (3,)", std.shape))
 
 
 def normalize_translation(
@@ -275,10 +240,11 @@ class TranslationStats(NamedTuple):
         non-finite translations.
     """
     poses = np.asarray(poses)
-    if poses.ndim != 2 or poses.shape[1] not in (3, 6) or poses.shape[0] < 1:
-      raise shape_error("TranslationStats.from_poses",
-                         "poses of shape (N, 6) or (N, 3) with N >= 1",
-                         poses.shape)
+    expected = "poses of shape (N, 6) or (N, 3) with N >= 1"
+    check_shape(poses, (None, {3, 6}),
+                shape_message("TranslationStats.from_poses", expected, poses.shape))
+    if poses.shape[0] < 1:  # by hand: chex's shapes cannot bound a size
+      raise shape_error("TranslationStats.from_poses", expected, poses.shape)
     # float64 accumulation: KITTI translations reach hundreds of meters.
     t = poses[:, :3].astype(np.float64)
     if not np.all(np.isfinite(t)):

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicetr_jax import geometry
+from slicetr_jax._arrays import check_shape, check_type, shape_message
 
 NUM_QUADRANTS = 4
 PERMUTATIONS = np.array(list(itertools.permutations(range(NUM_QUADRANTS))), np.int32)  # (24, 4)
@@ -28,8 +29,8 @@ INVERSE_LABELS = np.array(
 
 def _check_labels(label) -> jax.Array:
   label = jnp.asarray(label)
-  if not jnp.issubdtype(label.dtype, jnp.integer):
-    raise ValueError(f"labels must be integers in [0, {NUM_PERMUTATIONS}), got dtype {label.dtype}")
+  check_type(label, int, f"labels must be integers in [0, {NUM_PERMUTATIONS}), got dtype "
+             f"{label.dtype}", error=ValueError)
   if not isinstance(label, jax.core.Tracer):  # concrete: check the range now, not silently clip
     value = np.asarray(label)
     if value.size and (value.min() < 0 or value.max() >= NUM_PERMUTATIONS):
@@ -41,9 +42,9 @@ def _check_labels(label) -> jax.Array:
 def _permute_quadrants(slices: jax.Array, label: jax.Array, table: np.ndarray) -> jax.Array:
   label = _check_labels(label)
   axis = label.ndim  # slices = label.shape + (S, ...)
-  if slices.ndim <= axis or tuple(slices.shape[:axis]) != tuple(label.shape):
-    raise ValueError(f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
-                     f"(S, ...); got {tuple(slices.shape)}")
+  check_shape(slices, (*label.shape, None, ...),
+              f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
+              f"(S, ...); got {tuple(slices.shape)}")
   S = slices.shape[axis]
   if S % NUM_QUADRANTS:
     raise ValueError(f"the slice axis (axis {axis}, size {S}) must be divisible by {NUM_QUADRANTS}")
@@ -89,6 +90,9 @@ def make_pretext_batch(key: jax.Array, slices: jax.Array) -> tuple[jax.Array, ja
   Returns:
     shuffled: (B, S, ...) and labels: (B,) int32, the classification targets.
   """
+  slices = jnp.asarray(slices)
+  check_shape(slices, (None, None, ...),
+              shape_message("make_pretext_batch", "slices of shape (B, S, ...)", slices.shape))
   labels = sample_labels(key, slices.shape[0])
   return shuffle_quadrants(slices, labels), labels
 

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slicetr_jax import geometry
+from slicetr_jax._arrays import check_shape
 
 _KEY_BITS = 32
 _SORTS = ("auto", "xla", "host")
@@ -136,13 +137,15 @@ class SliceConfig:
 
 
 def _check_points(points: jax.Array, valid: jax.Array | None, batched: bool, name: str):
+  """Checks points (N, 3|4), or (B, N, 3|4) when ``batched``, and valid (N,) / (B, N)."""
   lead = "B, N" if batched else "N"
-  if points.ndim != (3 if batched else 2) or points.shape[-1] not in (3, 4):
-    raise ValueError(f"{name}: points must have shape ({lead}, 3) or ({lead}, 4) "
-                     f"(x, y, z[, intensity]); got {tuple(points.shape)}")
-  if valid is not None and tuple(valid.shape) != tuple(points.shape[:-1]):
-    raise ValueError(f"{name}: valid must have shape ({lead},) = {tuple(points.shape[:-1])}, "
-                     f"got {tuple(valid.shape)}")
+  check_shape(points, (None,) * (2 if batched else 1) + ({3, 4},),
+              f"{name}: points must have shape ({lead}, 3) or ({lead}, 4) "
+              f"(x, y, z[, intensity]); got {tuple(points.shape)}")
+  if valid is not None:
+    check_shape(valid, points.shape[:-1],
+                f"{name}: valid must have shape ({lead},) = {tuple(points.shape[:-1])}, "
+                f"got {tuple(valid.shape)}")
 
 
 def keep_mask(points: jax.Array, valid: jax.Array | None, config: SliceConfig) -> jax.Array:

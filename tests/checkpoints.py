@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from slicetr_jax import model as model_lib
+from slicetr_jax import model as model_lib, tasks
 from slicetr_jax.training import checkpoint, optim, recipe
 from slicetr_jax.training.state import TrainState
 
@@ -23,10 +23,15 @@ class _Position:
 
 
 def make_checkpoint(workdir: str | pathlib.Path, config: ml_collections.ConfigDict, *,
-                    num_classes: int | None = None, translation_mean=(0.0, 0.0, 0.0),
-                    translation_std=(1.0, 1.0, 1.0), seed: int = 0, step: int = 0) -> None:
-  """Writes a freshly initialized state of ``config``'s model to ``workdir`` at ``step``."""
-  model_config = recipe.model_config(config, num_classes)
+                    seed: int = 0, step: int = 0, **task_meta) -> None:
+  """Writes a freshly initialized state of ``config``'s model to ``workdir`` at ``step``, with
+  the meta train.py writes: the task's (``num_classes=8``, ``translation_mean=...``, ...) given
+  here, and the resolved config."""
+  task = tasks.get(config.task)
+  meta = {"task": config.task, "dataset": config.dataset, "model": config.model,
+          **{k: np.asarray(v).tolist() for k, v in task_meta.items()},
+          "config": recipe.to_json(config)}
+  model_config = task.model_config(config, meta)
   tx = optim.make_optimizer(config.optimizer, steps_per_epoch=1)
   # Eagerly: compiling the initializers as one program (what train.py does) takes ~12 s per
   # model, while op-by-op kernels are shared between the tasks' models.
@@ -35,10 +40,6 @@ def make_checkpoint(workdir: str | pathlib.Path, config: ml_collections.ConfigDi
   state = TrainState(step=jnp.asarray(step, jnp.int32), params=variables["params"],
                      batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]),
                      rng=jax.random.key_data(state_key))
-  meta = {"task": config.task, "dataset": config.dataset, "model": config.model}
-  if config.task == "localize":
-    meta["translation_mean"] = np.asarray(translation_mean, float).tolist()
-    meta["translation_std"] = np.asarray(translation_std, float).tolist()
   mngr = checkpoint.manager(workdir)
   checkpoint.save(mngr, state, _Position(), meta)
   mngr.wait_until_finished()

@@ -1,10 +1,18 @@
-"""Shared fixtures. Real data comes from ``$SLICETR_DATA_DIR`` (default ``<checkout>/../shared/data``)."""
+"""Shared fixtures. Real data comes from ``$SLICETR_DATA_DIR`` (default ``<checkout>/../shared/data``).
 
+The built-in datasets are built once per test session into a folder every xdist worker shares
+(under a file lock), and large compilations go to a persistent cache there, so the training
+runs of several files compile each step once.
+"""
+
+import contextlib
+import fcntl
 import pathlib
 
+import jax
 import pytest
 
-from slicetr_jax.data.paths import ENV_VAR, data_dir
+from data_paths import ENV_VAR, data_dir
 
 KITTI_SCANS = ("000000", "000001", "000005", "000015")
 
@@ -15,6 +23,46 @@ def kitti_dir() -> pathlib.Path:
   path = data_dir() / "kitti"
   if not (path / "sequences" / "00" / "velodyne").is_dir():
     pytest.skip(f"KITTI fixtures not found under {path} (set {ENV_VAR})")
+  return path
+
+
+@contextlib.contextmanager
+def _locked(path: pathlib.Path):
+  with open(path, "w") as f:
+    fcntl.flock(f, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@pytest.fixture(scope="session")
+def shared_dir(tmp_path_factory, worker_id) -> pathlib.Path:
+  """A folder all xdist workers of this session share."""
+  root = tmp_path_factory.getbasetemp()
+  return root.parent if worker_id != "master" else root
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache(shared_dir):
+  """Programs that take over a second to compile are kept on disk for the whole session."""
+  jax.config.update("jax_compilation_cache_dir", str(shared_dir / "jax_cache"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  from jax.experimental.compilation_cache import compilation_cache as cc
+  cc.reset_cache()  # in case something compiled before the cache was set
+  return shared_dir / "jax_cache"
+
+
+@pytest.fixture(scope="session")
+def tfds_dir(shared_dir) -> pathlib.Path:
+  """A TFDS data_dir holding ``synthetic_town/tiny`` and ``synthetic_objects/tiny``."""
+  from slicetr_jax.data import datasets
+  path = shared_dir / "tfds"
+  with _locked(shared_dir / "tfds.lock"):
+    if not (path / "READY").exists():
+      datasets.prepare("synthetic_town/tiny", path)
+      datasets.prepare("synthetic_objects/tiny", path)
+      (path / "READY").touch()
   return path
 
 

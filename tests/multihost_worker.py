@@ -1,34 +1,42 @@
-"""One process of tests/test_distributed.py: 3 pretext steps on a fixed global batch of 4.
+"""One process of tests/test_distributed.py: 3 pretext steps on a fixed global batch of 4, then
+a checkpoint of the state and of a Grain iterator over this process's shard, and a restore.
 
-With ``--num_processes N`` this process feeds only rows [i·4/N, (i+1)·4/N) of every global
-batch, as train.py's loader does; the step, the mesh and the batch assembly are train.py's.
+With ``--num_processes N`` (or a cluster's environment) this process feeds only rows
+[i·4/N, (i+1)·4/N) of every global batch, as train.py's loader does; the step, the mesh, the
+batch assembly, the prefetcher and the checkpoint are train.py's.
 """
 
 import argparse
+import json
+import os
+import pathlib
 
+import grain
 import jax
 import numpy as np
 import optax
 
 from slicetr_jax import model
 from slicetr_jax.slicing import SliceConfig
-from slicetr_jax.training import distributed, mesh as mesh_lib, state as state_lib, steps
+from slicetr_jax.training import (checkpoint, distributed, mesh as mesh_lib, prefetch,
+                                  state as state_lib, steps)
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--coordinator")
 parser.add_argument("--num_processes", type=int)
 parser.add_argument("--process_id", type=int)
 parser.add_argument("--sort", default="auto")
+parser.add_argument("--workdir", help="checkpoint here (shared by the processes of a run)")
 args = parser.parse_args()
-distributed.initialize(distributed.plan(args.coordinator, args.num_processes, args.process_id,
-                                        env={}))
+plan = distributed.plan(args.coordinator, args.num_processes, args.process_id, env={})
+distributed.initialize(plan)
 count, index = jax.process_count(), jax.process_index()
-assert count == (args.num_processes or 1), count
+print("PLAN", plan.mode, count, flush=True)
 
 config, tx = model.get_preset("tiny"), optax.adam(1e-3)
 slicing = SliceConfig(points_per_slice=config.points_per_slice, sort=args.sort)
 mesh = mesh_lib.make_mesh()  # data over every process's devices
-_, shardings = state_lib.state_shardings(config, tx, mesh)
+abstract_state, shardings = state_lib.state_shardings(config, tx, mesh)
 state = state_lib.create(config, tx, shardings, jax.random.key(0))
 sharding = mesh_lib.batch_sharding(mesh)
 step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
@@ -43,3 +51,29 @@ for i in range(3):
                                                      sharding))
   losses.append(float(jax.device_get(metrics["loss"])))
 print("LOSSES", *losses, flush=True)
+
+if args.workdir:
+  def batches() -> prefetch.Prefetcher:
+    """Batches of 2 of record indices, shuffled, from this process's shard, prefetched."""
+    loader = grain.DataLoader(
+        data_source=list(range(64)), operations=[grain.transforms.Batch(2)],
+        sampler=grain.samplers.IndexSampler(64, grain.sharding.ShardOptions(index, count),
+                                            shuffle=True, seed=0))
+    return prefetch.Prefetcher(iter(loader), lambda b: b.tolist(), depth=2)
+
+  mngr = checkpoint.manager(args.workdir)
+  data = batches()
+  for _ in range(3):
+    next(data)
+  state = checkpoint.save(mngr, state, data, {"config": {"mesh": {"shape": [count, 1]}}})
+  expected = next(data)  # the loop draws on while Orbax writes
+  mngr.wait_until_finished()
+  data.close()
+  resumed = batches()
+  restored = checkpoint.restore(mngr, abstract_state, shardings, resumed)
+  files = sorted(f for f in os.listdir(pathlib.Path(args.workdir) / "checkpoints" / "3" / "data")
+                 if f.startswith("process_"))
+  print("RESUME", json.dumps({"expected": expected, "got": next(resumed),
+                              "step": int(jax.device_get(restored.step)), "files": files,
+                              "meta": checkpoint.read_meta(mngr)}), flush=True)
+  resumed.close()

@@ -7,7 +7,7 @@ import numpy as np
 from pypcd4 import Encoding, PointCloud
 
 ENCODINGS = (Encoding.ASCII, Encoding.BINARY, Encoding.BINARY_COMPRESSED)
-# The bad-input kinds both builders report (slicetr_jax.data.pcd's and their pose files').
+# The bad-input kinds both builders report (slicetr_jax.data.real.pcd's and their pose files').
 BAD_INPUT_KINDS = ("scan_without_pose", "pose_without_scan", "bad_pose_line", "duplicate_pose",
                    "bad_frame_name", "unreadable_pcd", "nan_rows")
 

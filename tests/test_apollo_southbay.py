@@ -14,9 +14,10 @@ from scipy.spatial.transform import Rotation
 import pcd_fixtures
 from pcd_fixtures import ENCODINGS, save_pcd
 from slicetr_jax import geometry
-from slicetr_jax.data import apollo_southbay as aps
-from slicetr_jax.data import builders, pcd
-from slicetr_jax.data.bad_input import BadInputError
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import apollo_southbay as aps
+from slicetr_jax.data.real import pcd
+from slicetr_jax.data.real.bad_input import BadInputError
 
 S45 = math.sin(math.pi / 4)
 # UTM-sized translations: float32 would keep only ~0.5 m of them.
@@ -321,8 +322,9 @@ def test_strict_raises_naming_the_place(tmp_path, kind):
 
 
 def test_eval_reports_table3_per_route(built, tmp_path):
+  from slicetr_jax import tasks
   from slicetr_jax.data import datasets
-  from slicetr_jax.evaluation import report, runner
+  from slicetr_jax.evaluation import report
   b, source = built
   test = source["test"]
   poses = np.stack([e["pose"] for e in test]).astype(np.float64)
@@ -331,12 +333,13 @@ def test_eval_reports_table3_per_route(built, tmp_path):
   pred[:, 0] += np.where(ids // 1000 == 1, 1.0, 3.0)  # ColumbiaPark off by 1 m, Sunnyvale 3 m
   result = {"prediction": pred, "pose": poses, "sequence_id": ids,
             "frame_id": np.array([e["frame_id"] for e in test])}
-  scores = runner.score("localize", result, groups=datasets.report_groups(b))
+  localize = tasks.get("localize")
+  scores = localize.score(result, groups=datasets.report_groups(b))
   rows = scores["per_sequence"]
   assert list(rows) == ["ColumbiaPark", "SunnyvaleBigloop", "average"]
   assert rows["ColumbiaPark"]["rmse_x_m"] == pytest.approx(1.0, abs=1e-4)
   assert rows["SunnyvaleBigloop"]["rmse_x_m"] == pytest.approx(3.0, abs=1e-4)
   assert rows["average"]["rmse_x_m"] == pytest.approx(2.0, abs=1e-4)
-  text = report.write(tmp_path, task="localize", result=result, scores=scores,
+  text = report.write(tmp_path, task=localize, result=result, scores=scores,
                       header={"dataset": "apollo_southbay/two", "split": "test"}).read_text()
   assert "| ColumbiaPark |" in text and "| SunnyvaleBigloop |" in text and "| average |" in text

@@ -1,21 +1,20 @@
-"""eval.py, batch inference and the reports, on untrained checkpoints of the tiny recipes."""
+"""Evaluation (``runner.evaluate``, what eval.py runs), batch inference and the reports, on
+untrained checkpoints of the tiny recipes, in this process."""
 
 import csv
 import json
-import os
 import pathlib
-import subprocess
-import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from checkpoints import make_checkpoint
-from slicetr_jax import losses
+from slicetr_jax import losses, tasks
 from slicetr_jax.data import datasets, pipeline
 from slicetr_jax.evaluation import inference, metrics, runner
-from slicetr_jax.training import recipe, steps
+from slicetr_jax.training import checkpoint, recipe
 from slicetr_jax.training.state import TrainState
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -23,41 +22,36 @@ CONFIGS = ROOT / "configs"
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-  data_dir = tmp_path_factory.mktemp("tfds")
-  town = datasets.prepare("synthetic_town/tiny", data_dir)
-  datasets.prepare("synthetic_objects/tiny", data_dir)
+def env(tfds_dir, tmp_path_factory):
+  town = datasets.prepare("synthetic_town/tiny", tfds_dir)
   train = datasets.open_split(town, "train")
   stats = losses.TranslationStats.from_poses(np.stack([train[i]["pose"] for i in range(len(train))]))
   runs = tmp_path_factory.mktemp("runs")
+  task_meta = {"localize": dict(translation_mean=stats.mean, translation_std=stats.std),
+               "classify": dict(num_classes=8), "pretext": {}}
   configs = {}
-  for task in ("localize", "pretext", "classify"):
-    config = recipe.load(f"{task}:tiny", CONFIGS)
-    extra = dict(translation_mean=stats.mean, translation_std=stats.std) if task == "localize" else {}
-    make_checkpoint(runs / task, config, num_classes=8 if task == "classify" else None, step=7,
-                    **extra)
-    configs[task] = config
+  for name, extra in task_meta.items():
+    config = recipe.load(f"{name}:tiny", CONFIGS)
+    config.data_dir = str(tfds_dir)
+    make_checkpoint(runs / name, config, step=7, **extra)
+    configs[name] = config
   # A training log, for the curves.
   (runs / "localize" / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
       {"step": 5, "loss": 2.0, "translation_error_m": 40.0},
       {"step": 7, "loss": 1.5, "translation_error_m": 35.0, "eval_loss": 1.8,
        "eval_translation_error_m": 38.0}]) + "\n")
-  return {"data_dir": data_dir, "runs": runs, "town": town, "configs": configs,
-          "cache": tmp_path_factory.mktemp("jax_cache")}
+  return {"data_dir": tfds_dir, "runs": runs, "town": town, "configs": configs}
 
 
-def run_eval(env, task, *flags, workdir=None):
-  command = [sys.executable, str(ROOT / "eval.py"), f"--config={task}:tiny",
-             f"--workdir={workdir or env['runs'] / task}", f"--config.data_dir={env['data_dir']}",
-             *flags]
-  return subprocess.run(command, capture_output=True, text=True, timeout=600, env=dict(
-      os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(env["cache"]),
-      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0"))
+def run_eval(env, task, splits=None, batch_size=None):
+  """``runner.evaluate`` with the config saved in the checkpoint (``eval.py --workdir`` alone)."""
+  return runner.evaluate(None, env["runs"] / task, splits, batch_size=batch_size,
+                         show_progress=False)
 
 
 def test_localize_report_scores_every_frame_in_the_paper_layouts(env):
-  result = run_eval(env, "localize", "--split=test,test_far", "--batch_size=16")
-  assert result.returncode == 0, result.stderr[-3000:]
+  scores = run_eval(env, "localize", ["test", "test_far"], batch_size=16)
+  assert set(scores) == {"test", "test_far"}
   for split, frames in (("test", 60), ("test_far", 60)):
     out = env["runs"] / "localize" / "eval" / split
     saved = json.loads((out / "metrics.json").read_text())
@@ -80,12 +74,11 @@ def test_localize_report_scores_every_frame_in_the_paper_layouts(env):
   per_sequence = json.loads((env["runs"] / "localize" / "eval" / "test" / "metrics.json"
                              ).read_text())["metrics"]["per_sequence"]
   assert len(per_sequence) == 4 and "average" in per_sequence
-  assert "test: translation" in result.stdout
+  assert scores["test"]["per_sequence"] == per_sequence  # what evaluate returns is what it wrote
 
 
 def test_pretext_report_scores_all_24_permutations(env):
-  result = run_eval(env, "pretext")
-  assert result.returncode == 0, result.stderr[-3000:]
+  run_eval(env, "pretext")
   out = env["runs"] / "pretext" / "eval" / "test"
   m = json.loads((out / "metrics.json").read_text())["metrics"]
   confusion = np.array(m["confusion"])
@@ -98,8 +91,7 @@ def test_pretext_report_scores_all_24_permutations(env):
 
 
 def test_classify_report_has_overall_and_mean_class_accuracy(env):
-  result = run_eval(env, "classify")
-  assert result.returncode == 0, result.stderr[-3000:]
+  run_eval(env, "classify")
   out = env["runs"] / "classify" / "eval" / "test"
   m = json.loads((out / "metrics.json").read_text())["metrics"]
   assert m["num_examples"] == 80
@@ -131,7 +123,7 @@ def test_predict_poses_matches_the_eval_step(env):
            "pose": np.stack([e["pose"] for e in examples])}
   state = TrainState(step=0, params=variables["params"], batch_stats=variables["batch_stats"],
                      opt_state=None, rng=None)
-  step_metrics = jax.jit(lambda s, b: steps.localize_eval_step(
+  step_metrics = jax.jit(lambda s, b: tasks.get("localize").eval_step(
       s, b, None, model_config=infer.model_config, slice_config=infer.slice_config,
       stats=infer.stats))(state, batch)
   ours = metrics.localization_metrics(poses, batch["pose"])
@@ -154,8 +146,7 @@ def test_scans_folder_to_csv(env, tmp_path):
   frames = [source[i]["points"] for i in range(3)]
   for i, frame in enumerate(frames):
     (scans / f"{i:06d}.bin").write_bytes(np.asarray(frame, "<f4").tobytes())
-  result = run_eval(env, "localize", f"--scans={scans}", f"--out={tmp_path / 'poses.csv'}")
-  assert result.returncode == 0, result.stderr[-3000:]
+  runner.localize_scans(None, env["runs"] / "localize", scans, tmp_path / "poses.csv")
   rows = list(csv.DictReader(open(tmp_path / "poses.csv")))
   assert [r["file"] for r in rows] == ["000000.bin", "000001.bin", "000002.bin"]
   variables, infer = inference.load(env["runs"] / "localize", env["configs"]["localize"])
@@ -164,8 +155,8 @@ def test_scans_folder_to_csv(env, tmp_path):
   np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
   # A truncated scan is refused, naming the file.
   (scans / "000003.bin").write_bytes(b"\0" * 20)
-  result = run_eval(env, "localize", f"--scans={scans}")
-  assert result.returncode != 0 and "000003.bin" in result.stderr and "multiple of 16" in result.stderr
+  with pytest.raises(ValueError, match="000003.bin.*multiple of 16"):
+    runner.localize_scans(None, env["runs"] / "localize", scans)
 
 
 def test_load_errors_name_what_is_wrong(env, tmp_path):
@@ -184,6 +175,30 @@ def test_load_errors_name_what_is_wrong(env, tmp_path):
 def test_score_pretext_confusion_from_predictions():
   pred = np.tile(np.arange(24), (3, 1))
   pred[0, 5] = 6  # one miss
-  scores = runner.score("pretext", {"prediction": pred})
+  scores = tasks.get("pretext").score({"prediction": pred})
   assert scores["accuracy"] == pytest.approx(71 / 72)
   assert scores["confusion"][5][6] == 1 and scores["num_frames"] == 3
+
+
+def test_eval_on_a_workdir_alone_uses_the_saved_config_and_an_override_wins(env, tmp_path):
+  saved = inference.saved_config(env["runs"] / "pretext")
+  assert saved.task == "pretext" and saved.data_dir == str(env["data_dir"])
+  config = recipe.load("pretext:tiny", CONFIGS)
+  config.data_dir = str(env["data_dir"])
+  config.eval_split = "test_far"
+  scores = runner.evaluate(config, env["runs"] / "pretext", out_dir=tmp_path, show_progress=False)
+  assert list(scores) == ["test_far"] and (tmp_path / "test_far" / "metrics.json").exists()
+
+
+def test_a_checkpoint_without_a_saved_config_asks_for_the_recipe(tmp_path):
+  mngr = checkpoint.manager(tmp_path)
+  state = TrainState(step=jnp.int32(1), params={}, batch_stats={}, opt_state={},
+                     rng=jax.random.key_data(jax.random.key(0)))
+
+  class Position:
+    def get_state(self):
+      return b"{}"
+  checkpoint.save(mngr, state, Position(), {"task": "pretext", "model": "tiny"})
+  mngr.wait_until_finished()
+  with pytest.raises(ValueError, match="holds no config .*pass the recipe"):
+    runner.evaluate(None, tmp_path, show_progress=False)

@@ -3,6 +3,8 @@
 import math
 import re
 
+from absl.testing import parameterized
+import chex
 from hypothesis import given
 from hypothesis import settings
 from hypothesis import strategies as st
@@ -21,14 +23,22 @@ TWO_PI32 = np.float32(2 * np.pi)
 PI32 = np.float32(np.pi)
 SAFE_PITCH = math.pi / 2 - 0.05
 
-# Tests call jitted versions: one compile per shape is several times cheaper
-# than eager mode's one compile per primitive, and it exercises jit on every
-# function. `test_eager_matches_jit` covers the eager path.
-def _jit_to_numpy(fn):
+
+
+def _to_numpy(fn):
   # NumPy outputs keep the assertions' indexing and arithmetic off JAX's
   # eager (per-op compiled) path.
-  jitted = jax.jit(fn)
-  return lambda *args: jax.tree.map(np.asarray, jitted(*args))
+  return lambda *args: jax.tree.map(np.asarray, fn(*args))
+
+
+def _jit_to_numpy(fn):
+  return _to_numpy(jax.jit(fn))
+
+
+# The property tests call jitted versions: one compile per shape is several
+# times cheaper than eager mode's one compile per primitive. The hand cases (the
+# chex.TestCase classes) run with and without jit through chex.variants, and
+# `test_eager_matches_jit` compares the two paths on random inputs.
 
 
 J = {name: _jit_to_numpy(getattr(geometry, name)) for name in (
@@ -100,46 +110,94 @@ def _rz(a: float) -> np.ndarray:
 # ----------------------------------------------------------------- conventions
 
 
-@pytest.mark.parametrize("rpy, vector, expected", [
-    ((0, 0, 90), (1, 0, 0), (0, 1, 0)),    # yaw: x -> y (counter-clockwise)
-    ((0, 0, 90), (0, 1, 0), (-1, 0, 0)),
-    ((0, 90, 0), (1, 0, 0), (0, 0, -1)),   # pitch: x -> -z
-    ((0, 90, 0), (0, 0, 1), (1, 0, 0)),
-    ((90, 0, 0), (0, 1, 0), (0, 0, 1)),    # roll: y -> z
-    # Order: Rz(90) @ Rx(90) sends y -> z; Rx @ Rz would send it to -x.
-    ((90, 0, 90), (0, 1, 0), (0, 0, 1)),
-    # Rz(90) @ Ry(90) sends x -> -z; Ry @ Rz would send it to y.
-    ((0, 90, 90), (1, 0, 0), (0, 0, -1)),
-    # Ry(90) @ Rx(90) sends y -> z -> x; Rx @ Ry would send it to z.
-    ((90, 90, 0), (0, 1, 0), (1, 0, 0)),
-])
-def test_euler_convention_hand_cases(rpy, vector, expected):
-  rot = J["euler_to_matrix"](np.radians(rpy))
-  np.testing.assert_allclose(rot @ np.asarray(vector, np.float32), expected,
-                             atol=1e-6)
+class ConventionsTest(chex.TestCase):
+  """The conventions on hand cases, with and without jit (eager runs each op on its own)."""
 
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      ("yaw_x", (0, 0, 90), (1, 0, 0), (0, 1, 0)),    # yaw: x -> y (counter-clockwise)
+      ("yaw_y", (0, 0, 90), (0, 1, 0), (-1, 0, 0)),
+      ("pitch_x", (0, 90, 0), (1, 0, 0), (0, 0, -1)),   # pitch: x -> -z
+      ("pitch_z", (0, 90, 0), (0, 0, 1), (1, 0, 0)),
+      ("roll_y", (90, 0, 0), (0, 1, 0), (0, 0, 1)),    # roll: y -> z
+      # Order: Rz(90) @ Rx(90) sends y -> z; Rx @ Rz would send it to -x.
+      ("yaw_after_roll", (90, 0, 90), (0, 1, 0), (0, 0, 1)),
+      # Rz(90) @ Ry(90) sends x -> -z; Ry @ Rz would send it to y.
+      ("yaw_after_pitch", (0, 90, 90), (1, 0, 0), (0, 0, -1)),
+      # Ry(90) @ Rx(90) sends y -> z -> x; Rx @ Ry would send it to z.
+      ("pitch_after_roll", (90, 90, 0), (0, 1, 0), (1, 0, 0)),
+  )
+  def test_euler_convention_hand_cases(self, rpy, vector, expected):
+    rot = _to_numpy(self.variant(geometry.euler_to_matrix))(np.radians(rpy))
+    np.testing.assert_allclose(rot @ np.asarray(vector, np.float32), expected,
+                               atol=1e-6)
 
-def test_euler_to_matrix_matches_elementary_product():
-  roll, pitch, yaw = 0.1, -0.7, 2.3
-  expected = _rz(yaw) @ _ry(pitch) @ _rx(roll)
-  np.testing.assert_allclose(
-      J["euler_to_matrix"](np.array([roll, pitch, yaw])), expected,
-      atol=1e-6)
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_euler_to_matrix_matches_elementary_product(self):
+    roll, pitch, yaw = 0.1, -0.7, 2.3
+    expected = _rz(yaw) @ _ry(pitch) @ _rx(roll)
+    np.testing.assert_allclose(
+        _to_numpy(self.variant(geometry.euler_to_matrix))(np.array([roll, pitch, yaw])),
+        expected, atol=1e-6)
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_pose_to_matrix_hand_case(self):
+    # Yaw 90 deg then translate by (1, 2, 3): (1, 0, 0) -> (0, 1, 0) + t.
+    transform = _to_numpy(self.variant(geometry.pose_to_matrix))(
+        np.array([1, 2, 3, 0, 0, np.pi / 2]))
+    point = _to_numpy(self.variant(geometry.transform_points))(
+        transform, np.array([[1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(point, [[1, 3, 3]], atol=1e-6)
+    np.testing.assert_array_equal(transform[3], [0, 0, 0, 1])
 
-def test_pose_to_matrix_hand_case():
-  # Yaw 90 deg then translate by (1, 2, 3): (1, 0, 0) -> (0, 1, 0) + t.
-  transform = J["pose_to_matrix"](np.array([1, 2, 3, 0, 0, np.pi / 2]))
-  point = J["transform_points"](transform, np.array([[1.0, 0.0, 0.0]]))
-  np.testing.assert_allclose(point, [[1, 3, 3]], atol=1e-6)
-  np.testing.assert_array_equal(transform[3], [0, 0, 0, 1])
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_rotation_z_is_counter_clockwise(self):
+    rot = _to_numpy(self.variant(geometry.rotation_z))(np.pi / 2)
+    np.testing.assert_allclose(rot @ np.array([1.0, 0, 0]), [0, 1, 0],
+                               atol=1e-6)
+    np.testing.assert_allclose(rot, _rz(np.pi / 2), atol=1e-6)
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_rotate_z_hand_case(self):
+    points = np.array([[1.0, 0.0, 2.0, 0.25]], np.float32)
+    np.testing.assert_allclose(
+        _to_numpy(self.variant(geometry.rotate_z))(points, np.pi / 2),
+        [[0.0, 1.0, 2.0, 0.25]], atol=1e-6)
 
-def test_rotation_z_is_counter_clockwise():
-  rot = J["rotation_z"](np.pi / 2)
-  np.testing.assert_allclose(rot @ np.array([1.0, 0, 0]), [0, 1, 0],
-                             atol=1e-6)
-  np.testing.assert_allclose(rot, _rz(np.pi / 2), atol=1e-6)
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(("up", np.pi / 2), ("down", -np.pi / 2))
+  def test_gimbal_lock_chooses_zero_roll(self, pitch):
+    to_matrix = _to_numpy(self.variant(geometry.euler_to_matrix))
+    rot = to_matrix(np.array([0.3, pitch, -1.1]))
+    rpy = _to_numpy(self.variant(geometry.matrix_to_euler))(rot)
+    assert float(rpy[0]) == 0.0
+    np.testing.assert_allclose(rpy[1], pitch, atol=1e-6)
+    np.testing.assert_allclose(to_matrix(rpy), rot, atol=1e-6)
+
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      ("below_2pi_tiny", (1.0, -1e-30, 0.0), 0.0),  # atan2 = -1e-30; + 2*pi rounds to 2*pi.
+      ("below_2pi_ulp", (1.0, -1e-7, 0.0), 0.0),    # Same, one ulp below 2*pi in float32.
+      ("minus_zero", (1.0, -0.0, 0.0), 0.0),
+      ("minus_x_minus_zero", (-1.0, -0.0, 0.0), np.pi),  # atan2 = -pi.
+      ("minus_x", (-1.0, 0.0, 0.0), np.pi),
+      ("minus_y", (0.0, -1.0, 0.0), 1.5 * np.pi),
+      ("origin", (0.0, 0.0, 0.0), 0.0),
+  )
+  def test_azimuth_edge_cases(self, point, expected):
+    az, _, _ = _to_numpy(self.variant(geometry.cartesian_to_spherical))(
+        np.array(point, np.float32))
+    az = float(az)
+    assert 0.0 <= az < TWO_PI32
+    assert _circular_diff(az, expected) < 2e-7
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_cartesian_to_spherical_ignores_extra_columns(self):
+    points = np.array([[3.0, 4.0, 12.0, 0.5], [0.0, 2.0, 0.0, 0.9]], np.float32)
+    az, el, r = _to_numpy(self.variant(geometry.cartesian_to_spherical))(points)
+    np.testing.assert_allclose(r, [13.0, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(az, [np.arctan2(4, 3), np.pi / 2], rtol=1e-6)
+    np.testing.assert_allclose(el, [np.arctan2(12, 5), 0.0], atol=1e-6)
 
 
 # ------------------------------------------------------------------- spherical
@@ -188,30 +246,6 @@ def test_azimuth_always_in_range(xyz):
   assert np.all(np.isfinite(el)) and np.all(r >= 0)
 
 
-@pytest.mark.parametrize("point, expected", [
-    ((1.0, -1e-30, 0.0), 0.0),  # atan2 = -1e-30; + 2*pi rounds to 2*pi.
-    ((1.0, -1e-7, 0.0), 0.0),   # Same, one ulp below 2*pi in float32.
-    ((1.0, -0.0, 0.0), 0.0),
-    ((-1.0, -0.0, 0.0), np.pi),  # atan2 = -pi.
-    ((-1.0, 0.0, 0.0), np.pi),
-    ((0.0, -1.0, 0.0), 1.5 * np.pi),
-    ((0.0, 0.0, 0.0), 0.0),
-])
-def test_azimuth_edge_cases(point, expected):
-  az, _, _ = J["cartesian_to_spherical"](np.array(point, np.float32))
-  az = float(az)
-  assert 0.0 <= az < TWO_PI32
-  assert _circular_diff(az, expected) < 2e-7
-
-
-def test_cartesian_to_spherical_ignores_extra_columns():
-  points = np.array([[3.0, 4.0, 12.0, 0.5], [0.0, 2.0, 0.0, 0.9]], np.float32)
-  az, el, r = J["cartesian_to_spherical"](points)
-  np.testing.assert_allclose(r, [13.0, 2.0], rtol=1e-6)
-  np.testing.assert_allclose(az, [np.arctan2(4, 3), np.pi / 2], rtol=1e-6)
-  np.testing.assert_allclose(el, [np.arctan2(12, 5), 0.0], atol=1e-6)
-
-
 # ---------------------------------------------------------------- euler, pose
 
 
@@ -231,15 +265,6 @@ def test_matrix_euler_matrix_round_trip_including_near_lock(rpy):
   rpy2 = J["matrix_to_euler"](rot)
   np.testing.assert_allclose(J["euler_to_matrix"](rpy2), rot, atol=2e-6)
   assert np.all(np.abs(rpy2[:, 1]) <= np.pi / 2 + 1e-6)
-
-
-@pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
-def test_gimbal_lock_chooses_zero_roll(pitch):
-  rot = J["euler_to_matrix"](np.array([0.3, pitch, -1.1]))
-  rpy = J["matrix_to_euler"](rot)
-  assert float(rpy[0]) == 0.0
-  np.testing.assert_allclose(rpy[1], pitch, atol=1e-6)
-  np.testing.assert_allclose(J["euler_to_matrix"](rpy), rot, atol=1e-6)
 
 
 @PROPERTY
@@ -301,12 +326,6 @@ def test_rotate_z_shifts_azimuth(xyz, angle):
   assert np.all(_circular_diff(az2[keep] - az[keep], angle) < 1e-5)
   np.testing.assert_allclose(el2[keep], el[keep], atol=1e-5)
   np.testing.assert_allclose(r2, r, rtol=1e-5, atol=1e-5)
-
-
-def test_rotate_z_hand_case():
-  points = np.array([[1.0, 0.0, 2.0, 0.25]], np.float32)
-  np.testing.assert_allclose(J["rotate_z"](points, np.pi / 2),
-                             [[0.0, 1.0, 2.0, 0.25]], atol=1e-6)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -389,37 +408,73 @@ def test_kitti_camera_to_velodyne_synthetic():
       J["kitti_camera_to_velodyne"](np.eye(4), tr), np.eye(4), atol=1e-5)
 
 
-@PROPERTY
-@given(_array((16,), -50, 50))
-def test_wrap_angle_range_and_equivalence(angle):
-  wrapped = np.asarray(J["wrap_angle"](angle))
-  assert np.all(wrapped >= -PI32) and np.all(wrapped < PI32)
-  assert np.all(_circular_diff(wrapped, angle) < 2e-5)
+# ------------------------------------------------------------------ wrap_angle
 
 
-@pytest.mark.parametrize("multiple", [1, -1, 3, -3, -5, 101, -101])
-def test_wrap_angle_stays_half_open_at_odd_multiples_of_pi(multiple):
-  # float32(k*pi) minus the rounded k//2 turns lands a hair outside [-pi, pi)
-  # for some k (3, -5, 101 on XLA:CPU) unless the result is folded back.
-  angle = np.float32(multiple * np.pi)
-  wrapped = float(J["wrap_angle"](angle))
-  assert -PI32 <= wrapped < PI32, wrapped
-  assert _circular_diff(wrapped, angle) < 1e-5
+class WrapAngleTest(chex.TestCase):
+  """wrap_angle's jnp path, with and without jit; inputs are jax arrays, since NumPy input
+  takes the NumPy path (tested below) when no jit turns it into a tracer."""
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_range_and_equivalence(self):
+    wrap = _to_numpy(self.variant(geometry.wrap_angle))
+
+    @PROPERTY
+    @given(_array((16,), -50, 50))
+    def check(angle):
+      wrapped = wrap(jnp.asarray(angle))
+      assert np.all(wrapped >= -PI32) and np.all(wrapped < PI32)
+      assert np.all(_circular_diff(wrapped, angle) < 1e-6)  # ~ulp(pi), not ulp(angle)
+
+    check()
+
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.parameters(1, -1, 3, -3, -5, 101, -101)
+  def test_stays_half_open_at_odd_multiples_of_pi(self, multiple):
+    # float32(k*pi) minus the rounded k//2 turns lands a hair outside [-pi, pi)
+    # for some k (3, -5, 101 on XLA:CPU) unless the result is folded back.
+    angle = np.float32(multiple * np.pi)
+    wrapped = float(self.variant(geometry.wrap_angle)(jnp.asarray(angle)))
+    assert -PI32 <= wrapped < PI32, wrapped
+    assert _circular_diff(wrapped, angle) < 1e-6
+
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      ("pi", np.pi, -np.pi), ("minus_pi", -np.pi, -np.pi), ("zero", 0.0, 0.0),
+      ("three_halves_pi", 1.5 * np.pi, -0.5 * np.pi),
+      ("minus_five_halves_pi", -2.5 * np.pi, -0.5 * np.pi), ("seven", 7.0, 7.0 - 2 * np.pi))
+  def test_hand_cases(self, angle, expected):
+    np.testing.assert_allclose(self.variant(geometry.wrap_angle)(jnp.asarray(angle)), expected,
+                               atol=1e-6)
 
 
-@pytest.mark.parametrize("angle, expected", [
-    (np.pi, -np.pi), (-np.pi, -np.pi), (0.0, 0.0), (1.5 * np.pi, -0.5 * np.pi),
-    (-2.5 * np.pi, -0.5 * np.pi), (7.0, 7.0 - 2 * np.pi)])
-def test_wrap_angle_hand_cases(angle, expected):
-  np.testing.assert_allclose(J["wrap_angle"](angle), expected, atol=1e-6)
+def test_wrap_angle_numpy_in_numpy_out():
+  # Host code (metrics, synthetic trajectories) wraps float64 NumPy arrays: no float32 detour.
+  angle = np.concatenate([np.random.default_rng(9).uniform(-50, 50, 1000),
+                          np.arange(-101, 102) * np.pi, [-0.0, 1e-300]])
+  wrapped = geometry.wrap_angle(angle)
+  assert isinstance(wrapped, np.ndarray) and wrapped.dtype == np.float64
+  assert np.all(wrapped >= -np.pi) and np.all(wrapped < np.pi)
+  assert _circular_diff(wrapped, angle).max() < 1e-12
+  assert geometry.wrap_angle(np.float32(3 * np.pi)).dtype == np.float32
+  assert geometry.wrap_angle(np.arange(3)).dtype == np.float64
+  scalar = geometry.wrap_angle(np.float64(7.0))
+  assert isinstance(scalar, np.float64) and scalar == pytest.approx(7.0 - 2 * np.pi, abs=1e-15)
+  # Python numbers still take the jnp path, as every function here does.
+  assert isinstance(geometry.wrap_angle(7.0), jax.Array)
+
+
+def test_wrap_angle_leaves_the_principal_range_unchanged():
+  angle = np.random.default_rng(10).uniform(-3.14, 3.14, 1000)  # not within rounding of +pi
+  np.testing.assert_array_equal(geometry.wrap_angle(angle), angle)
+  angle32 = angle.astype(np.float32)
+  np.testing.assert_array_equal(J["wrap_angle"](angle32), angle32)
 
 
 # ------------------------------------------------------------- shapes, dtypes
 
 _Z = np.zeros
-
-
-@pytest.mark.parametrize("fn, args, expected", [
+_SHAPE_ERRORS = [
     (geometry.pose_to_matrix, (_Z((5, 7)),), "pose_to_matrix expects (..., 6), "
      "got shape (5, 7)"),
     (geometry.matrix_to_pose, (_Z((3, 4)),), "(..., 4, 4), got shape (3, 4)"),
@@ -435,27 +490,37 @@ _Z = np.zeros
     (geometry.chain_transforms, (_Z((3, 4, 4)), np.eye(3)), "(..., 4, 4)"),
     (geometry.kitti_camera_to_velodyne, (np.eye(4), _Z((3, 4))), "(4, 4)"),
     (geometry.kitti_camera_to_velodyne, (_Z((3, 4)), np.eye(4)), "(..., 4, 4)"),
-])
-def test_shape_errors_name_expected_shape(fn, args, expected):
-  with pytest.raises(ValueError, match=re.escape(expected)):
-    fn(*args)
+]
+
+
+class ShapesAndDtypesTest(chex.TestCase):
+  """Shape errors name the expected shape, eagerly and at trace time; outputs are float."""
+
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      (f"{fn.__name__}_{i}", fn, args, expected)
+      for i, (fn, args, expected) in enumerate(_SHAPE_ERRORS))
+  def test_shape_errors_name_expected_shape(self, fn, args, expected):
+    with pytest.raises(ValueError, match=re.escape(expected)):
+      self.variant(fn)(*args)
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_dtypes_are_float(self):
+    v = lambda name: _to_numpy(self.variant(getattr(geometry, name)))
+    assert v("pose_to_matrix")(np.arange(6)).dtype == jnp.float32
+    assert v("rotation_z")(1).dtype == jnp.float32
+    assert v("euler_to_matrix")(np.zeros(3, np.int32)).dtype == jnp.float32
+    assert v("wrap_angle")(4).dtype == jnp.float32
+    az, _, _ = v("cartesian_to_spherical")(np.array([[1, 2, 3]]))
+    assert az.dtype == jnp.float32
+    points = np.ones((4, 3), np.float64)  # float64 -> float32 with x64 off.
+    expected = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    assert v("transform_points")(np.eye(4), points).dtype == expected
 
 
 def test_shape_errors_raise_at_trace_time():
   with pytest.raises(ValueError, match=re.escape("(..., 6), got shape (5, 7)")):
     jax.jit(geometry.pose_to_matrix)(jnp.zeros((5, 7)))
-
-
-def test_dtypes_are_float():
-  assert J["pose_to_matrix"](np.arange(6)).dtype == jnp.float32
-  assert J["rotation_z"](1).dtype == jnp.float32
-  assert J["euler_to_matrix"](np.zeros(3, np.int32)).dtype == jnp.float32
-  assert J["wrap_angle"](4).dtype == jnp.float32
-  az, _, _ = J["cartesian_to_spherical"](np.array([[1, 2, 3]]))
-  assert az.dtype == jnp.float32
-  points = np.ones((4, 3), np.float64)  # float64 -> float32 with x64 off.
-  expected = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-  assert J["transform_points"](np.eye(4), points).dtype == expected
 
 
 # ------------------------------------------------------------------ jit, vmap
@@ -465,7 +530,6 @@ def test_eager_matches_jit():
   rng = np.random.default_rng(5)
   pose = rng.normal(size=(4, 6)).astype(np.float32)
   points = rng.normal(size=(4, 20, 4)).astype(np.float32)
-  transform = J["pose_to_matrix"](pose)
   # Eager mode compiles every primitive separately, so only a few functions.
   cases = [
       (geometry.pose_to_matrix, (pose,)),

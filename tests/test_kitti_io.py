@@ -1,4 +1,4 @@
-"""Tests for slicetr_jax.data.kitti on real KITTI files and on broken ones."""
+"""Tests for slicetr_jax.data.real.kitti on real KITTI files and on broken ones."""
 
 import re
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slicetr_jax import geometry
-from slicetr_jax.data import kitti
+from slicetr_jax.data.real import kitti
 
 # The scans shipped as fixtures (see the data folder's README).
 KITTI_SCANS = ("000000", "000001", "000005", "000015")

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import bad_input, builders, kitti, kitti_odometry
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input, kitti, kitti_odometry
 
 # A fabricated Velodyne -> cam0 calibration: a 90 degree turn about z plus an offset.
 _TR = np.array([[0., -1., 0., 0.1],

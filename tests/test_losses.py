@@ -2,6 +2,8 @@
 
 import math
 
+from absl.testing import parameterized
+import chex
 from hypothesis import given
 from hypothesis import settings
 from hypothesis import strategies as st
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 
 from slicetr_jax import losses
+from slicetr_jax.model import PoseLossWeights
 
 PROPERTY = settings(max_examples=50, deadline=None)
 
@@ -19,8 +22,6 @@ PROPERTY = settings(max_examples=50, deadline=None)
 _pose_loss = jax.jit(losses.pose_loss)
 _grad_s = jax.jit(jax.grad(lambda s_t, s_r, pred, target: losses.pose_loss(
     pred, target, s_t, s_r)[0], argnums=(0, 1)))
-_normalize = jax.jit(losses.normalize_translation)
-_denormalize = jax.jit(losses.denormalize_translation)
 
 
 def _numpy_pose_loss(pred, target, s_t, s_r):
@@ -46,49 +47,55 @@ def _residual_batch(e_t: float, d_r: float) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------
 
 
-def test_softmax_cross_entropy_hand_value():
-  logits = np.array([[0.0, 0.0], [math.log(3.0), 0.0]], np.float32)
-  labels = np.array([0, 1])
-  # Row 0: -log(1/2); row 1: softmax = (3/4, 1/4), label 1 -> -log(1/4).
-  expected = (math.log(2.0) + math.log(4.0)) / 2
-  got = losses.softmax_cross_entropy(logits, labels)
-  assert got.shape == ()
-  np.testing.assert_allclose(got, expected, rtol=1e-6)
+class ClassificationTest(chex.TestCase):
+  """Cross-entropy and accuracy on hand values and bad shapes, with and without jit."""
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_softmax_cross_entropy_hand_value(self):
+    logits = np.array([[0.0, 0.0], [math.log(3.0), 0.0]], np.float32)
+    labels = np.array([0, 1])
+    # Row 0: -log(1/2); row 1: softmax = (3/4, 1/4), label 1 -> -log(1/4).
+    expected = (math.log(2.0) + math.log(4.0)) / 2
+    got = self.variant(losses.softmax_cross_entropy)(logits, labels)
+    assert got.shape == ()
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
 
-def test_softmax_cross_entropy_three_classes():
-  logits = np.array([[1.0, 2.0, 3.0]], np.float32)
-  expected = -(1.0 - math.log(math.exp(1) + math.exp(2) + math.exp(3)))
-  np.testing.assert_allclose(
-      losses.softmax_cross_entropy(logits, np.array([0])), expected, rtol=1e-6)
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_softmax_cross_entropy_three_classes(self):
+    logits = np.array([[1.0, 2.0, 3.0]], np.float32)
+    expected = -(1.0 - math.log(math.exp(1) + math.exp(2) + math.exp(3)))
+    np.testing.assert_allclose(
+        self.variant(losses.softmax_cross_entropy)(logits, np.array([0])), expected, rtol=1e-6)
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_accuracy_hand_case(self):
+    logits = np.array([[2.0, 1.0, 0.0],
+                       [0.0, 5.0, 1.0],
+                       [0.0, 0.0, 9.0],
+                       [3.0, 1.0, 2.0]], np.float32)
+    labels = np.array([0, 1, 1, 2])  # Hits on rows 0 and 1 only.
+    got = self.variant(losses.accuracy)(logits, labels)
+    assert got.dtype == jnp.float32 and got.shape == ()
+    assert float(got) == 0.5
 
-def test_accuracy_hand_case():
-  logits = np.array([[2.0, 1.0, 0.0],
-                     [0.0, 5.0, 1.0],
-                     [0.0, 0.0, 9.0],
-                     [3.0, 1.0, 2.0]], np.float32)
-  labels = np.array([0, 1, 1, 2])  # Hits on rows 0 and 1 only.
-  got = losses.accuracy(logits, labels)
-  assert got.dtype == jnp.float32 and got.shape == ()
-  assert float(got) == 0.5
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      (f"{fn.__name__}_{case}", fn, logits_shape, labels_shape, match)
+      for fn in (losses.softmax_cross_entropy, losses.accuracy)
+      for case, logits_shape, labels_shape, match in [
+          ("rank1_logits", (4,), (4,), r"logits of shape \(B, C\)"),
+          ("rank3_logits", (2, 4, 3), (2,), r"logits of shape \(B, C\)"),
+          ("short_labels", (4, 3), (3,), r"labels of shape \(B,\)"),
+          ("rank2_labels", (4, 3), (4, 1), r"labels of shape \(B,\)"),
+      ])
+  def test_classification_shape_errors(self, fn, logits_shape, labels_shape, match):
+    with pytest.raises(ValueError, match=match):
+      self.variant(fn)(np.zeros(logits_shape, np.float32), np.zeros(labels_shape, np.int32))
 
-
-@pytest.mark.parametrize("fn", [losses.softmax_cross_entropy, losses.accuracy])
-@pytest.mark.parametrize("logits_shape, labels_shape, match", [
-    ((4,), (4,), r"logits of shape \(B, C\)"),
-    ((2, 4, 3), (2,), r"logits of shape \(B, C\)"),
-    ((4, 3), (3,), r"labels of shape \(B,\)"),
-    ((4, 3), (4, 1), r"labels of shape \(B,\)"),
-])
-def test_classification_shape_errors(fn, logits_shape, labels_shape, match):
-  with pytest.raises(ValueError, match=match):
-    fn(np.zeros(logits_shape, np.float32), np.zeros(labels_shape, np.int32))
-
-
-def test_classification_rejects_float_labels():
-  with pytest.raises(TypeError, match="integer labels"):
-    losses.softmax_cross_entropy(np.zeros((2, 3)), np.zeros((2,), np.float32))
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_classification_rejects_float_labels(self):
+    with pytest.raises(TypeError, match="integer labels"):
+      self.variant(losses.softmax_cross_entropy)(np.zeros((2, 3)), np.zeros((2,), np.float32))
 
 
 def test_cross_entropy_under_jit():
@@ -103,56 +110,74 @@ def test_cross_entropy_under_jit():
 # ----------------------------------------------------------------------------
 
 
-def test_pose_loss_hand_value():
-  pred = np.array([[0.5, -1.0, 2.0, 0.1, -0.2, 3.0],
-                   [0.0, 0.3, -0.4, -3.0, 0.5, 0.0]], np.float32)
-  target = np.array([[0.0, 1.0, 1.5, 0.0, 0.0, -3.0],
-                     [0.2, 0.3, 0.6, 3.0, 0.25, 1.0]], np.float32)
-  s_t, s_r = 0.7, -2.0
-  # |residuals| = 0.5, 2, 0.5, 0.2, 0, 1 -> mean 4.2 / 6 = 0.7.
-  expected_l1 = 0.7
-  expected, l1, rot = _numpy_pose_loss(pred, target, s_t, s_r)
-  np.testing.assert_allclose(l1, expected_l1, rtol=1e-6)
+class PoseLossTest(chex.TestCase):
+  """The pose loss on hand values, wrap-around and bad shapes, with and without jit."""
 
-  loss, aux = _pose_loss(pred, target, s_t, s_r)
-  assert loss.shape == ()
-  np.testing.assert_allclose(loss, expected, rtol=1e-5)
-  np.testing.assert_allclose(aux["translation_l1"], expected_l1, rtol=1e-6)
-  np.testing.assert_allclose(aux["rotation_cos"], rot, rtol=1e-5)
-  np.testing.assert_allclose(aux["s_t"], s_t, rtol=1e-6)
-  np.testing.assert_allclose(aux["s_r"], s_r, rtol=1e-6)
-  assert set(aux) == {"translation_l1", "rotation_cos", "s_t", "s_r"}
-  assert all(v.shape == () for v in aux.values())
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_pose_loss_hand_value(self):
+    pred = np.array([[0.5, -1.0, 2.0, 0.1, -0.2, 3.0],
+                     [0.0, 0.3, -0.4, -3.0, 0.5, 0.0]], np.float32)
+    target = np.array([[0.0, 1.0, 1.5, 0.0, 0.0, -3.0],
+                       [0.2, 0.3, 0.6, 3.0, 0.25, 1.0]], np.float32)
+    s_t, s_r = 0.7, -2.0
+    # |residuals| = 0.5, 2, 0.5, 0.2, 0, 1 -> mean 4.2 / 6 = 0.7.
+    expected_l1 = 0.7
+    expected, l1, rot = _numpy_pose_loss(pred, target, s_t, s_r)
+    np.testing.assert_allclose(l1, expected_l1, rtol=1e-6)
 
+    loss, aux = self.variant(losses.pose_loss)(pred, target, s_t, s_r)
+    assert loss.shape == ()
+    np.testing.assert_allclose(loss, expected, rtol=1e-5)
+    np.testing.assert_allclose(aux["translation_l1"], expected_l1, rtol=1e-6)
+    np.testing.assert_allclose(aux["rotation_cos"], rot, rtol=1e-5)
+    np.testing.assert_allclose(aux["s_t"], s_t, rtol=1e-6)
+    np.testing.assert_allclose(aux["s_r"], s_r, rtol=1e-6)
+    assert set(aux) == {"translation_l1", "rotation_cos", "s_t", "s_r"}
+    assert all(v.shape == () for v in aux.values())
 
-def test_pose_loss_rotation_only_uses_angles_and_translation_only_xyz():
-  # A translation error must not leak into the rotation term and vice versa.
-  pred, target = _residual_batch(2.0, 0.0)
-  _, aux = _pose_loss(pred, target, 0.0, 0.0)
-  np.testing.assert_allclose(aux["translation_l1"], 2.0, rtol=1e-6)
-  assert float(aux["rotation_cos"]) == 0.0
-  pred, target = _residual_batch(0.0, 0.5)
-  _, aux = _pose_loss(pred, target, 0.0, 0.0)
-  assert float(aux["translation_l1"]) == 0.0
-  np.testing.assert_allclose(aux["rotation_cos"], 1 - math.cos(0.5), rtol=1e-5)
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_pose_loss_rotation_only_uses_angles_and_translation_only_xyz(self):
+    # A translation error must not leak into the rotation term and vice versa.
+    pose_loss = self.variant(losses.pose_loss)
+    pred, target = _residual_batch(2.0, 0.0)
+    _, aux = pose_loss(pred, target, 0.0, 0.0)
+    np.testing.assert_allclose(aux["translation_l1"], 2.0, rtol=1e-6)
+    assert float(aux["rotation_cos"]) == 0.0
+    pred, target = _residual_batch(0.0, 0.5)
+    _, aux = pose_loss(pred, target, 0.0, 0.0)
+    assert float(aux["translation_l1"]) == 0.0
+    np.testing.assert_allclose(aux["rotation_cos"], 1 - math.cos(0.5), rtol=1e-5)
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_rotation_wraps_around(self):
+    pose_loss = self.variant(losses.pose_loss)
+    eps = 1e-3
+    pred = np.zeros((1, 6), np.float32)
+    target = np.zeros((1, 6), np.float32)
+    pred[:, 3:] = np.pi - eps
+    target[:, 3:] = -np.pi + eps
+    _, aux = pose_loss(pred, target, 0.0, 0.0)
+    near = float(aux["rotation_cos"])
+    # The true angular gap is 2 eps, not 2 pi - 2 eps.
+    assert 0.0 <= near < 1e-5
+    np.testing.assert_allclose(near, 1 - math.cos(2 * eps), atol=1e-6)
 
-def test_rotation_wraps_around():
-  eps = 1e-3
-  pred = np.zeros((1, 6), np.float32)
-  target = np.zeros((1, 6), np.float32)
-  pred[:, 3:] = np.pi - eps
-  target[:, 3:] = -np.pi + eps
-  _, aux = _pose_loss(pred, target, 0.0, 0.0)
-  near = float(aux["rotation_cos"])
-  # The true angular gap is 2 eps, not 2 pi - 2 eps.
-  assert 0.0 <= near < 1e-5
-  np.testing.assert_allclose(near, 1 - math.cos(2 * eps), atol=1e-6)
+    pred[:, 3:] = np.pi / 2
+    target[:, 3:] = -np.pi / 2
+    _, aux = pose_loss(pred, target, 0.0, 0.0)
+    np.testing.assert_allclose(aux["rotation_cos"], 2.0, rtol=1e-6)
 
-  pred[:, 3:] = np.pi / 2
-  target[:, 3:] = -np.pi / 2
-  _, aux = _pose_loss(pred, target, 0.0, 0.0)
-  np.testing.assert_allclose(aux["rotation_cos"], 2.0, rtol=1e-6)
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(
+      ("pred_width", (2, 5), (2, 5), (), r"pred of shape \(B, 6\)"),
+      ("pred_rank", (6,), (6,), (), r"pred of shape \(B, 6\)"),
+      ("target_batch", (2, 6), (3, 6), (), r"target of shape \(2, 6\)"),
+      ("s_t_rank", (2, 6), (2, 6), (1,), r"scalar s_t of shape \(\)"),
+  )
+  def test_pose_loss_shape_errors(self, pred_shape, target_shape, s_shape, match):
+    with pytest.raises(ValueError, match=match):
+      self.variant(losses.pose_loss)(np.zeros(pred_shape), np.zeros(target_shape),
+                                     np.zeros(s_shape), 0.0)
 
 
 @PROPERTY
@@ -210,18 +235,6 @@ def test_printed_eq3_has_no_lower_bound():
     assert float(loss) >= 1 + math.log(e)
 
 
-@pytest.mark.parametrize("pred_shape, target_shape, s_shape, match", [
-    ((2, 5), (2, 5), (), r"pred of shape \(B, 6\)"),
-    ((6,), (6,), (), r"pred of shape \(B, 6\)"),
-    ((2, 6), (3, 6), (), r"target of shape \(2, 6\)"),
-    ((2, 6), (2, 6), (1,), r"scalar s_t of shape \(\)"),
-])
-def test_pose_loss_shape_errors(pred_shape, target_shape, s_shape, match):
-  with pytest.raises(ValueError, match=match):
-    losses.pose_loss(np.zeros(pred_shape), np.zeros(target_shape),
-                     np.zeros(s_shape), 0.0)
-
-
 def test_pose_loss_jit_matches_eager():
   pred, target = _residual_batch(0.4, 0.2)
   eager, eager_aux = losses.pose_loss(pred, target, 0.1, -1.0)
@@ -232,12 +245,12 @@ def test_pose_loss_jit_matches_eager():
 
 
 # ----------------------------------------------------------------------------
-# PoseLossWeights.
+# PoseLossWeights (defined beside the pose head, in model/heads.py).
 # ----------------------------------------------------------------------------
 
 
 def test_pose_loss_weights_default_init():
-  variables = losses.PoseLossWeights().init(jax.random.key(0))
+  variables = PoseLossWeights().init(jax.random.key(0))
   assert set(variables) == {"params"}
   params = jax.tree.map(np.asarray, variables["params"])
   assert set(params) == {"s_t", "s_r"}
@@ -246,7 +259,7 @@ def test_pose_loss_weights_default_init():
 
 
 def test_pose_loss_weights_custom_init_and_call():
-  module = losses.PoseLossWeights(init_s_t=1.5, init_s_r=-0.25)
+  module = PoseLossWeights(init_s_t=1.5, init_s_r=-0.25)
   variables = module.init(jax.random.key(0))
   assert float(variables["params"]["s_t"]) == 1.5
   assert float(variables["params"]["s_r"]) == -0.25
@@ -255,7 +268,7 @@ def test_pose_loss_weights_custom_init_and_call():
 
 
 def test_gradients_reach_pose_loss_weights():
-  module = losses.PoseLossWeights()
+  module = PoseLossWeights()
   variables = module.init(jax.random.key(0))
   pred, target = _residual_batch(0.5, 0.2)
 
@@ -309,23 +322,33 @@ def test_constant_axis_is_finite():
   np.testing.assert_allclose(stats.denormalize(normed), poses, rtol=1e-6)
 
 
-@PROPERTY
-@given(
-    t=hnp.arrays(np.float32, (4, 3), elements=st.floats(-500, 500, width=32)),
-    mean=hnp.arrays(np.float32, (3,), elements=st.floats(-100, 100, width=32)),
-    std=hnp.arrays(np.float32, (3,), elements=st.floats(0.125, 100, width=32)),
-)
-def test_normalize_round_trip(t, mean, std):
-  normed = _normalize(t, mean, std)
-  np.testing.assert_allclose(normed, (t - mean) / std, rtol=1e-5, atol=1e-5)
-  np.testing.assert_allclose(_denormalize(normed, mean, std), t,
-                             rtol=1e-5, atol=1e-3)
+class NormalizationTest(chex.TestCase):
+  """normalize/denormalize_translation, with and without jit."""
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_normalize_round_trip(self):
+    normalize = self.variant(losses.normalize_translation)
+    denormalize = self.variant(losses.denormalize_translation)
 
-def test_normalize_shape_errors():
-  with pytest.raises(ValueError, match=r"t of shape \(\.\.\., 3\)"):
-    losses.normalize_translation(np.zeros((2, 6)), np.zeros(3), np.ones(3))
-  with pytest.raises(ValueError, match=r"mean of shape \(3,\)"):
-    losses.denormalize_translation(np.zeros((2, 3)), np.zeros(6), np.ones(3))
-  with pytest.raises(ValueError, match=r"std of shape \(3,\)"):
-    losses.normalize_translation(np.zeros(3), np.zeros(3), np.ones((1, 3)))
+    @PROPERTY
+    @given(
+        t=hnp.arrays(np.float32, (4, 3), elements=st.floats(-500, 500, width=32)),
+        mean=hnp.arrays(np.float32, (3,), elements=st.floats(-100, 100, width=32)),
+        std=hnp.arrays(np.float32, (3,), elements=st.floats(0.125, 100, width=32)),
+    )
+    def check(t, mean, std):
+      normed = normalize(t, mean, std)
+      np.testing.assert_allclose(normed, (t - mean) / std, rtol=1e-5, atol=1e-5)
+      np.testing.assert_allclose(denormalize(normed, mean, std), t, rtol=1e-5, atol=1e-3)
+
+    check()
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_normalize_shape_errors(self):
+    normalize = self.variant(losses.normalize_translation)
+    with pytest.raises(ValueError, match=r"t of shape \(\.\.\., 3\)"):
+      normalize(np.zeros((2, 6)), np.zeros(3), np.ones(3))
+    with pytest.raises(ValueError, match=r"mean of shape \(3,\)"):
+      self.variant(losses.denormalize_translation)(np.zeros((2, 3)), np.zeros(6), np.ones(3))
+    with pytest.raises(ValueError, match=r"std of shape \(3,\)"):
+      normalize(np.zeros(3), np.zeros(3), np.ones((1, 3)))

@@ -16,8 +16,8 @@ from slicetr_jax.slicing import SliceConfig, slice_frame
 from scenes import street_frame
 
 TINY = model.get_preset("tiny")
-TASKS = {"pretext": TINY, "classify": TINY.replace(task="classify", num_classes=40),
-         "localize": TINY.replace(task="localize")}
+TASKS = {"pretext": TINY, "classify": TINY.replace(head="classification", num_classes=40),
+         "localize": TINY.replace(head="pose")}
 
 
 @functools.partial(jax.jit, static_argnames=("model_config", "train"))
@@ -46,9 +46,9 @@ def test_paper_preset_parameter_count():
 
 
 @pytest.mark.parametrize("name", sorted(model.PRESETS))
-@pytest.mark.parametrize("task", ["pretext", "localize"])
-def test_summary_parameters_add_up(name, task):
-  config = model.get_preset(name, task=task)
+@pytest.mark.parametrize("head", ["classification", "pose"])
+def test_summary_parameters_add_up(name, head):
+  config = model.get_preset(name, head=head)
   rows = summary.blocks(config)
   assert rows[-1].params == model.param_count(config)
   assert config.num_slices == 36  # presets keep the slicing geometry
@@ -58,9 +58,9 @@ def test_paper_forward_flops():
   assert summary.total_flops(model.get_preset("paper")) == pytest.approx(20.5e9, rel=0.01)
 
 
-@pytest.mark.parametrize("task", ["pretext", "localize"])
-def test_analytic_flops_match_xla_cost_analysis(task):
-  config = TINY.replace(task=task)
+@pytest.mark.parametrize("head", ["classification", "pose"])
+def test_analytic_flops_match_xla_cost_analysis(head):
+  config = TINY.replace(head=head)
   fn = jax.jit(lambda v, x: model.apply(v, x, model_config=config))
   cost = fn.lower(model.abstract_variables(config), model.sample_input(config)).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, list) else cost
@@ -71,7 +71,7 @@ def test_analytic_flops_match_xla_cost_analysis(task):
 @pytest.mark.parametrize("kwargs, field", [
     (dict(points_per_slice=100, num_heads=16), "num_heads"),
     (dict(num_slices=30), "num_slices"),
-    (dict(task="segment"), "task"),
+    (dict(head="segment"), "head"),
     (dict(num_classes=10), "num_classes"),  # pretext has 24
     (dict(dropout_rate=1.0), "dropout_rate"),
     (dict(dtype="int8"), "dtype"),
@@ -178,7 +178,7 @@ def test_bfloat16_compute_keeps_float32_params():
 
 
 def test_kernels_carry_logical_axis_names():
-  specs = model.logical_axes(model.get_preset("paper", task="localize"))["params"]
+  specs = model.logical_axes(model.get_preset("paper", head="pose"))["params"]
   mha = specs["backbone"]["local_features"]["transformer2"]["mha3"]
   assert tuple(mha["query"]["kernel"]) == ("embed", "heads")
   assert tuple(mha["out"]["kernel"]) == ("heads", "embed")

@@ -8,8 +8,8 @@ import nbclient
 import nbformat
 import pytest
 
+import data_paths  # tests/ helper: where the KITTI fixtures live
 from checkpoints import make_checkpoint  # tests/ helper: an untrained train.py checkpoint
-from slicetr_jax.data import paths
 from slicetr_jax.training import recipe
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -25,8 +25,9 @@ def _text(output) -> str:
 
 
 def test_quickstart_notebook_runs(tmp_path, monkeypatch):
-  if not paths.kitti_fixture_scans():
-    pytest.skip(f"KITTI fixture scans not found under {paths.data_dir()} (set {paths.ENV_VAR})")
+  if not data_paths.kitti_fixture_scans():
+    pytest.skip(f"KITTI fixture scans not found under {data_paths.data_dir()} "
+                f"(set {data_paths.ENV_VAR})")
 
   workdir = tmp_path / "run"
   make_checkpoint(workdir, recipe.load("pretext:tiny", ROOT / "configs"))

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import bad_input, builders, h5_objects, modelnet40, scanobjectnn
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input, h5_objects, modelnet40, scanobjectnn
 
 POINTS = 32  # per object; the releases have 2048, which only costs time here
 FOLDER = modelnet40.FOLDER

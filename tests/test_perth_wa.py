@@ -12,8 +12,9 @@ import tensorflow_datasets as tfds
 import pcd_fixtures
 from pcd_fixtures import save_pcd
 from slicetr_jax import geometry
-from slicetr_jax.data import builders, perth_wa as pwa
-from slicetr_jax.data.bad_input import BadInputError
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import perth_wa as pwa
+from slicetr_jax.data.real.bad_input import BadInputError
 
 # A UTM-sized Perth position (zone 50): float32 would keep only ~0.5 m of it.
 T0 = np.array([391234.5, 6466789.25, 20.0])

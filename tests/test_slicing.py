@@ -1,5 +1,7 @@
 """Slicing: config validation, bad input, the DESIGN.md invariants, and real KITTI scans."""
 
+from absl.testing import parameterized
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,12 +9,12 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from slicetr_jax import slicing
-from slicetr_jax.data import kitti
+from slicetr_jax.data.real import kitti
 from slicetr_jax.slicing import SliceConfig, slice_frame, slice_frames
-from slicetr_jax.slicing_numpy import slice_frame_numpy
 
 from conftest import KITTI_SCANS
 from scenes import NMAX, pad, random_frame
+from slicing_numpy import slice_frame_numpy  # tests/ helper: the per-slice NumPy oracle
 
 CFG = SliceConfig(points_per_slice=64)  # the full geometry, fewer picks: fast tests
 slice_jit = jax.jit(slice_frame, static_argnames="config")
@@ -77,17 +79,57 @@ def test_other_valid_geometries():
 
 # --- shapes, dtypes, bad input ---------------------------------------------------------------
 
-@pytest.mark.parametrize("shape", [(100, 2), (100,), (100, 5), (2, 100, 3)])
-def test_wrong_shape_raises_at_trace_time(shape):
-  with pytest.raises(ValueError, match=r"\(N, 3\) or \(N, 4\)"):
-    slice_jit(jnp.zeros(shape), None, config=CFG)
+class SliceFrameTest(chex.TestCase):
+  """Bad input and small frames, with and without jit (eager runs every op on its own)."""
 
+  def slicer(self, fn=slice_frame):
+    return self.variant(fn, static_argnames="config")
 
-def test_wrong_mask_shape_raises():
-  with pytest.raises(ValueError, match="valid must have shape"):
-    slice_jit(jnp.zeros((10, 3)), jnp.ones((11,), bool), config=CFG)
-  with pytest.raises(ValueError, match=r"\(B, N, 3\) or \(B, N, 4\)"):
-    slice_batch_jit(jnp.zeros((10, 3)), None, config=CFG)
+  @chex.variants(with_jit=True, without_jit=True)
+  @parameterized.named_parameters(("two_columns", (100, 2)), ("rank1", (100,)),
+                                  ("five_columns", (100, 5)), ("batched", (2, 100, 3)))
+  def test_wrong_shape_raises_at_trace_time(self, shape):
+    with pytest.raises(ValueError, match=r"\(N, 3\) or \(N, 4\)"):
+      self.slicer()(jnp.zeros(shape), None, config=CFG)
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_wrong_mask_shape_raises(self):
+    with pytest.raises(ValueError, match="valid must have shape"):
+      self.slicer()(jnp.zeros((10, 3)), jnp.ones((11,), bool), config=CFG)
+    with pytest.raises(ValueError, match=r"\(B, N, 3\) or \(B, N, 4\)"):
+      self.slicer(slice_frames)(jnp.zeros((10, 3)), None, config=CFG)
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_empty_and_fully_filtered_frames_give_zeros(self):
+    for points, valid in [(np.zeros((0, 3), np.float32), None),
+                          (np.zeros((0, 4), np.float32), None),
+                          pad(np.zeros((0, 4), np.float32)),
+                          pad(random_frame(4, 50) * 100.0),  # all beyond max_radius
+                          (np.full((20, 3), np.nan, np.float32), None)]:
+      slices, counts = self.slicer()(points, valid, config=CFG)
+      assert slices.shape == (36, 64, 3)
+      assert not np.any(np.asarray(slices)) and not np.any(np.asarray(counts))
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_padding_intensity_and_float64_do_not_change_the_result(self):
+    slicer = self.slicer()
+    points = random_frame(7, 300)
+    want = slicer(points, None, config=CFG)
+    for variant in [slicer(points[:, :3], None, config=CFG),
+                    slicer(points.astype(np.float64), None, config=CFG),
+                    slicer(*pad(points, 1000), config=CFG)]:
+      np.testing.assert_array_equal(variant[0], want[0])
+      np.testing.assert_array_equal(variant[1], want[1])
+
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_sparse_slices_repeat_members_in_order(self):
+    # Three points, all in slice 0's first stride bin (so also in slices 34 and 35).
+    points = np.array([[10, 1, 0], [10, 0.5, 0], [10, 1.5, 0]], np.float32)
+    slices, counts = map(np.asarray, self.slicer()(points, None,
+                                                   config=SliceConfig(points_per_slice=6)))
+    assert counts.tolist() == [3] + [0] * 33 + [3, 3]
+    np.testing.assert_allclose(slices[0, :, 1], [0.5, 0.5, 1, 1, 1.5, 1.5], atol=1e-6)
+    assert not slices[1:34].any()
 
 
 def test_too_many_rows_for_the_key_raises():
@@ -113,17 +155,6 @@ def test_shapes_dtypes_and_static_under_jit_and_vmap():
   np.testing.assert_array_equal(t_slices[0], slice_jit(points, valid, config=CFG, key=k0)[0])
 
 
-def test_empty_and_fully_filtered_frames_give_zeros():
-  for points, valid in [(np.zeros((0, 3), np.float32), None),
-                        (np.zeros((0, 4), np.float32), None),
-                        pad(np.zeros((0, 4), np.float32)),
-                        pad(random_frame(4, 50) * 100.0),  # all beyond max_radius
-                        (np.full((20, 3), np.nan, np.float32), None)]:
-    slices, counts = slice_frame(points, valid, CFG)
-    assert slices.shape == (36, 64, 3)
-    assert not np.any(np.asarray(slices)) and not np.any(np.asarray(counts))
-
-
 def test_bad_rows_are_dropped_and_not_counted():
   rng = np.random.default_rng(5)
   clean = random_frame(5, 300)
@@ -145,16 +176,6 @@ def test_min_radius_drops_near_points():
   np.testing.assert_array_equal(slice_jit(*pad(points), config=c)[1], slice_jit(*pad(far), config=c)[1])
   slices = np.asarray(slice_jit(*pad(points), config=c)[0])
   assert np.linalg.norm(slices, axis=-1).min() >= 5.0 - 1e-4
-
-
-def test_padding_intensity_and_float64_do_not_change_the_result():
-  points = random_frame(7, 300)
-  want = slice_frame(points, None, CFG)
-  for variant in [slice_frame(points[:, :3], None, CFG),
-                  slice_frame(points.astype(np.float64), None, CFG),
-                  slice_frame(*pad(points, 1000), CFG)]:
-    np.testing.assert_array_equal(variant[0], want[0])
-    np.testing.assert_array_equal(variant[1], want[1])
 
 
 # --- invariants ------------------------------------------------------------------------------
@@ -241,15 +262,6 @@ def test_determinism_and_training_jitter():
   assert not np.array_equal(slice_jit(points, valid, config=CFG, key=k1)[0],
                             slice_jit(points, valid, config=CFG, key=k2)[0])
   assert not np.array_equal(slice_jit(points, valid, config=CFG, key=k1)[0], eval_slices)
-
-
-def test_sparse_slices_repeat_members_in_order():
-  # Three points, all in slice 0's first stride bin (so also in slices 34 and 35).
-  points = np.array([[10, 1, 0], [10, 0.5, 0], [10, 1.5, 0]], np.float32)
-  slices, counts = map(np.asarray, slice_frame(points, None, SliceConfig(points_per_slice=6)))
-  assert counts.tolist() == [3] + [0] * 33 + [3, 3]
-  np.testing.assert_allclose(slices[0, :, 1], [0.5, 0.5, 1, 1, 1.5, 1.5], atol=1e-6)
-  assert not slices[1:34].any()
 
 
 # --- real KITTI scans -------------------------------------------------------------------------

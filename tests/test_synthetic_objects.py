@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import synthetic_objects as so
+from slicetr_jax.data.synthetic import synthetic_objects as so
 
 SPEC = so.ObjectSpec(train_per_class=3, test_per_class=2)
 # Largest bounding-circle radius each class's ranges allow (synthetic_objects' builders), meters.

@@ -9,7 +9,8 @@ import tensorflow_datasets as tfds
 from scipy.spatial import cKDTree
 
 from slicetr_jax import geometry
-from slicetr_jax.data import pipeline, synthetic, synthetic_town as st
+from slicetr_jax.data import pipeline, synthetic
+from slicetr_jax.data.synthetic import synthetic_town as st
 
 SPEC = st.WorldSpec(train_sessions=2, frames_per_session=10, test_every=5, far_frames=5,
                     unlabeled_frames=5, map_voxel=0.05)

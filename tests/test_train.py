@@ -1,10 +1,11 @@
-"""train.py end to end, in subprocesses: recipes, resume, faults, signals and fine-tuning.
+"""Training runs of the pretext recipe: configs, logging, resume, faults, signals, fine-tuning.
 
-The runs share a persistent compilation cache, so only the first run of each task compiles.
+The runs call ``loop.train_and_evaluate`` in this process; only the kill and signal test starts
+``train.py`` subprocesses. A persistent compilation cache (tests/conftest.py) lets the runs of
+one task share their compiled steps.
 """
 
 import json
-import pathlib
 import shutil
 import signal
 import subprocess
@@ -16,25 +17,19 @@ import numpy as np
 import optax
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import train  # noqa: E402
-from train_runs import command, make_env, metrics, process_env, run, steps_saved  # noqa: E402
+from train_runs import ROOT, command, config, metrics, process_env, steps_saved, train
 
-from slicetr_jax import model  # noqa: E402
-from slicetr_jax.training import (checkpoint, mesh as mesh_lib, optim, recipe,  # noqa: E402
-                                  state as state_lib)
+from slicetr_jax import model, tasks
+from slicetr_jax.training import (checkpoint, interrupts, loop, mesh as mesh_lib, monitor, optim,
+                                  recipe, state as state_lib)
 
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
-  return make_env(tmp_path_factory)
+CONFIGS_DIR = ROOT / "configs"
 
 
 def restore_params(workdir, task="pretext"):
-  config = model.get_preset("tiny", task=task)
+  config_ = model.get_preset("tiny", head="pose" if task == "localize" else "classification")
   tx = optim.make_optimizer(recipe.base(task, "tiny").optimizer, steps_per_epoch=1)
-  abstract, shardings = state_lib.state_shardings(config, tx, mesh_lib.make_mesh())
+  abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
   mngr = checkpoint.manager(workdir)
 
   class Iterator:
@@ -46,14 +41,14 @@ def restore_params(workdir, task="pretext"):
 # --- configs ---------------------------------------------------------------------------------
 
 def resolve(argv):
-  return recipe.resolve_argv(argv, train.CONFIGS_DIR, "train.py")
+  return recipe.resolve_argv(argv, CONFIGS_DIR, "train.py")
 
 
-@pytest.mark.parametrize("recipe", ["pretext", "localize", "classify"])
-def test_config_names_resolve_to_recipe_files(recipe):
-  path = ROOT / "configs" / f"{recipe}.py"
-  assert resolve(["x", f"--config={recipe}"]) == ["x", f"--config={path}"]
-  assert resolve([f"--config={recipe}:tiny"]) == [f"--config={path}:tiny"]
+@pytest.mark.parametrize("name", ["pretext", "localize", "classify"])
+def test_config_names_resolve_to_recipe_files(name):
+  path = CONFIGS_DIR / f"{name}.py"
+  assert resolve(["x", f"--config={name}"]) == ["x", f"--config={path}"]
+  assert resolve([f"--config={name}:tiny"]) == [f"--config={path}:tiny"]
   assert resolve([f"--config={path}:tiny", "--config.batch_size=4"]) == [
       f"--config={path}:tiny", "--config.batch_size=4"]
 
@@ -72,48 +67,112 @@ def test_bad_configs_fail_before_anything_is_built(argv, message):
     resolve(argv)
 
 
-def test_bad_value_is_refused_by_the_flag_parser(tmp_path):
-  result = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config=pretext:tiny",
-                           f"--workdir={tmp_path}", "--config.batch_size=abc"],
-                          capture_output=True, text=True, timeout=120)
-  assert result.returncode != 0 and "batch_size" in result.stderr
+@pytest.mark.parametrize("overrides, message", [
+    ({"batch_size": 0}, "batch_size=0 must be a positive multiple"),
+    ({"batch_size": 4096}, "larger than the"),
+    ({"slicing.points_per_slice": 32}, "must equal the 'tiny' preset's D=64"),
+    ({"mesh.rules": (("batch", "rows"),)}, r"mesh.rules\[0\]: expected a pair"),
+    ({"optimizer.learning_rate": -1.0}, "learning_rate: expected > 0"),
+    ({"train_split": "train+val"}, "no split 'val'"),
+])
+def test_config_mistakes_are_one_clear_error(tfds_dir, tmp_path, overrides, message):
+  with pytest.raises(loop.ConfigError, match=message):
+    loop.build(config("pretext:tiny", tfds_dir, **overrides), tmp_path)
 
 
-def test_unknown_dataset_or_split_is_refused_with_the_known_ones(env):
+def test_a_workdir_that_is_a_file_is_refused(tfds_dir, tmp_path):
+  (tmp_path / "file").write_text("")
+  with pytest.raises(loop.ConfigError, match="is a file, not a directory"):
+    loop.build(config("pretext:tiny", tfds_dir), tmp_path / "file")
+
+
+def test_unknown_dataset_or_split_is_refused_with_the_known_ones(tfds_dir):
   from slicetr_jax.data import datasets
   with pytest.raises(ValueError, match="unknown; expected one of .*synthetic_town/.*kitti_odometry/"):
-    datasets.prepare("kitty/00", env["data_dir"])
+    datasets.prepare("kitty/00", tfds_dir)
   with pytest.raises(ValueError, match="has no config 'huge'"):
-    datasets.prepare("synthetic_town/huge", env["data_dir"])
+    datasets.prepare("synthetic_town/huge", tfds_dir)
   with pytest.raises(ValueError, match="no split 'val'.*test"):
-    datasets.open_split(datasets.prepare("synthetic_town/tiny", env["data_dir"]), "train+val")
+    datasets.open_split(datasets.prepare("synthetic_town/tiny", tfds_dir), "train+val")
 
 
-# --- pretext: resume, divergence ---------------------------------------------------------------
+def test_every_task_is_one_object_and_no_entry_point_names_one():
+  assert set(tasks.TASKS) == {"pretext", "localize", "classify"}
+  with pytest.raises(ValueError, match="unknown task 'segment'"):
+    tasks.get("segment")
+  import re
+  pattern = re.compile(r"task ==|\[task\]")
+  files = [ROOT / "train.py", ROOT / "eval.py", *ROOT.glob("bench/*.py"),
+           *ROOT.glob("scripts/*.py"), *(ROOT / "slicetr_jax").rglob("*.py")]
+  hits = [f"{f.relative_to(ROOT)}:{i + 1}" for f in files if f.name != "tasks.py"
+          for i, line in enumerate(f.read_text().splitlines()) if pattern.search(line)]
+  assert not hits, hits
+
+
+# --- the quickstart, unchanged ---------------------------------------------------------------
+
+# The first 20 steps of `python train.py --config=pretext:tiny` (seed 0), as the code before the
+# redesign logged them (its metrics.jsonl, and a 20-step run with eval every 10 steps on 2
+# batches), and the eval it scored. The quickstart's schedule is constant, so these are the
+# first rows of the full 2,940-step run.
+QUICKSTART = {5: (3.5527470111846924, 0.02500000037252903, 14442.6953125),
+              10: (3.3870697021484375, 0.0, 9645.990234375),
+              15: (3.7989208698272705, 0.02500000037252903, 7291.63134765625),
+              20: (3.6792235374450684, 0.05000000074505806, 5200.2392578125)}
+QUICKSTART_EVAL = {10: (4.916006565093994, 0.0), 20: (5.568742752075195, 0.0)}
+
+
+def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(tfds_dir, tmp_path):
+  c = recipe.load("pretext:tiny", CONFIGS_DIR)
+  c.data_dir = str(tfds_dir)
+  c.num_steps, c.eval_every, c.eval_batches, c.checkpoint_every = 20, 10, 2, 20
+  summary = loop.train_and_evaluate(c, tmp_path)
+  assert summary["steps"] == 20
+  logged = {m["step"]: m for m in metrics(tmp_path)}
+  assert sorted(logged) == [5, 10, 15, 20]
+  for step, (loss, accuracy, grad_norm) in QUICKSTART.items():
+    got = logged[step]
+    np.testing.assert_allclose([got["loss"], got["accuracy"], got["grad_norm"]],
+                               [loss, accuracy, grad_norm], rtol=1e-6, err_msg=f"step {step}")
+  for step, (loss, accuracy) in QUICKSTART_EVAL.items():
+    np.testing.assert_allclose([logged[step]["eval_loss"], logged[step]["eval_accuracy"]],
+                               [loss, accuracy], rtol=1e-6, err_msg=f"eval at step {step}")
+
+
+# --- pretext: logging, resume, divergence ------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def straight(env, tmp_path_factory):
+def straight(tfds_dir, tmp_path_factory):
   """20 pretext steps in one run (checkpoints at 10 and 20)."""
   workdir = tmp_path_factory.mktemp("straight")
-  result = run(env, "pretext:tiny", workdir, "--config.num_steps=20")
-  assert result.returncode == 0, result.stderr[-3000:]
-  return workdir, result
+  summary = train("pretext:tiny", tfds_dir, workdir, num_steps=20)
+  return workdir, summary
 
 
 def test_a_run_logs_checkpoints_and_summarizes(straight):
-  workdir, result = straight
+  workdir, summary = straight
   assert steps_saved(workdir) == [10, 20]
   logged = metrics(workdir)
   assert [m["step"] for m in logged] == [5, 10, 15, 20]
   assert all(m["frames_per_s"] > 0 and m["loss"] > 0 and 0 <= m["accuracy"] <= 1 for m in logged)
   assert "eval_accuracy" in logged[1] and "eval_loss" in logged[3]
-  assert "slicetr_jax train: pretext (tiny)" in result.stdout
-  assert "20 / 20" in result.stdout and "metrics" in result.stdout
-  if train.monitor.tensorboard_available():
+  text = monitor.format_summary(summary)
+  assert "slicetr_jax train: pretext (tiny)" in text
+  assert "20 / 20" in text and "metrics" in text
+  if monitor.tensorboard_available():
     assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
 
 
-def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(env, straight, tmp_path):
+def test_the_checkpoint_keeps_the_resolved_config(straight):
+  workdir, _ = straight
+  meta = checkpoint.read_meta(checkpoint.manager(workdir))
+  saved = recipe.from_json(meta["config"])
+  assert saved.task == "pretext" and saved.num_steps == 20 and saved.max_points == 2048
+  assert tuple(map(tuple, saved.mesh.rules)) == mesh_lib.DEFAULT_RULES
+
+
+def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, straight,
+                                                                       tmp_path):
   """The straight run's workdir as it stood after step 10 (the step-20 checkpoint and the
   later metrics removed) is a 10-step run; restarting it to 20 must give the same state."""
   workdir, _ = straight
@@ -122,9 +181,8 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(env, strai
   shutil.rmtree(tmp_path / "tensorboard", ignore_errors=True)
   lines = [m for m in metrics(workdir) if m["step"] <= 10]
   (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
-  second = run(env, "pretext:tiny", tmp_path, "--config.num_steps=20")
-  assert second.returncode == 0, second.stderr[-3000:]
-  assert "at step 10" in second.stderr
+  second = train("pretext:tiny", tfds_dir, tmp_path, num_steps=20)
+  assert second["resumed_at"] == 10
   a, b = restore_params(workdir), restore_params(tmp_path)
   assert int(a.step) == int(b.step) == 20
   for x, y in zip(jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state, a.rng)),
@@ -134,16 +192,21 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(env, strai
                                     for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])]
 
 
-def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(env, straight, tmp_path):
+def test_a_run_of_another_task_in_the_workdir_is_refused(tfds_dir, straight, tmp_path):
+  shutil.copytree(straight[0] / "checkpoints", tmp_path / "checkpoints")
+  with pytest.raises(loop.ConfigError, match="holds a pretext run"):
+    loop.build(config("localize:tiny", tfds_dir), tmp_path)
+
+
+def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, straight, tmp_path):
   """Resume the 20-step run with an absurd learning rate: the parameters overflow, the loss
   turns non-finite, and the run stops naming the step, without saving over step 20."""
   workdir = tmp_path / "run"
   shutil.copytree(straight[0], workdir)
-  result = run(env, "pretext:tiny", workdir, "--config.num_steps=40",
-               "--config.optimizer.learning_rate=1e38")
-  assert result.returncode != 0
-  assert "non-finite" in result.stderr and "at step 2" in result.stderr, result.stderr[-2000:]
-  assert "last good checkpoint is step 20" in result.stderr
+  with pytest.raises(interrupts.Diverged, match="non-finite.*at step 2") as e:
+    train("pretext:tiny", tfds_dir, workdir, num_steps=40,
+          **{"optimizer.learning_rate": 1e38})
+  assert "last good checkpoint is step 20" in str(e.value)
   assert steps_saved(workdir) == [10, 20]
   restored = restore_params(workdir)
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(restored.params))
@@ -160,9 +223,12 @@ def _wait_for(predicate, proc, timeout=300):
     time.sleep(0.2)
 
 
-def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(env, tmp_path):
+def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds_dir,
+                                                                            compilation_cache,
+                                                                            tmp_path):
   flags = ["--config.num_steps=400", "--config.checkpoint_every=5", "--config.eval_every=1000"]
-  proc = subprocess.Popen(command(env, "pretext:tiny", tmp_path, *flags), env=process_env(env),
+  env = process_env(compilation_cache)
+  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags), env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   ckpts = tmp_path / "checkpoints"
   _wait_for(lambda: ckpts.is_dir() and any(s >= 10 for s in steps_saved(tmp_path)), proc)
@@ -170,7 +236,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(env,
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
 
-  proc = subprocess.Popen(command(env, "pretext:tiny", tmp_path, *flags), env=process_env(env),
+  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags), env=env,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   _wait_for(lambda: any(m["step"] > complete[-1] + 5 for m in metrics(tmp_path)), proc)
   proc.send_signal(signal.SIGTERM)
@@ -182,15 +248,29 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(env,
   assert stopped_at > complete[-1] + 5 and stopped_at >= metrics(tmp_path)[-1]["step"]
 
 
+@pytest.mark.parametrize("flag, message", [
+    ("--config.batch_size=abc", "batch_size"),  # refused by the flag parser
+    ("--config.batch_size=0", "train.py: batch_size=0 must be a positive multiple"),
+])
+def test_usage_errors_of_train_py_are_one_line(tfds_dir, tmp_path, flag, message):
+  result = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config=pretext:tiny",
+                           f"--workdir={tmp_path}", f"--config.data_dir={tfds_dir}", flag],
+                          capture_output=True, text=True, timeout=120,
+                          env=process_env(tmp_path / "cache"))
+  assert result.returncode != 0
+  assert "Traceback" not in result.stderr, result.stderr[-2000:]
+  assert message in result.stderr, result.stderr[-2000:]
+
+
 # --- fine-tuning -----------------------------------------------------------------------------
 
 def test_init_from_loads_the_backbone_and_leaves_fresh_heads(straight):
   workdir, _ = straight
   pretext = restore_params(workdir)
-  config = model.get_preset("tiny", task="localize")
+  config_ = model.get_preset("tiny", head="pose")
   tx = optax.adam(1e-3)
-  abstract, shardings = state_lib.state_shardings(config, tx, mesh_lib.make_mesh())
-  fresh = state_lib.create(config, tx, shardings, jax.random.key(0))
+  abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
+  fresh = state_lib.create(config_, tx, shardings, jax.random.key(0))
   params, batch_stats, step = checkpoint.load_backbone(workdir, abstract, shardings)
   assert step == 20
   tuned = state_lib.with_backbone(fresh, params, batch_stats)
@@ -206,8 +286,8 @@ def test_init_from_loads_the_backbone_and_leaves_fresh_heads(straight):
 
 
 def test_init_from_refuses_a_missing_or_mismatched_checkpoint(straight, tmp_path):
-  config = model.get_preset("small", task="localize")
-  abstract, shardings = state_lib.state_shardings(config, optax.adam(1e-3), mesh_lib.make_mesh())
+  config_ = model.get_preset("small", head="pose")
+  abstract, shardings = state_lib.state_shardings(config_, optax.adam(1e-3), mesh_lib.make_mesh())
   with pytest.raises(FileNotFoundError, match="no checkpoint"):
     checkpoint.load_backbone(tmp_path, abstract, shardings)
   with pytest.raises(ValueError, match="other shapes"):

@@ -1,5 +1,6 @@
 """The mesh, the sharded train state, and restoring onto a different mesh."""
 
+import json
 import os
 import pathlib
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import textwrap
 
 import jax
+import numpy as np
 import optax
 import pytest
 
@@ -32,10 +34,11 @@ def test_state_shardings_cover_every_leaf():
 
 
 SCRIPT = textwrap.dedent('''
-    import tempfile, numpy as np, jax, optax
+    import tempfile, ml_collections, numpy as np, jax, optax
     from slicetr_jax import model
     from slicetr_jax.slicing import SliceConfig
-    from slicetr_jax.training import checkpoint, mesh as mesh_lib, state as state_lib, steps
+    from slicetr_jax import tasks
+    from slicetr_jax.training import checkpoint, loop, mesh as mesh_lib, state as state_lib
     from jax.sharding import PartitionSpec as P
     assert jax.device_count() == 8
     config, tx = model.get_preset("tiny"), optax.sgd(1e-2)
@@ -50,8 +53,9 @@ SCRIPT = textwrap.dedent('''
       state = state_lib.create(config, tx, shardings, jax.random.key(0))
       init = jax.tree_util.tree_map(np.asarray, state.params)  # before the donating step
       sharding = mesh_lib.batch_sharding(mesh)
-      step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
-          s, b, model_config=config, slice_config=slicing, tx=tx), shardings, sharding)
+      _, step, _ = loop.step_functions(tasks.get("pretext"), config, slicing, tx, {},
+                                       ml_collections.ConfigDict({"yaw_jitter_deg": 0.0}),
+                                       shardings, sharding)
       return step(state, mesh_lib.global_batch(batch, sharding)), init
 
     (single, m1), init = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
@@ -66,7 +70,7 @@ SCRIPT = textwrap.dedent('''
     # The updates differ by 8% of their size, no more than rounding alone moves this step: on
     # one device, switching BatchNorm's variance between its two exact formulas moves the
     # update by 8.7% (docs/training.md). A wrong sharding would be off by ~100%.
-    norm = lambda t: float(optax.global_norm(t))
+    norm = lambda t: float(optax.tree.norm(t))
     diff = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, single.params))
     update = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), single.params, init))
     assert update > 0 and diff < 0.15 * update, (diff, update)
@@ -96,3 +100,49 @@ def test_a_4x2_mesh_step_equals_the_1_device_step_and_restores_onto_another_mesh
   result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                           timeout=600, env=env)
   assert result.returncode == 0 and "OK" in result.stdout, result.stderr[-4000:]
+
+
+FSDP_SCRIPT = textwrap.dedent('''
+    import json, pathlib, sys, numpy as np, jax
+    sys.path.insert(0, sys.argv[3])
+    from train_runs import config, metrics
+    from slicetr_jax import tasks
+    from slicetr_jax.training import loop, mesh as mesh_lib, optim, state as state_lib
+    assert jax.device_count() == 8
+    losses = {}
+    for name, rules in (("default", mesh_lib.DEFAULT_RULES), ("fsdp", mesh_lib.FSDP_RULES)):
+      workdir = pathlib.Path(sys.argv[2]) / name
+      c = config("pretext:tiny", sys.argv[1], num_steps=3, log_every=1, eval_every=3,
+                 **{"mesh.rules": rules, "optimizer.learning_rate": 1e-6})
+      loop.train_and_evaluate(c, workdir)
+      losses[name] = [m["loss"] for m in metrics(workdir)] + [metrics(workdir)[-1]["eval_loss"]]
+      model_config = tasks.get("pretext").model_config(c)
+      abstract, shardings = state_lib.state_shardings(
+          model_config, optim.make_optimizer(c.optimizer, 1), mesh_lib.make_mesh(), rules)
+      query = lambda s: s.params["backbone"]["local_features"]["transformer1"]["mha1"]["query"]["kernel"]
+      losses[name + "_spec"] = str(query(shardings).spec)
+      losses[name + "_shard_rows"] = query(shardings).shard_shape(query(abstract).shape)[0]
+    print("RESULT " + json.dumps(losses))
+''')
+
+
+def test_fsdp_rules_shard_the_parameters_over_data_and_train_to_the_same_loss(tfds_dir,
+                                                                              tmp_path):
+  """8 simulated CPU devices: the FSDP rule set (one --config.mesh.rules override) splits the
+  kernels over 'data' and gives the losses of the default rules, which replicate them.
+
+  A learning rate of 1e-6: Adam's first updates are lr·sign(g), which turn the reduction
+  order's rounding in near-zero gradients into full steps (see the 4x2 test); at lr 1e-3 the
+  two runs' step-2 losses differ by 7% from that alone. With small steps every logged loss must
+  agree to rounding, so a wrong sharding (a gradient or statistic reduced over the wrong
+  devices) would show."""
+  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
+  result = subprocess.run([sys.executable, "-c", FSDP_SCRIPT, str(tfds_dir), str(tmp_path),
+                           str(ROOT / "tests")], capture_output=True, text=True, timeout=600,
+                          env=env)
+  assert result.returncode == 0, result.stderr[-4000:]
+  got = json.loads(result.stdout.split("RESULT ", 1)[1])
+  assert got["default_spec"] == "P(None, 'model')"
+  assert got["fsdp_spec"] == "P('data', 'model')"
+  assert got["fsdp_shard_rows"] == got["default_shard_rows"] // 8
+  np.testing.assert_allclose(got["fsdp"], got["default"], rtol=5e-4)

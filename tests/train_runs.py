@@ -1,42 +1,48 @@
-"""Test helper: train.py runs in subprocesses, sharing one persistent compilation cache."""
+"""Test helper: training runs of the recipes, in this process (``loop.train_and_evaluate``), or
+as ``train.py`` subprocesses for the tests of signals and kills."""
 
 import json
 import os
 import pathlib
-import subprocess
 import sys
+
+from slicetr_jax.training import loop, recipe
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # sort=xla: a step without host callbacks, so the compilation cache can keep it.
-FAST = ["--config.slicing.sort=xla", "--config.max_points=2048", "--config.batch_size=16", "--config.eval_batch_size=16",
-        "--config.eval_batches=1", "--config.log_every=5", "--config.eval_every=10",
-        "--config.checkpoint_every=10"]
+FAST = {"slicing.sort": "xla", "max_points": 2048, "batch_size": 16, "eval_batch_size": 16,
+        "eval_batches": 1, "log_every": 5, "eval_every": 10, "checkpoint_every": 10}
 
 
-def make_env(tmp_path_factory, objects: bool = False) -> dict:
-  """A TFDS data_dir with synthetic_town/tiny (and synthetic_objects/tiny), and a cache dir."""
-  from slicetr_jax.data import synthetic_objects, synthetic_town
-  data_dir = tmp_path_factory.mktemp("tfds")
-  synthetic_town.builder("tiny", data_dir).download_and_prepare()
-  if objects:
-    synthetic_objects.builder("tiny", data_dir).download_and_prepare()
-  return {"data_dir": data_dir, "cache": tmp_path_factory.mktemp("jax_cache")}
+def config(name: str, data_dir, **overrides):
+  """The recipe ``name`` with the FAST settings, ``data_dir`` and ``overrides`` (dotted keys
+  as ``a__b`` or in a dict passed as ``**{"a.b": v}``)."""
+  c = recipe.load(name, ROOT / "configs")
+  for key, value in {**FAST, "data_dir": str(data_dir), **overrides}.items():
+    node, *path = key.replace("__", ".").split(".")
+    target = c
+    parts = [node, *path]
+    for part in parts[:-1]:
+      target = target[part]
+    target[parts[-1]] = value
+  return c
 
 
-def command(env, recipe, workdir, *flags):
-  return [sys.executable, str(ROOT / "train.py"), f"--config={recipe}", f"--workdir={workdir}",
-          f"--config.data_dir={env['data_dir']}", *FAST, *flags]
+def train(name: str, data_dir, workdir, **overrides) -> dict:
+  """``train_and_evaluate`` of the recipe ``name`` (FAST settings) in ``workdir``."""
+  return loop.train_and_evaluate(config(name, data_dir, **overrides), workdir)
 
 
-def process_env(env):
-  return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(env["cache"]),
-              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+def command(data_dir, name, workdir, *flags):
+  fast = [f"--config.{k}={v}" for k, v in FAST.items()]
+  return [sys.executable, str(ROOT / "train.py"), f"--config={name}", f"--workdir={workdir}",
+          f"--config.data_dir={data_dir}", *fast, *flags]
 
 
-def run(env, recipe, workdir, *flags):
-  return subprocess.run(command(env, recipe, workdir, *flags), capture_output=True, text=True,
-                        timeout=600, env=process_env(env))
+def process_env(cache_dir):
+  return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
 
 
 def metrics(workdir):

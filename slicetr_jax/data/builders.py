@@ -1,5 +1,8 @@
 """What the TFDS builders share: the data_dir check, construction by config name, the feature
-sets, and the ``python -m slicetr_jax.data.<name>`` command lines.
+sets, and the ``python -m slicetr_jax.data.{synthetic,real}.<name>`` command lines.
+
+Both kinds of builder use it (the built-in ones in :mod:`slicetr_jax.data.synthetic`, the
+real-data ones in :mod:`slicetr_jax.data.real`), so it sits beside them rather than in either.
 
 - Every builder: :func:`make`; :func:`localization_info` with :func:`localization_features`
   (``synthetic_town``, ``kitti_odometry``, ``apollo_southbay``, ``perth_wa``) or
@@ -22,7 +25,7 @@ from typing import Iterable, Iterator, Mapping, Sequence, TypeVar
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import bad_input as bad_input_lib
+from slicetr_jax.data.real import bad_input as bad_input_lib
 
 B = TypeVar("B", bound=tfds.core.GeneratorBasedBuilder)
 
@@ -127,7 +130,7 @@ class ManualDataMixin:
 
   (a mixin, since TFDS would register a GeneratorBasedBuilder subclass as a dataset of its
   own). It adds the ``bad_input`` keyword ('strict' or 'skip', see
-  :mod:`slicetr_jax.data.bad_input`) and, for ``_split_generators``, :meth:`_manual_root` and
+  :mod:`slicetr_jax.data.real.bad_input`) and, for ``_split_generators``, :meth:`_manual_root` and
   :meth:`tallied`, which wraps each split's examples in :meth:`_generate_examples`.
   """
 
@@ -200,12 +203,12 @@ def main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig], argv: lis
 
 def manual_main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig],
                 argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.<name> --manual_dir=DIR [--config] [--data_dir] [--bad_input]``
-  for a real-data ``cls``: generates one config from the user's download and prints where it
-  went, the split sizes and the bad-input tally. A missing file, or bad input under 'strict',
-  prints one line naming it and returns 1."""
+  """``python -m slicetr_jax.data.real.<name> --manual_dir=DIR [--config] [--data_dir]
+  [--bad_input]`` for a real-data ``cls``: generates one config from the user's download and
+  prints where it went, the split sizes and the bad-input tally. A missing file, or bad input
+  under 'strict', prints one line naming it and returns 1."""
   parser = argparse.ArgumentParser(
-      prog=f"python -m slicetr_jax.data.{cls.name}",
+      prog=f"python -m slicetr_jax.data.real.{cls.name}",  # the module is named after the dataset
       description=f"Generate {cls.name} as array_record files from the downloaded data.",
       epilog=cls.MANUAL_DOWNLOAD_INSTRUCTIONS,
       formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -6,8 +6,8 @@
 
 The built-in datasets are generated on first use. The real ones (:data:`REAL`) are generated
 once from the files a user downloaded into ``manual_dir``, under a bad-input policy
-(``slicetr_jax.data.bad_input``); afterwards ``manual_dir`` is not needed. A split string may
-combine splits as TFDS allows (``"train+unlabeled"``, ``"train[:80%]"``).
+(``slicetr_jax.data.real.bad_input``); afterwards ``manual_dir`` is not needed. A split string
+may combine splits as TFDS allows (``"train+unlabeled"``, ``"train[:80%]"``).
 """
 
 from __future__ import annotations
@@ -18,8 +18,11 @@ from typing import Any, Callable
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import (apollo_southbay, builders, kitti_odometry, modelnet40, perth_wa,
-                              scanobjectnn, synthetic_objects, synthetic_town)
+# Importing a builder's module registers it with TFDS (by class name): every one is imported here.
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import (apollo_southbay, kitti_odometry, modelnet40, perth_wa,
+                                   scanobjectnn)
+from slicetr_jax.data.synthetic import synthetic_objects, synthetic_town
 
 # name -> (config names, builder(config, data_dir)).
 BUILT_IN: dict[str, tuple[tuple[str, ...], Callable[..., Any]]] = {

@@ -1,7 +1,6 @@
 """Batch inference with a trained checkpoint: the functions a notebook or ``eval.py`` calls.
 
-    config = recipe.load("localize:tiny", "configs")        # the recipe the run trained with
-    variables, infer = inference.load("/tmp/loc", config)   # params + BatchNorm statistics
+    variables, infer = inference.load("/tmp/loc")           # params + BatchNorm statistics
     poses = inference.predict_poses(variables, infer, frames)  # (B, 6) meters and radians
 
 Frames go in as they come from a sensor: a list of (N_i, 3 or 4) arrays, in the sensor frame.
@@ -21,11 +20,11 @@ import jax
 import ml_collections
 import numpy as np
 
-from slicetr_jax import losses
+from slicetr_jax import losses, tasks
 from slicetr_jax import model as model_lib
 from slicetr_jax.data import pipeline
 from slicetr_jax.slicing import SliceConfig
-from slicetr_jax.training import checkpoint, recipe, steps
+from slicetr_jax.training import checkpoint, recipe
 
 Variables = Mapping[str, Any]
 
@@ -35,11 +34,12 @@ class InferenceConfig:
   """What inference needs besides the variables.
 
   Attributes:
-    task: 'pretext', 'localize' or 'classify'.
+    task: the job's name ('pretext', 'localize', 'classify'; ``slicetr_jax.tasks``).
     model_config: the network.
     slice_config: the slicing geometry it was trained with.
     max_points: Nmax, rows per frame after padding or subsampling.
-    stats: the training split's translation statistics (localize only).
+    step_args: the job's step arguments from the checkpoint (localize: ``stats``, the training
+      split's translation statistics).
     step: the checkpoint step the variables come from, if loaded from one.
   """
 
@@ -47,26 +47,37 @@ class InferenceConfig:
   model_config: model_lib.ModelConfig
   slice_config: SliceConfig
   max_points: int
-  stats: losses.TranslationStats | None = None
+  step_args: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   step: int | None = None
 
-
-def _num_classes(workdir: str | pathlib.Path, step: int | None) -> int:
-  """The class count of a classification checkpoint, from its last layer's shape."""
-  shapes = checkpoint.saved_shapes(workdir, step)
-  try:
-    return shapes["params"]["classification_head"]["fc2"]["bias"][0]
-  except (KeyError, IndexError):
-    raise ValueError(f"{workdir}: the checkpoint has no classification head") from None
+  @property
+  def stats(self) -> losses.TranslationStats | None:
+    return self.step_args.get("stats")
 
 
-def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict,
+def saved_config(workdir: str | pathlib.Path, step: int | None = None
+                 ) -> ml_collections.ConfigDict:
+  """The resolved config a train.py run saved with its checkpoint (default: the latest).
+
+  Raises:
+    FileNotFoundError: no checkpoint (or no such step) in ``workdir``.
+    ValueError: the checkpoint predates saved configs; pass the recipe (``--config``).
+  """
+  _, mngr, step = checkpoint.find(workdir, "checkpoint", step)
+  meta = checkpoint.read_meta(mngr, step)
+  if "config" not in meta:
+    raise ValueError(f"{workdir}: the checkpoint at step {step} holds no config (written before "
+                     "configs were saved); pass the recipe it was trained with (--config)")
+  return recipe.from_json(meta["config"])
+
+
+def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict | None = None,
          step: int | None = None) -> tuple[dict[str, Any], InferenceConfig]:
   """Restores the variables of a train.py run for inference (not its optimizer state).
 
   Args:
     workdir: the run's ``--workdir``.
-    config: the recipe it was trained with (``recipe.load(...)`` or ``--config``).
+    config: the recipe it was trained with; None reads the one saved in the checkpoint.
     step: a saved step; None is the latest.
 
   Returns:
@@ -77,24 +88,25 @@ def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict,
     ValueError: the checkpoint holds another task or model than ``config``.
   """
   _, mngr, step = checkpoint.find(workdir, "checkpoint", step)
+  if config is None:
+    config = saved_config(workdir, step)
   meta = checkpoint.read_meta(mngr, step)
   if (meta.get("task"), meta.get("model")) != (config.task, config.model):
     raise ValueError(f"{workdir} holds a {meta.get('task')} run of model {meta.get('model')!r}, "
                      f"but the config is {config.task} of {config.model!r}; pass the recipe it "
                      "was trained with")
-  num_classes = _num_classes(workdir, step) if config.task == "classify" else None
-  model_config = recipe.model_config(config, num_classes)
+  task = tasks.get(config.task)
+  try:
+    meta = task.complete_meta(meta, lambda: checkpoint.saved_shapes(workdir, step))
+    model_config = task.model_config(config, meta)
+    step_args = task.step_args(meta)
+  except ValueError as e:
+    raise ValueError(f"{workdir}: {e}") from None
   variables, step = checkpoint.load_variables(workdir, model_lib.abstract_variables(model_config),
                                               step=step)
-  stats = None
-  if config.task == "localize":
-    if "translation_mean" not in meta:
-      raise ValueError(f"{workdir}: the checkpoint's meta has no translation statistics")
-    stats = losses.TranslationStats(np.float32(meta["translation_mean"]),
-                                    np.float32(meta["translation_std"]))
   return variables, InferenceConfig(
-      task=config.task, model_config=model_config, slice_config=SliceConfig(**config.slicing),
-      max_points=config.max_points, stats=stats, step=step)
+      task=task.name, model_config=model_config, slice_config=SliceConfig(**config.slicing),
+      max_points=config.max_points, step_args=step_args, step=step)
 
 
 def fit_frames(frames: Sequence[Any] | np.ndarray, max_points: int) -> dict[str, np.ndarray]:
@@ -126,22 +138,22 @@ def fit_frames(frames: Sequence[Any] | np.ndarray, max_points: int) -> dict[str,
 
 
 @functools.partial(jax.jit, static_argnames=("task", "model_config", "slice_config"))
-def _predict(variables, batch, stats, *, task, model_config, slice_config):
-  extra = {"stats": stats} if task == "localize" else {}
-  return steps.PREDICT_STEPS[task](variables, batch, model_config=model_config,
-                                   slice_config=slice_config, **extra)
+def _predict(variables, batch, step_args, *, task, model_config, slice_config):
+  return tasks.get(task).predict(variables, batch, model_config=model_config,
+                                 slice_config=slice_config, **step_args)
 
 
 def predict_batch(variables: Variables, config: InferenceConfig,
                   batch: Mapping[str, np.ndarray]) -> np.ndarray:
-  """The task's prediction for a padded batch (``points`` (B, Nmax, 4), ``valid`` (B, Nmax)).
+  """The task's prediction for a padded batch (``points`` (B, Nmax, 4), ``valid`` (B, Nmax)):
+  ``slicetr_jax.tasks.Task.predict``, compiled once per task, network and batch shape.
 
   Returns:
     localize: (B, 6) poses, meters and radians; pretext: (24, B) predicted labels, row ``l``
     for the frames shuffled by permutation ``l``; classify: (B, C) logits.
   """
   batch = {"points": batch["points"], "valid": batch["valid"]}
-  return np.asarray(_predict(variables, batch, config.stats, task=config.task,
+  return np.asarray(_predict(variables, batch, dict(config.step_args), task=config.task,
                              model_config=config.model_config, slice_config=config.slice_config))
 
 
@@ -177,7 +189,7 @@ def predict_poses(variables: Variables, config: InferenceConfig, frames: Sequenc
     (B, 6) float32 poses [x, y, z, roll, pitch, yaw] in the map frame, meters and radians in
     [-pi, pi).
   """
-  if config.task != "localize" or config.stats is None:
+  if not tasks.get(config.task).predicts_poses:
     raise ValueError(f"predict_poses needs a localization model, got task {config.task!r}")
   out = [predict_batch(variables, config, batch)[:real]
          for batch, real in batches(frames, batch_size, config.max_points)]

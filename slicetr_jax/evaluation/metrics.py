@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from slicetr_jax import geometry
@@ -45,8 +47,7 @@ def _poses(name: str, value: Any) -> np.ndarray:
 
 def angle_difference(a: Any, b: Any) -> np.ndarray:
   """``a - b`` wrapped into [-pi, pi), radians, elementwise."""
-  return np.mod(np.asarray(a, np.float64) - np.asarray(b, np.float64) + np.pi,
-                2 * np.pi) - np.pi
+  return geometry.wrap_angle(np.asarray(a, np.float64) - np.asarray(b, np.float64))
 
 
 def rotation_angle(rpy_a: Any, rpy_b: Any) -> np.ndarray:
@@ -69,7 +70,7 @@ class PoseErrors:
     translation: (N, 3) signed pred - true, meters, x y z.
     rotation: (N, 3) signed, wrapped pred - true, radians, roll pitch yaw.
     translation_norm: (N,) Euclidean translation error, meters.
-    rotation_angle: (N,) geodesic rotation error, radians.
+    rotation_angle: (N,) geodesic rotation error, radians (None when not asked for).
   """
 
   translation: np.ndarray
@@ -78,15 +79,23 @@ class PoseErrors:
   rotation_angle: np.ndarray
 
 
-def pose_errors(pred: Any, true: Any) -> PoseErrors:
-  """Errors of predicted (N, 6) poses against the true (N, 6), meters and radians."""
-  pred, true = _poses("pred", pred), _poses("true", true)
+def pose_errors(pred: Any, true: Any, geodesic: bool = True) -> PoseErrors:
+  """Errors of predicted (N, 6) poses against the true (N, 6), meters and radians.
+
+  The one definition of the errors: NumPy inputs are checked and computed in float64 (the
+  reports); jax arrays are used as they are, inside a jitted step (``tasks.Localize``), where
+  ``geodesic=False`` leaves ``rotation_angle`` None.
+  """
+  if isinstance(pred, jax.Array) or isinstance(true, jax.Array):
+    xp = jnp
+  else:
+    xp, pred, true = np, _poses("pred", pred), _poses("true", true)
   if pred.shape != true.shape:
     raise ValueError(f"pred {pred.shape} and true {true.shape} must have the same shape")
   dt = pred[:, :3] - true[:, :3]
-  return PoseErrors(translation=dt, rotation=angle_difference(pred[:, 3:], true[:, 3:]),
-                    translation_norm=np.linalg.norm(dt, axis=1),
-                    rotation_angle=rotation_angle(pred[:, 3:], true[:, 3:]))
+  return PoseErrors(translation=dt, rotation=geometry.wrap_angle(pred[:, 3:] - true[:, 3:]),
+                    translation_norm=xp.linalg.norm(dt, axis=1),
+                    rotation_angle=rotation_angle(pred[:, 3:], true[:, 3:]) if geodesic else None)
 
 
 def localization_metrics(pred: Any, true: Any) -> dict[str, float]:

@@ -11,8 +11,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from slicetr_jax.evaluation import metrics, plots, runner
+from slicetr_jax.evaluation import metrics, plots
 
+PREDICTIONS = "predictions.csv"
 TRAJECTORY, CDF, HISTOGRAMS = "trajectory.png", "error_cdf.png", "axis_errors.png"
 CURVES, CONFUSION = "training_curves.png", "confusion.png"
 
@@ -77,95 +78,118 @@ def localization_lines(scores: Mapping[str, Any]) -> list[str]:
   return lines
 
 
-def classification_lines(scores: Mapping[str, Any], what: str) -> list[str]:
+def classification_lines(scores: Mapping[str, Any], per: str = "class") -> list[str]:
+  """Accuracy tables; ``per`` names a label ('class', or 'permutation' for the pretext task,
+  whose scores count ``num_frames``, each scored under all 24 permutations)."""
+  frames = "num_frames" in scores
   lines = ["## Accuracy", ""]
-  rows = [["frames" if what == "pretext" else "examples",
+  rows = [["frames" if frames else "examples",
            str(scores.get("num_frames", scores["num_examples"]))],
           ["overall accuracy", f"{scores['accuracy']:.1%}"],
           ["mean per-class accuracy", f"{scores['class_accuracy']:.1%}"]]
   if "chance" in scores:
     rows.append(["chance", f"{scores['chance']:.1%}"])
   lines += _table(["figure", "value"], rows)
-  if what == "pretext":
+  if frames:
     lines += ["", f"Every one of the {scores['num_frames']} frames is scored under all 24 "
               "permutations, so every label counts equally."]
-  lines += ["", f"## Per {'permutation' if what == 'pretext' else 'class'}", ""]
-  lines += _table(["permutation" if what == "pretext" else "class", "examples", "accuracy"],
+  lines += ["", f"## Per {per}", ""]
+  lines += _table([per, "examples", "accuracy"],
                   [[name, str(c["count"]), "-" if c["accuracy"] is None else f"{c['accuracy']:.1%}"]
                    for name, c in scores["per_class"].items()])
   return lines + ["", "## Plots", "", f"![confusion matrix]({CONFUSION})"]
 
 
-def _predictions_csv(path: pathlib.Path, task: str, result: Mapping[str, np.ndarray],
-                     class_names: Sequence[str] | None) -> None:
-  pred = result["prediction"]
+def _ids(result: Mapping[str, np.ndarray]) -> list[str]:
+  return [k for k in ("sequence_id", "frame_id", "object_id") if k in result]
+
+
+def poses_csv(path: pathlib.Path, result: Mapping[str, np.ndarray]) -> None:
+  """One row per frame: ids, true and predicted poses, translation and rotation errors."""
+  pred, ids = result["prediction"], _ids(result)
+  axes = metrics.TRANSLATION_AXES + metrics.ROTATION_AXES
+  e = metrics.pose_errors(pred, result["pose"])
   with open(path, "w", newline="") as f:
     out = csv.writer(f)
-    ids = [k for k in ("sequence_id", "frame_id", "object_id") if k in result]
-    if task == "localize":
-      axes = metrics.TRANSLATION_AXES + metrics.ROTATION_AXES
-      e = metrics.pose_errors(pred, result["pose"])
-      out.writerow(ids + [f"true_{a}" for a in axes] + [f"pred_{a}" for a in axes]
-                   + ["translation_error_m", "rotation_angle_deg"])
-      for i in range(len(pred)):
-        out.writerow([int(result[k][i]) for k in ids] + [f"{v:.6g}" for v in result["pose"][i]]
-                     + [f"{v:.6g}" for v in pred[i]]
-                     + [f"{e.translation_norm[i]:.6g}", f"{np.rad2deg(e.rotation_angle[i]):.6g}"])
-    elif task == "classify":
-      names = list(class_names) if class_names else [str(i) for i in range(pred.shape[1])]
-      out.writerow(ids + ["label", "predicted", "label_name", "predicted_name"])
-      for i, p in enumerate(np.argmax(pred, -1)):
-        label = int(result["label"][i])
-        out.writerow([int(result[k][i]) for k in ids] + [label, int(p), names[label], names[p]])
-    else:
-      names = runner.pretext_names()
-      out.writerow(ids + [f"pred_given_{n}" for n in names])
-      for i in range(len(pred)):
-        out.writerow([int(result[k][i]) for k in ids] + [names[j] for j in pred[i]])
+    out.writerow(ids + [f"true_{a}" for a in axes] + [f"pred_{a}" for a in axes]
+                 + ["translation_error_m", "rotation_angle_deg"])
+    for i in range(len(pred)):
+      out.writerow([int(result[k][i]) for k in ids] + [f"{v:.6g}" for v in result["pose"][i]]
+                   + [f"{v:.6g}" for v in pred[i]]
+                   + [f"{e.translation_norm[i]:.6g}", f"{np.rad2deg(e.rotation_angle[i]):.6g}"])
 
 
-def write(out_dir: str | pathlib.Path, *, task: str, result: Mapping[str, np.ndarray],
+def labels_csv(path: pathlib.Path, result: Mapping[str, np.ndarray], names: Sequence[str]) -> None:
+  """One row per example: ids, true and predicted class (index and name), from (N, C) logits."""
+  ids = _ids(result)
+  with open(path, "w", newline="") as f:
+    out = csv.writer(f)
+    out.writerow(ids + ["label", "predicted", "label_name", "predicted_name"])
+    for i, p in enumerate(np.argmax(result["prediction"], -1)):
+      label = int(result["label"][i])
+      out.writerow([int(result[k][i]) for k in ids] + [label, int(p), names[label], names[p]])
+
+
+def permutations_csv(path: pathlib.Path, result: Mapping[str, np.ndarray],
+                     names: Sequence[str]) -> None:
+  """One row per frame: the permutation predicted for it under each of the 24 shuffles."""
+  pred, ids = result["prediction"], _ids(result)
+  with open(path, "w", newline="") as f:
+    out = csv.writer(f)
+    out.writerow(ids + [f"pred_given_{n}" for n in names])
+    for i in range(len(pred)):
+      out.writerow([int(result[k][i]) for k in ids] + [names[j] for j in pred[i]])
+
+
+def localization_files(out: pathlib.Path, result: Mapping[str, np.ndarray],
+                       scores: Mapping[str, Any], header: Mapping[str, Any],
+                       map_xy: np.ndarray | None = None) -> list[str]:
+  """The trajectory, error CDF and per-axis plots; returns the report body."""
+  pred = result["prediction"]
+  e = metrics.pose_errors(pred, result["pose"])
+  plots.trajectory(out / TRAJECTORY, result["pose"][:, :2], pred[:, :2], e.translation_norm,
+                   map_xy=map_xy, title=f"{header.get('dataset', '')} {header.get('split', '')}",
+                   track_ids=result.get("sequence_id"))
+  plots.error_cdf(out / CDF, e.translation_norm, np.rad2deg(e.rotation_angle))
+  plots.axis_histograms(out / HISTOGRAMS, e.translation, np.rad2deg(e.rotation))
+  return localization_lines(scores)
+
+
+def classification_files(out: pathlib.Path, scores: Mapping[str, Any],
+                         header: Mapping[str, Any], names: Sequence[str], title: str,
+                         per: str = "class") -> list[str]:
+  """The confusion matrix plot; returns the report body (:func:`classification_lines`)."""
+  plots.confusion_matrix(out / CONFUSION, np.asarray(scores["confusion"]), labels=list(names),
+                         title=f"{title} confusion ({header.get('split', '')})")
+  return classification_lines(scores, per)
+
+
+def write(out_dir: str | pathlib.Path, *, task: Any, result: Mapping[str, np.ndarray],
           scores: Mapping[str, Any], header: Mapping[str, Any],
-          training_log: Sequence[Mapping[str, Any]] = (), map_xy: np.ndarray | None = None,
-          class_names: Sequence[str] | None = None) -> pathlib.Path:
+          training_log: Sequence[Mapping[str, Any]] = (), **context) -> pathlib.Path:
   """Writes every file of one split's evaluation into ``out_dir``; returns ``report.md``.
 
   Args:
-    task: 'localize', 'pretext' or 'classify'.
-    result: :func:`runner.predict_split`'s output.
-    scores: :func:`runner.score`'s output.
+    task: the job (a ``slicetr_jax.tasks.Task``): it writes its predictions CSV and plots.
+    result: ``runner.predict_split``'s output.
+    scores: ``task.score``'s output.
     header: what was evaluated (checkpoint, dataset, split, ...), printed at the top and
       stored in ``metrics.json``.
     training_log: the run's ``metrics.jsonl`` records, for the training curves.
-    map_xy: (M, 2) map points for the trajectory plot, if the dataset has a map.
-    class_names: names of the classes (classify).
+    context: ``task.report_context``'s values (e.g. ``map_xy`` (M, 2) map points for the
+      trajectory plot, ``class_names``).
   """
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
   (out / "metrics.json").write_text(json.dumps({**header, "metrics": scores}, indent=1) + "\n")
-  _predictions_csv(out / "predictions.csv", task, result, class_names)
-
-  pred = result["prediction"]
-  if task == "localize":
-    e = metrics.pose_errors(pred, result["pose"])
-    plots.trajectory(out / TRAJECTORY, result["pose"][:, :2], pred[:, :2], e.translation_norm,
-                     map_xy=map_xy, title=f"{header.get('dataset', '')} {header.get('split', '')}",
-                     track_ids=result.get("sequence_id"))
-    plots.error_cdf(out / CDF, e.translation_norm, np.rad2deg(e.rotation_angle))
-    plots.axis_histograms(out / HISTOGRAMS, e.translation, np.rad2deg(e.rotation))
-    body = localization_lines(scores)
-  else:
-    names = runner.pretext_names() if task == "pretext" else list(scores["per_class"])
-    plots.confusion_matrix(out / CONFUSION, np.asarray(scores["confusion"]),
-                           labels=names, title=f"{task} confusion ({header.get('split', '')})")
-    body = classification_lines(scores, task)
+  body = task.write_files(out, result, scores, header, **context)
   if training_log:
     try:
       plots.training_curves(out / CURVES, list(training_log))
       body += [f"![training curves]({CURVES})"]
     except ValueError:  # a log with nothing drawable yet: no plot rather than no report
       pass
-  title = f"# Evaluation: {task}, {header.get('dataset', '?')}:{header.get('split', '?')}"
+  title = f"# Evaluation: {task.name}, {header.get('dataset', '?')}:{header.get('split', '?')}"
   about = [f"- {k}: {v}" for k, v in header.items()]
   report = out / "report.md"
   report.write_text("\n".join([title, "", *about, "", *body]) + "\n")

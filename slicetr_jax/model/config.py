@@ -11,7 +11,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-TASKS = ("pretext", "classify", "localize")
+HEADS = ("classification", "pose")
 NUM_PRETEXT_CLASSES = 24
 ATTENTIONS = (None, "xla", "cudnn", "einsum")
 REMATS = (None, "blocks", "dots")
@@ -25,8 +25,10 @@ class ModelConfig:
     num_slices: S, tokens per frame. Divisible by 4 (the pretext quadrants).
     points_per_slice: D, the token width (also the points per slice).
     num_heads: attention heads; D must be divisible by it.
-    task: 'pretext' (24-way logits), 'classify' (num_classes logits) or 'localize' (6DoF pose).
-    num_classes: classes of the classification head (24 for pretext).
+    head: 'classification' (num_classes logits: the pretext task's 24 permutations, or object
+      classes) or 'pose' (the 6DoF pose and the pose loss's learnable weights). Which task uses
+      which head is the task's choice (``slicetr_jax.tasks``).
+    num_classes: classes of the classification head.
     dropout_rate: dropout before the last classification layer.
     init_s_t, init_s_r: initial log-variances of the pose loss (localize only).
     dtype: compute dtype (float32, or bfloat16 on GPU/TPU); parameters stay float32.
@@ -45,7 +47,7 @@ class ModelConfig:
   num_slices: int = 36
   points_per_slice: int = 2048
   num_heads: int = 16
-  task: str = "pretext"
+  head: str = "classification"
   num_classes: int = NUM_PRETEXT_CLASSES
   dropout_rate: float = 0.5
   init_s_t: float = 0.0
@@ -67,10 +69,8 @@ class ModelConfig:
       fail("num_slices", "a multiple of 4 (the pretext task shuffles 4 quadrants)")
     if self.points_per_slice % self.num_heads:
       fail("num_heads", f"a divisor of points_per_slice = {self.points_per_slice}")
-    if self.task not in TASKS:
-      fail("task", f"one of {TASKS}")
-    if self.task == "pretext" and self.num_classes != NUM_PRETEXT_CLASSES:
-      fail("num_classes", f"{NUM_PRETEXT_CLASSES} for the pretext task")
+    if self.head not in HEADS:
+      fail("head", f"one of {HEADS}")
     if not 0.0 <= self.dropout_rate < 1.0:
       fail("dropout_rate", "a rate in [0, 1)")
     if self.dtype not in ("float32", "bfloat16", "float16"):
@@ -104,7 +104,7 @@ PRESETS: dict[str, ModelConfig] = {
 
 
 def get_preset(name: str, **overrides) -> ModelConfig:
-  """A preset by name, with field overrides (e.g. ``task='localize'``), validated."""
+  """A preset by name, with field overrides (e.g. ``head='pose'``), validated."""
   if name not in PRESETS:
     raise ValueError(f"unknown model preset {name!r}; expected one of {sorted(PRESETS)}")
   return PRESETS[name].replace(**overrides)

@@ -1,4 +1,5 @@
-"""Task heads on backbone features (B, S, D): classification logits or a 6DoF pose."""
+"""Task heads on backbone features (B, S, D): classification logits or a 6DoF pose, and the
+pose loss's learnable weights."""
 
 from __future__ import annotations
 
@@ -87,3 +88,27 @@ class LocalizationHead(nn.Module):
 
     pose = jnp.concatenate([branch("translation", False), branch("rotation", True)], axis=-1)
     return pose.astype(jnp.float32)
+
+
+class PoseLossWeights(nn.Module):
+  """The pose loss's learnable log-variances (s_t, s_r), beside the pose head that they weight.
+
+  A module, so that they sit in the params tree (``params['pose_loss_weights']``, names ``s_t``
+  and ``s_r``) and the optimizer trains them with the network; ``losses.pose_loss`` takes them
+  as arguments. Initialization is deterministic: the init key is unused.
+
+  Attributes:
+    init_s_t: initial translation log-variance s_t.
+    init_s_r: initial rotation log-variance s_r; -3 weights rotation by exp(3) ≈ 20 at the
+      start, since angle residuals are much smaller than normalized translation residuals.
+  """
+
+  init_s_t: float = 0.0
+  init_s_r: float = -3.0
+
+  @nn.compact
+  def __call__(self) -> tuple[jax.Array, jax.Array]:
+    """Returns the () float32 scalars (s_t, s_r)."""
+    s_t = self.param("s_t", nn.initializers.constant(self.init_s_t), (), jnp.float32)
+    s_r = self.param("s_r", nn.initializers.constant(self.init_s_r), (), jnp.float32)
+    return s_t, s_r

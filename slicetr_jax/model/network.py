@@ -24,18 +24,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slicetr_jax.losses import PoseLossWeights
+from slicetr_jax._arrays import check_shape
 from slicetr_jax.model.backbone import Backbone
 from slicetr_jax.model.config import ModelConfig
-from slicetr_jax.model.heads import ClassificationHead, LocalizationHead
+from slicetr_jax.model.heads import ClassificationHead, LocalizationHead, PoseLossWeights
 
 Variables = Mapping[str, Any]
 
 
 class SliceTransformerNet(nn.Module):
-  """Backbone plus the head of ``config.task``. Slices (B, S, D, 3) to a dict of outputs.
+  """Backbone plus the head of ``config.head``. Slices (B, S, D, 3) to a dict of outputs.
 
-  The backbone sits under ``params['backbone']`` for every task, so a pretext checkpoint's
+  The backbone sits under ``params['backbone']`` for every head, so a pretext checkpoint's
   backbone loads into a localization or classification model unchanged.
   """
 
@@ -46,7 +46,7 @@ class SliceTransformerNet(nn.Module):
     c = self.config
     features = Backbone(c.num_heads, c.compute_dtype, c.attention, c.remat, c.fused_bn,
                         name="backbone")(slices, train)
-    if c.task == "localize":
+    if c.head == "pose":
       pose = LocalizationHead(c.compute_dtype, name="localization_head")(features)
       s_t, s_r = PoseLossWeights(c.init_s_t, c.init_s_r, name="pose_loss_weights")()
       return {"pose": pose, "s_t": s_t, "s_r": s_r}
@@ -56,11 +56,13 @@ class SliceTransformerNet(nn.Module):
 
 
 def _check_slices(slices: jax.Array, config: ModelConfig) -> None:
+  """Checks slices (B, S, D, 3) or (S, D, 3) against the config, at trace time."""
   want = (config.num_slices, config.points_per_slice, 3)
-  if slices.ndim not in (3, 4) or tuple(slices.shape[-3:]) != want:
-    raise ValueError(f"slices must have shape (B, {want[0]}, {want[1]}, 3) or ({want[0]}, "
-                     f"{want[1]}, 3) for this ModelConfig (S={want[0]}, D={want[1]}); "
-                     f"got {tuple(slices.shape)}")
+  batch = (None,) if slices.ndim == 4 else ()
+  check_shape(slices, batch + want,
+              f"slices must have shape (B, {want[0]}, {want[1]}, 3) or ({want[0]}, "
+              f"{want[1]}, 3) for this ModelConfig (S={want[0]}, D={want[1]}); "
+              f"got {tuple(slices.shape)}")
 
 
 def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
@@ -105,7 +107,7 @@ def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
       else (lambda out: out)
   if not train:
     return unbatch(model.apply(variables, slices, train=False))
-  if model_config.task != "localize":
+  if model_config.head == "classification":
     if not (rngs and "dropout" in rngs):
       raise ValueError("apply(train=True) needs rngs={'dropout': key}: the classification head "
                        "uses dropout")

@@ -1,10 +1,12 @@
 """Checkpoints with Orbax: the train state, the input iterator's position and the run's
-metadata (task, model, translation statistics), together, in ``<workdir>/checkpoints/<step>``.
+metadata (task, model, translation statistics, the resolved config), together, in
+``<workdir>/checkpoints/<step>``.
 
-The iterator's position is captured when ``save`` is called, as JSON: Orbax writes in the
-background, and by then the loop has already drawn further batches. Orbax finalizes a step
-directory only once every item is written, so a run killed mid-save leaves the previous
-step as the latest.
+The iterator's position goes through Grain's Orbax handler (``grain.checkpoint``): every
+process writes its own ``data/process_<i>-of-<n>.json``, where Orbax's JSON handler writes
+from process 0 only. It is read when ``save`` is called, not later: Orbax writes in the
+background while the loop draws further batches. Orbax finalizes a step directory only once
+every item is written, so a run killed mid-save leaves the previous step as the latest.
 """
 
 from __future__ import annotations
@@ -13,10 +15,35 @@ import json
 import pathlib
 from typing import Any
 
+import grain
 import jax
 import orbax.checkpoint as ocp
 
 from slicetr_jax.training.state import TrainState
+
+# Where checkpoints before Grain's handler kept the position: Orbax's JSON item ``data``
+# (process 0's only).
+_LEGACY_POSITION = "metadata"
+
+
+class _Position:
+  """A position as Grain's handler takes it: the ``get_state()`` bytes read when ``save`` was
+  called, kept as they are (the handler would re-encode a Grain DatasetIterator's state as
+  JSON); ``set_state`` moves the iterator on restore, and the handler's ``start_prefetch`` is
+  left to the first ``next``, so iterators without one (and the prefetch thread) start as before.
+  """
+
+  def __init__(self, iterator: Any, state: bytes | None = None):
+    self._iterator, self._state = iterator, state
+
+  def get_state(self) -> bytes:
+    return self._state
+
+  def set_state(self, state: bytes) -> None:
+    self._iterator.set_state(state)
+
+  def start_prefetch(self) -> None:
+    pass
 
 
 def manager(workdir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager:
@@ -28,31 +55,51 @@ def manager(workdir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager
 
 def save(mngr: ocp.CheckpointManager, state: TrainState, data_iterator: Any,
          meta: dict[str, Any] | None = None) -> TrainState:
-  """Saves ``state``, the position of ``data_iterator`` (a Grain iterator) and ``meta`` (JSON)
-  at ``state.step``.
+  """Saves ``state``, the position of ``data_iterator`` and ``meta`` at ``state.step``.
 
-  Returns a device copy of ``state`` to train on: Orbax reads the saved buffers in the
-  background, and a train step that donates its input would overwrite them mid-write (on CPU,
-  where device buffers are host memory, that corrupts the checkpoint).
+  Args:
+    mngr: from :func:`manager`.
+    state: the train state.
+    data_iterator: a Grain DataLoader iterator or a ``prefetch.Prefetcher``: anything with
+      ``get_state() -> bytes`` (each process saves its own).
+    meta: a JSON dict, nested dicts and lists included (a config as ``ConfigDict.to_dict()``);
+      :func:`read_meta` gives it back as JSON would (tuples as lists).
+
+  Returns:
+    A device copy of ``state`` to train on: Orbax reads the saved buffers in the background,
+    and a train step that donates its input would overwrite them mid-write (on CPU, where
+    device buffers are host memory, that corrupts the checkpoint).
+
+  Raises:
+    TypeError: ``meta`` holds something JSON cannot write (here, not later in Orbax's thread).
   """
   step = int(jax.device_get(state.step))
-  position = json.loads(data_iterator.get_state())
-  mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                          data=ocp.args.JsonSave(position),
-                                          meta=ocp.args.JsonSave(meta or {})), force=True)
+  meta = json.loads(json.dumps(meta or {}))
+  position = _Position(data_iterator, data_iterator.get_state())
+  mngr.save(step, args=ocp.args.Composite(
+      state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(position),
+      meta=ocp.args.JsonSave(meta)), force=True)
   return jax.tree_util.tree_map(lambda x: x.copy(), state)
 
 
 def restore(mngr: ocp.CheckpointManager, abstract_state: TrainState, shardings: TrainState,
             data_iterator: Any, step: int | None = None) -> TrainState:
-  """Restores onto ``shardings`` (any mesh) and moves ``data_iterator`` to the saved position."""
+  """Restores onto ``shardings`` (any mesh) and moves ``data_iterator`` to the saved position
+  (``set_state(bytes)``; this process's own).
+
+  Checkpoints written before Grain's handler hold process 0's position only: they resume
+  one-process runs (on another process Grain refuses the position of another shard).
+  """
   step = mngr.latest_step() if step is None else step
-  target = jax.tree_util.tree_map(
-      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, shardings)
-  restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                                        data=ocp.args.JsonRestore()))
-  data_iterator.set_state(json.dumps(restored["data"]).encode())
-  return restored["state"]
+  target = _abstract(abstract_state, shardings)
+  legacy = mngr.directory / str(step) / "data" / _LEGACY_POSITION
+  if legacy.exists():
+    data_iterator.set_state(legacy.read_text().encode())
+    items = ocp.args.Composite(state=ocp.args.StandardRestore(target))
+  else:
+    items = ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                               data=grain.checkpoint.CheckpointRestore(_Position(data_iterator)))
+  return mngr.restore(step, args=items)["state"]
 
 
 def read_meta(mngr: ocp.CheckpointManager, step: int | None = None) -> dict[str, Any]:
@@ -92,7 +139,7 @@ def saved_shapes(source: str | pathlib.Path, step: int | None = None) -> dict[st
 def _saved_shapes(directory: pathlib.Path, step: int) -> dict[str, Any]:
   # A handler for every item, or Orbax warns about the ones it was not given.
   saved = ocp.CheckpointManager(directory, item_handlers={
-      "state": ocp.StandardCheckpointHandler(), "data": ocp.JsonCheckpointHandler(),
+      "state": ocp.StandardCheckpointHandler(), "data": grain.checkpoint.CheckpointHandler(),
       "meta": ocp.JsonCheckpointHandler()}).item_metadata(step)["state"]
   saved = getattr(saved, "tree", saved)
   return _shapes(dict(saved))

@@ -14,11 +14,14 @@ from jax.experimental import multihost_utils
 
 
 class Diverged(RuntimeError):
-  """The loss became non-finite at ``step``."""
+  """The loss became non-finite at ``step``; ``last_good`` names the checkpoint to go back to."""
 
-  def __init__(self, step: int, value: float):
-    super().__init__(f"the loss became non-finite ({value}) at step {step}")
-    self.step, self.value = step, value
+  def __init__(self, step: int, value: float, last_good: str | None = None):
+    message = f"the loss became non-finite ({value}) at step {step}"
+    if last_good is not None:
+      message += f"; stopped. The last good checkpoint is {last_good}"
+    super().__init__(message)
+    self.step, self.value, self.last_good = step, value, last_good
 
 
 def first_non_finite(steps: Iterable[int], values: Iterable[float]) -> tuple[int, float] | None:

@@ -9,6 +9,7 @@ import importlib.util
 import json
 import math
 import pathlib
+import signal
 from typing import Any, Mapping
 
 METRICS_FILE = "metrics.jsonl"
@@ -96,3 +97,20 @@ def summary(*, title: str, rows: list[tuple[str, str]], train: Mapping[str, Any]
     ev = {k[5:]: v for k, v in evaluation.items() if k.startswith("eval_")}
     lines.append(f"{'eval':<{width}}  {_line(ev, keys)}")
   return "\n".join(lines)
+
+
+def format_summary(run: Mapping[str, Any]) -> str:
+  """:func:`summary` of what ``loop.train_and_evaluate`` returns."""
+  steps = f"{run['steps']} / {run['num_steps']}" + (
+      f" (resumed at {run['resumed_at']})" if run["resumed_at"] else "")
+  if run["stopped_by"]:
+    steps += f", stopped by {signal.Signals(run['stopped_by']).name}; rerun to resume"
+  rows = [("steps", steps),
+          ("time", duration(run["seconds"]) + (f", {run['frames_per_s']:.1f} frames/s"
+                                                if run["frames_per_s"] else "")),
+          ("checkpoint", f"{run['checkpoint']} (kept: {', '.join(map(str, run['kept']))})"),
+          ("metrics", run["metrics"])]
+  if run["tensorboard"]:
+    rows.append(("tensorboard", run["tensorboard"]))
+  return summary(title=run["title"], rows=rows, train=run["train"], evaluation=run["eval"],
+                 keys=tuple(run["summary_keys"]))

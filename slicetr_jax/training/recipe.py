@@ -5,11 +5,13 @@ from :func:`base` and sets what is its own (DESIGN.md, "Training recipes").
 from __future__ import annotations
 
 import importlib.util
+import json
 import pathlib
+from typing import Any, Mapping
 
 import ml_collections
 
-from slicetr_jax import model as model_lib
+from slicetr_jax.training import mesh
 
 VARIANTS = ("paper", "tiny")
 
@@ -37,7 +39,7 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.data_dir = placeholder(str)
   # Real datasets: the folder holding the user's download (read once, when first prepared),
   # and what to do with bad input there: 'strict' stops at the first bad file, 'skip' leaves
-  # it out and counts it (slicetr_jax/data/bad_input.py).
+  # it out and counts it (slicetr_jax/data/real/bad_input.py).
   c.manual_dir = placeholder(str)
   c.bad_input = "strict"
   c.train_split = "train"
@@ -76,8 +78,9 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.num_epochs = 100
   c.num_steps = placeholder(int)  # a step budget; overrides num_epochs when set
 
-  # Mesh: data × model devices; -1 takes every device left.
-  c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
+  # Mesh: data × model devices; -1 takes every device left. rules: logical axis -> mesh axis
+  # (slicetr_jax/training/mesh.py); mesh.FSDP_RULES also splits the parameters over data.
+  c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1, rules=mesh.DEFAULT_RULES))
 
   c.log_every = 5 if tiny else 100
   c.eval_every = 150 if tiny else 5000
@@ -142,13 +145,17 @@ def resolve_argv(argv: list[str], configs_dir: str | pathlib.Path, prog: str) ->
   return out
 
 
-def model_config(config: ml_collections.ConfigDict, num_classes: int | None = None
-                 ) -> model_lib.ModelConfig:
-  """The network of a recipe: its preset, the task's head, and the config's options."""
-  overrides = dict(task=config.task, dtype=config.dtype, attention=config.attention,
-                   remat=config.remat)
-  if config.task == "classify":
-    overrides["num_classes"] = num_classes
-  if config.task == "localize":
-    overrides.update(init_s_t=config.pose_loss.init_s_t, init_s_r=config.pose_loss.init_s_r)
-  return model_lib.get_preset(config.model, **overrides)
+def to_json(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The resolved config as plain JSON values (what the checkpoint keeps)."""
+  return json.loads(config.to_json())
+
+
+def from_json(values: Mapping[str, Any]) -> ml_collections.ConfigDict:
+  """The inverse of :func:`to_json`: JSON lists back to the tuples the recipes use."""
+  def tuples(v):
+    if isinstance(v, dict):
+      return {k: tuples(x) for k, x in v.items()}
+    if isinstance(v, list):
+      return tuple(tuples(x) for x in v)
+    return v
+  return ml_collections.ConfigDict(tuples(dict(values)))

@@ -46,10 +46,12 @@ def _init_fn(model_config: model_lib.ModelConfig, tx: optax.GradientTransformati
 
 
 def state_shardings(model_config: model_lib.ModelConfig, tx: optax.GradientTransformation,
-                    mesh: Mesh) -> tuple[TrainState, TrainState]:
-  """(abstract state, shardings): shapes from ``jax.eval_shape``, shardings from the rules."""
+                    mesh: Mesh, rules: mesh_lib.Rules = mesh_lib.DEFAULT_RULES
+                    ) -> tuple[TrainState, TrainState]:
+  """(abstract state, shardings): shapes from ``jax.eval_shape``, shardings from ``rules``
+  (``config.mesh.rules``). The optimizer moments follow their parameters."""
   boxed = jax.eval_shape(_init_fn(model_config, tx), jax.random.key(0))
-  shardings = mesh_lib.tree_shardings(mesh, nn.get_partition_spec(boxed))
+  shardings = mesh_lib.tree_shardings(mesh, nn.get_partition_spec(boxed), rules)
   return nn.unbox(boxed), shardings
 
 

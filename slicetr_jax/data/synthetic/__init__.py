@@ -1,6 +1,9 @@
 """The built-in LiDAR world: a procedural town, a spinning LiDAR, drives, moving clutter.
 
-The project's default dataset, generated on the host with NumPy, needing no download.
+The project's default data, generated on the host with NumPy, needing no download. Its two
+TFDS builders live beside it: :mod:`.synthetic_town` (drives through the town, for
+localization) and :mod:`.synthetic_objects` (single objects, for classification). This package
+does not import them (see :mod:`slicetr_jax.data`).
 
 The world model:
 

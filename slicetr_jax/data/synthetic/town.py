@@ -267,8 +267,12 @@ class Town:
             "segments": len(self.streets.edges)}
 
 
-class _Builder:
-  """Collects primitives as Python lists, then packs them into structures of arrays."""
+class PrimitiveBuilder:
+  """Collects primitives as Python lists, then packs them into structures of arrays.
+
+  Each primitive's reflectivity is its material's, jittered with ``rng``. The town and the
+  ``synthetic_objects`` builder both place their primitives through it.
+  """
 
   def __init__(self, rng: np.random.Generator):
     self.rng = rng
@@ -316,14 +320,17 @@ def car_parts(x, y, yaw, length, width, height, ground_z) -> list[tuple[np.ndarr
            0.92 * width, yaw)]
 
 
-def add_car(builder: _Builder, ground: Ground, x: float, y: float, yaw: float, length: float,
-            width: float, height: float) -> None:
+def add_car(builder: PrimitiveBuilder, ground: Ground, x: float, y: float, yaw: float,
+            length: float, width: float, height: float) -> None:
+  """Adds a car (:func:`car_parts`: body and cabin boxes) standing on ``ground`` at (x, y)."""
   g = float(ground.height_at(x, y))
   for part in car_parts(x, y, yaw, length, width, height, g):
     builder.add_box(*(float(v) for v in part), Material.CAR)
 
 
-def _tree(b: _Builder, ground: Ground, x: float, y: float, scale: float = 1.0) -> None:
+def add_tree(b: PrimitiveBuilder, ground: Ground, x: float, y: float, scale: float = 1.0) -> None:
+  """Adds a tree at (x, y) on ``ground``: a trunk cylinder and an ellipsoid crown, sized by
+  ``b.rng`` times ``scale``."""
   rng = b.rng
   g = float(ground.height_at(x, y))
   r_xy = rng.uniform(1.4, 3.0) * scale
@@ -367,7 +374,7 @@ def _side_line(rect, side):
   return np.array([x0, y1]), np.array([1.0, 0.0]), np.array([0.0, -1.0]), x1 - x0
 
 
-def _building(b: _Builder, ground: Ground, cfg: TownConfig, lot, margins, median_height):
+def _building(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, lot, margins, median_height):
   rng = b.rng
   x0, y0, x1, y1 = lot
   mw, me, ms, mn = margins
@@ -399,7 +406,7 @@ def _building(b: _Builder, ground: Ground, cfg: TownConfig, lot, margins, median
               yaw, Material.BUILDING, spread=0.45)
 
 
-def _front_yard(b: _Builder, ground: Ground, lot, side, depth):
+def _front_yard(b: PrimitiveBuilder, ground: Ground, lot, side, depth):
   """Bushes or a low wall along the street side of a lot, `depth` deep."""
   rng = b.rng
   start, along, inward, length = _side_line(lot, side)
@@ -417,7 +424,7 @@ def _front_yard(b: _Builder, ground: Ground, lot, side, depth):
       b.add_ellipsoid(p[0], p[1], g + 0.6 * r, r, r, rng.uniform(0.5, 0.9), Material.VEGETATION)
 
 
-def _fill_block(b: _Builder, ground: Ground, cfg: TownConfig, rect, fronts, kind: str):
+def _fill_block(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, fronts, kind: str):
   """Buildings or park or parking lot inside `rect`; `fronts` maps sides to sidewalk widths."""
   rng = b.rng
   x0, y0, x1, y1 = rect
@@ -433,7 +440,7 @@ def _fill_block(b: _Builder, ground: Ground, cfg: TownConfig, rect, fronts, kind
       p = rng.uniform([ix0 + 2, iy0 + 2], [ix1 - 2, iy1 - 2])
       if all(np.hypot(*(p - q)) > 5 for q in placed):
         placed.append(p)
-        _tree(b, ground, p[0], p[1], scale=rng.uniform(0.9, 1.4))
+        add_tree(b, ground, p[0], p[1], scale=rng.uniform(0.9, 1.4))
       if len(placed) >= n:
         break
     return
@@ -475,13 +482,13 @@ def _fill_block(b: _Builder, ground: Ground, cfg: TownConfig, rect, fronts, kind
       for _ in range(rng.integers(1, 4) if not outskirts else rng.integers(2, 7)):
         p = rng.uniform([lx0 + 1.5, ly0 + 1.5], [max(lx0 + 1.5, lx1 - 1.5),
                                                  max(ly0 + 1.5, ly1 - 1.5)])
-        _tree(b, ground, p[0], p[1], scale=rng.uniform(0.8, 1.3))
+        add_tree(b, ground, p[0], p[1], scale=rng.uniform(0.8, 1.3))
       for side in _SIDES:
         if on_edge[side] and side in fronts and rng.random() < 0.3:
           _front_yard(b, ground, lot, side, 1.0)
 
 
-def _curb_furniture(b: _Builder, ground: Ground, cfg: TownConfig, rect, side: str,
+def _curb_furniture(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, side: str,
                     sidewalk: float, parking: bool):
   """Poles, trees and sign posts on the sidewalk along one block side; cars beside the curb."""
   rng = b.rng
@@ -509,7 +516,7 @@ def _curb_furniture(b: _Builder, ground: Ground, cfg: TownConfig, rect, side: st
       if any(abs(s - q) < 2.0 for q in poles):
         continue
       p = start + along * s + inward * offset
-      _tree(b, ground, p[0], p[1])
+      add_tree(b, ground, p[0], p[1])
   if parking:
     # Right-hand traffic: a car parked at this curb has the curb on its right, so it heads
     # along `inward` turned by +90°.
@@ -603,8 +610,8 @@ def make_town(config: TownConfig = TownConfig(), seed: int = 0) -> Town:
 
   ground = _make_ground(cfg, ground_rng)
 
-  blocks = _Builder(block_rng)
-  curbs = _Builder(curb_rng)
+  blocks = PrimitiveBuilder(block_rng)
+  curbs = PrimitiveBuilder(curb_rng)
   street_of = {"W": lambda i, j: ny + 1 + i, "E": lambda i, j: ny + 2 + i,
                "S": lambda i, j: j, "N": lambda i, j: j + 1}
   for i in range(nx):

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from slicetr_jax import geometry
 from slicetr_jax.data.synthetic.town import Town
 
 
@@ -248,5 +249,5 @@ def drive(town: Town, seed: int, num_frames: int, *, frame_rate: float = 10.0,
   pitch = -np.arctan(s_f)
   roll = np.arcsin(s_l / np.sqrt(1 + (grad ** 2).sum(1)))
   z = town.ground.height(xy) + mount_height
-  yaw = np.mod(yaw + np.pi, 2 * np.pi) - np.pi
+  yaw = geometry.wrap_angle(yaw)
   return np.stack([xy[:, 0], xy[:, 1], z, roll, pitch, yaw], axis=1)

@@ -2,7 +2,8 @@
 
 It implements the same definition as :func:`slicetr_jax.slicing.slice_frame`
 directly, one slice at a time, with no shared sort. Tests check the JAX version
-against it, and ``bench/slicing.py`` times both. Not meant for training.
+against it, and ``bench/slicing.py`` times both. Not meant for training, so it lives in
+tests/, outside the installed package.
 """
 
 from __future__ import annotations

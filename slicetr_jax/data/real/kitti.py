@@ -16,7 +16,7 @@ import pathlib
 
 import numpy as np
 
-from slicetr_jax.data.bad_input import read_text
+from slicetr_jax.data.real.bad_input import read_text
 
 PathLike = str | os.PathLike
 

@@ -1,7 +1,7 @@
 """TFDS builder ``perth_wa``: the Perth-WA LiDAR localization data of the Slice Transformer paper
 (Ibrahim et al.) as ``array_record``, read from files the user downloaded (no TensorFlow).
 
-    python -m slicetr_jax.data.perth_wa --manual_dir=DIR [--config=default] \\
+    python -m slicetr_jax.data.real.perth_wa --manual_dir=DIR [--config=default] \\
         [--data_dir=~/tensorflow_datasets] [--bad_input=skip]
     b = builders.prepare_manual(perth_wa.builder("default", data_dir), DIR)
     source = b.as_data_source()["test"]
@@ -45,14 +45,14 @@ of the first frame (lowest frame of the first split built) rounded to whole kilo
 subtracted in float64 so that float32 keeps millimeters whatever the world frame (UTM
 northings run to 6.5 million meters here); it is recorded in ``builder.info.metadata["origin"]``
 (:func:`world_origin`). ``points`` are x, y, z, intensity of each PCD
-(:mod:`slicetr_jax.data.pcd`), as stored. ``frame_id`` is the frame number, ``sequence_id`` 0
+(:mod:`slicetr_jax.data.real.pcd`), as stored. ``frame_id`` is the frame number, ``sequence_id`` 0
 for train and 1 for test (the paper names no drives).
 
 Splits: ``train`` and ``test`` (``splits`` may name one). The paper's 2,200 widespread test
 frames are not told apart (the release's way of marking them is unknown). There is no
 ``unlabeled`` split: every example must carry a pose, and frames without one are bad input.
 
-Bad input (:mod:`slicetr_jax.data.bad_input`, ``bad_input='strict'`` by default, or
+Bad input (:mod:`slicetr_jax.data.real.bad_input`, ``bad_input='strict'`` by default, or
 ``'skip'``). A missing split folder, scans folder or poses file raises FileNotFoundError naming
 it; a poses file that does not fit the config (named columns without a header, a name the
 header lacks) raises ValueError naming it. Otherwise, under 'strict' the first problem raises
@@ -76,8 +76,9 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from slicetr_jax import geometry
-from slicetr_jax.data import bad_input as bad_input_lib
-from slicetr_jax.data import builders, pcd
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input as bad_input_lib
+from slicetr_jax.data.real import pcd
 
 NAME = "perth_wa"
 SPLITS = ("train", "test")  # sequence_id = the index here
@@ -336,7 +337,7 @@ world_origin = pcd.world_origin
 
 
 def main(argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.perth_wa --manual_dir=DIR [--config=default]``."""
+  """``python -m slicetr_jax.data.real.perth_wa --manual_dir=DIR [--config=default]``."""
   return builders.manual_main(PerthWA, CONFIGS, argv)
 
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from slicetr_jax import geometry
-from slicetr_jax.data.pointmap import build_map, voxel_downsample
+from slicetr_jax.data.maps import build_map, voxel_downsample
 
 
 @settings(max_examples=40, deadline=None)

@@ -1,6 +1,7 @@
 """TFDS builder ``synthetic_town``: the built-in LiDAR world as ``array_record``, no TensorFlow.
 
-    python -m slicetr_jax.data.synthetic_town --config=tiny [--data_dir=~/tensorflow_datasets]
+    python -m slicetr_jax.data.synthetic.synthetic_town --config=tiny \\
+        [--data_dir=~/tensorflow_datasets]
     source = tfds.data_source("synthetic_town/tiny", data_dir=...)["train"]
 
 Splits, modelled on Perth-WA:
@@ -32,7 +33,7 @@ from typing import Iterator
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import builders, pointmap, synthetic
+from slicetr_jax.data import builders, maps, synthetic
 
 MAP_FILE = "map.npy"
 _SEED_BASE = {"train": 1000, "test_far": 2000, "unlabeled": 3000}
@@ -151,7 +152,7 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
               map_path: pathlib.Path | None = None) -> Iterator[tuple[str, dict]]:
     spec = self.builder_config.spec
     sensor = spec.sensor_config
-    world_map = pointmap.MapBuilder(spec.map_voxel, chunk_frames=32) if map_path else None
+    world_map = maps.MapBuilder(spec.map_voxel, chunk_frames=32) if map_path else None
     for session, region, num_frames in drives:
       sequence_id = _SEED_BASE[drive_kind] + session
       poses = synthetic.drive(town, seed=sequence_id, num_frames=num_frames,
@@ -192,8 +193,8 @@ def load_map(data_dir: str | os.PathLike, config: str | SyntheticTownConfig = "t
   path = pathlib.Path(builder(config, data_dir).data_dir) / MAP_FILE
   if not path.exists():
     name = config if isinstance(config, str) else config.name
-    raise FileNotFoundError(f"no map at {path}: prepare synthetic_town/{name} first "
-                            f"(python -m slicetr_jax.data.synthetic_town --config={name})")
+    raise FileNotFoundError(f"no map at {path}: prepare synthetic_town/{name} first (python -m "
+                            f"slicetr_jax.data.synthetic.synthetic_town --config={name})")
   return np.load(path)
 
 

@@ -1,4 +1,8 @@
-"""Where real data lives: ``$SLICETR_DATA_DIR``, else ``../shared/data`` beside the checkout."""
+"""Where real data lives: ``$SLICETR_DATA_DIR``, else ``../shared/data`` beside the checkout.
+
+A tests/ helper, not part of the package: the tests import it directly (tests/ is on their
+path), and bench/ scripts put tests/ on ``sys.path`` first.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import os
 import pathlib
 
 ENV_VAR = "SLICETR_DATA_DIR"
-_CHECKOUT = pathlib.Path(__file__).resolve().parents[2]
+_CHECKOUT = pathlib.Path(__file__).resolve().parents[1]  # tests/ -> the checkout
 
 
 def data_dir() -> pathlib.Path:

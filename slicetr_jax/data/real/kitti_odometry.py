@@ -1,6 +1,6 @@
 """TFDS builder ``kitti_odometry``: the KITTI odometry benchmark's Velodyne scans with poses.
 
-    python -m slicetr_jax.data.kitti_odometry --manual_dir=DIR --config=default \\
+    python -m slicetr_jax.data.real.kitti_odometry --manual_dir=DIR --config=default \\
         [--data_dir=~/tensorflow_datasets] [--bad_input=skip]
     source = tfds.data_source("kitti_odometry/default", data_dir=...)["train"]
 
@@ -33,7 +33,7 @@ Splits come from the config (:class:`KittiOdometryConfig`): ``default`` has ``tr
 and ``test`` = 08-10; ``per_sequence`` one split ``seq_XX`` per sequence 00-10; ``seq00`` a single
 ``train`` = 00 (the shared test fixture). A custom config maps any split names to sequences.
 
-Bad input (:mod:`slicetr_jax.data.bad_input`; policy ``'strict'`` by default, or ``'skip'``):
+Bad input (:mod:`slicetr_jax.data.real.bad_input`; policy ``'strict'`` by default, or ``'skip'``):
 
 - ``truncated_scan``: a .bin whose size is not a multiple of 16 bytes; the frame is left out.
 - ``unreadable_scan``: a .bin the OS cannot read; the frame is left out.
@@ -45,7 +45,7 @@ Bad input (:mod:`slicetr_jax.data.bad_input`; policy ``'strict'`` by default, or
 - ``bad_scan_name``, ``duplicate_scan``: a .bin whose name is not a frame number, or a second
   .bin of the same frame number (``1.bin`` beside ``000001.bin``); left out.
 
-Strict raises :class:`~slicetr_jax.data.bad_input.BadInputError` at the first problem,
+Strict raises :class:`~slicetr_jax.data.real.bad_input.BadInputError` at the first problem,
 naming the file; skip leaves the input out and writes the tally to ``bad_input.json`` beside
 the records. Not bad input but errors under both policies: a missing sequence, velodyne
 folder, calib.txt or poses file (FileNotFoundError naming it), and an unparseable poses or
@@ -66,8 +66,9 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from slicetr_jax import geometry
-from slicetr_jax.data import bad_input as bad_input_lib
-from slicetr_jax.data import builders, kitti
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input as bad_input_lib
+from slicetr_jax.data.real import kitti
 
 DEFAULT_CONFIG = "default"
 # Sequences whose ground-truth poses KITTI publishes; 11-21 are the hidden test set.
@@ -316,7 +317,7 @@ def builder(config: str | KittiOdometryConfig = DEFAULT_CONFIG,
 
 
 def main(argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.kitti_odometry --manual_dir=DIR [--config=...]``."""
+  """``python -m slicetr_jax.data.real.kitti_odometry --manual_dir=DIR [--config=...]``."""
   return builders.manual_main(KittiOdometry, CONFIGS, argv)
 
 

@@ -11,7 +11,7 @@ drivers write 0-1 or 0-255); a file with none of them gets intensity 0.
 
 A file that cannot be parsed (garbage bytes, a header pypcd4 rejects, fewer points than the
 header declares, no x/y/z) raises ``ValueError`` naming it. :func:`read_checked` turns that
-into the bad-input policy of :mod:`slicetr_jax.data.bad_input` (kind ``'unreadable_pcd'``) and
+into the bad-input policy of :mod:`slicetr_jax.data.real.bad_input` (kind ``'unreadable_pcd'``) and
 also handles rows holding NaN (kind ``'nan_rows'``), for the real-data builders.
 
 The PCD localization builders (``apollo_southbay``, ``perth_wa``) share the rest: a folder of
@@ -32,7 +32,7 @@ import numpy as np
 from pypcd4 import Encoding, PointCloud
 
 from slicetr_jax import geometry
-from slicetr_jax.data import bad_input
+from slicetr_jax.data.real import bad_input
 
 PathLike = str | os.PathLike
 

@@ -1,6 +1,6 @@
 """TFDS builder ``modelnet40``: ModelNet40 CAD objects, 2048 points each, for classification.
 
-    python -m slicetr_jax.data.modelnet40 --manual_dir=DIR [--data_dir=...] [--bad_input=skip]
+    python -m slicetr_jax.data.real.modelnet40 --manual_dir=DIR [--data_dir=...] [--bad_input=skip]
     builders.prepare_manual(modelnet40.builder(), DIR)
     source = tfds.data_source("modelnet40/default", data_dir=...)["train"]
 
@@ -29,7 +29,7 @@ Classes: the ``label`` ClassLabel's names are the config's ``class_names``, by d
 and stops with an error naming its first differing line, since every label would otherwise be
 misnamed.
 
-Conversion (:mod:`~slicetr_jax.data.h5_objects`): ``points`` (2048, 4) float32 x, y, z,
+Conversion (:mod:`~slicetr_jax.data.real.h5_objects`): ``points`` (2048, 4) float32 x, y, z,
 intensity 0. The release is taken to be y-up (PointNet's augmentation rotates about y as the
 up axis), and the project slices objects about z, so with ``up_axis='y'`` (the default) points
 are rotated by +90 degrees about x, (x, y, z) -> (x, -z, y). This is an assumption: a custom
@@ -57,8 +57,9 @@ from absl import logging
 import tensorflow_datasets as tfds
 
 # Aliased: the builders' `bad_input` argument (the policy) would hide the module's name.
-from slicetr_jax.data import bad_input as bad_input_lib
-from slicetr_jax.data import builders, h5_objects
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input as bad_input_lib
+from slicetr_jax.data.real import h5_objects
 
 FOLDER = "modelnet40_ply_hdf5_2048"
 SPLITS = ("train", "test")
@@ -195,7 +196,7 @@ def builder(config: str | ModelNet40Config = "default", data_dir: str | os.PathL
 
 
 def main(argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.modelnet40 --manual_dir=DIR [--config=...]``."""
+  """``python -m slicetr_jax.data.real.modelnet40 --manual_dir=DIR [--config=...]``."""
   return builders.manual_main(ModelNet40, CONFIGS, argv)
 
 

@@ -1,6 +1,7 @@
-"""What the HDF5 object-classification builders share (:mod:`~slicetr_jax.data.modelnet40`,
-:mod:`~slicetr_jax.data.scanobjectnn`): their configs' checks, reading the h5 files under the
-bad-input policy, the up-axis conversion, and the split generators.
+"""What the HDF5 object-classification builders share
+(:mod:`~slicetr_jax.data.real.modelnet40`, :mod:`~slicetr_jax.data.real.scanobjectnn`): their
+configs' checks, reading the h5 files under the bad-input policy, the up-axis conversion, and
+the split generators.
 
 Both releases store one split as one or more h5 files, each holding
 
@@ -21,7 +22,7 @@ ids still match the release's rows; a file left out whole counts as 0 rows, sinc
 not always known (an unreadable file), and only then do later ids shift (``bad_input.json``
 names the file).
 
-Bad input (:mod:`~slicetr_jax.data.bad_input`; ``where`` is the file, or
+Bad input (:mod:`~slicetr_jax.data.real.bad_input`; ``where`` is the file, or
 ``"<file>: object <row>"``):
 
 =================  ==============================================  =============================
@@ -49,7 +50,8 @@ from typing import Iterable, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
-from slicetr_jax.data import bad_input, builders
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input
 
 UP_AXES = ("y", "z")
 

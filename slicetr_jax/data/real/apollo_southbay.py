@@ -1,7 +1,7 @@
 """TFDS builder ``apollo_southbay``: Baidu's Apollo-SouthBay LiDAR localization data (L3-Net,
 CVPR 2019) as ``array_record``, read from files the user downloaded (no TensorFlow).
 
-    python -m slicetr_jax.data.apollo_southbay --manual_dir=DIR --config=ColumbiaPark \\
+    python -m slicetr_jax.data.real.apollo_southbay --manual_dir=DIR --config=ColumbiaPark \\
         [--data_dir=~/tensorflow_datasets] [--bad_input=skip]
     b = builders.prepare_manual(apollo_southbay.builder("ColumbiaPark", data_dir), DIR)
     source = b.as_data_source()["train"]
@@ -24,7 +24,7 @@ Under a route's kind folder sit its sessions: every folder (at most 3 levels dow
 
 What is read and how it is converted:
 
-- ``points``: x, y, z and intensity of each PCD (:mod:`slicetr_jax.data.pcd`), in the LiDAR
+- ``points``: x, y, z and intensity of each PCD (:mod:`slicetr_jax.data.real.pcd`), in the LiDAR
   frame as stored; intensity as stored, not rescaled (its range is the sensor driver's; it was
   not checked on the release).
 - A pose line is the LiDAR's pose in the world: translation (x, y, z) meters and the unit
@@ -53,7 +53,7 @@ unseen area), so its config has ``test`` only and ``all`` trains on the other fi
 MapData (the mapping drives) is not read by default; a custom config with
 ``splits=("train", "test", "map")`` adds it as a ``map`` split.
 
-Bad input (:mod:`slicetr_jax.data.bad_input`, policy ``bad_input='strict'`` by default, or
+Bad input (:mod:`slicetr_jax.data.real.bad_input`, policy ``bad_input='strict'`` by default, or
 ``'skip'``): a missing route, kind folder, ``pcds/`` or ``poses/gt_poses.txt`` always raises
 FileNotFoundError naming the path. Otherwise, under 'strict' the first problem raises naming
 the file (and line); under 'skip' it is left out and counted in ``bad_input.json`` beside the
@@ -85,8 +85,9 @@ from typing import Sequence
 import numpy as np
 import tensorflow_datasets as tfds
 
-from slicetr_jax.data import bad_input as bad_input_lib
-from slicetr_jax.data import builders, pcd
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input as bad_input_lib
+from slicetr_jax.data.real import pcd
 
 NAME = "apollo_southbay"
 # The release's route folders, in sequence_id order.
@@ -352,7 +353,7 @@ world_origin = pcd.world_origin
 
 
 def main(argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.apollo_southbay --manual_dir=DIR --config=NAME``."""
+  """``python -m slicetr_jax.data.real.apollo_southbay --manual_dir=DIR --config=NAME``."""
   return builders.manual_main(ApolloSouthBay, CONFIGS, argv)
 
 

@@ -1,6 +1,7 @@
 """TFDS builder ``synthetic_objects``: partial LiDAR scans of single objects, for classification.
 
-    python -m slicetr_jax.data.synthetic_objects --config=tiny [--data_dir=~/tensorflow_datasets]
+    python -m slicetr_jax.data.synthetic.synthetic_objects --config=tiny \\
+        [--data_dir=~/tensorflow_datasets]
     source = tfds.data_source("synthetic_objects/tiny", data_dir=...)["train"]
 
 Modelled on ScanObjectNN (its ``OBJ_ONLY`` variant): real-world scans of single objects, partial
@@ -152,7 +153,7 @@ CONFIGS = {
 # ranges the town uses for the same thing (town.py, dynamic.py).
 
 
-def _car(b: town_lib._Builder) -> None:
+def _car(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   van = rng.random() < 0.1  # as in the town's parking lanes
   length = rng.uniform(5.5, 7.0) if van else rng.uniform(3.9, 4.9)
@@ -161,18 +162,18 @@ def _car(b: town_lib._Builder) -> None:
   town_lib.add_car(b, _FLAT, 0.0, 0.0, rng.uniform(0, 2 * math.pi), length, width, height)
 
 
-def _pedestrian(b: town_lib._Builder) -> None:
+def _pedestrian(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   b.add_cylinder(0.0, 0.0, rng.uniform(0.22, 0.32), -0.1, rng.uniform(1.5, 1.9),
                  Material.PEDESTRIAN)
 
 
-def _light_pole(b: town_lib._Builder) -> None:
+def _light_pole(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   b.add_cylinder(0.0, 0.0, rng.uniform(0.08, 0.15), -0.3, rng.uniform(6.0, 9.0), Material.POLE)
 
 
-def _traffic_sign(b: town_lib._Builder) -> None:
+def _traffic_sign(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   top = rng.uniform(2.3, 3.0)
   b.add_cylinder(0.0, 0.0, 0.04, -0.3, top, Material.POLE)
@@ -180,24 +181,24 @@ def _traffic_sign(b: town_lib._Builder) -> None:
             Material.SIGN, spread=0.1)
 
 
-def _tree(b: town_lib._Builder) -> None:
-  town_lib._tree(b, _FLAT, 0.0, 0.0, scale=b.rng.uniform(0.8, 1.4))  # park trees' scales
+def _tree(b: town_lib.PrimitiveBuilder) -> None:
+  town_lib.add_tree(b, _FLAT, 0.0, 0.0, scale=b.rng.uniform(0.8, 1.4))  # park trees' scales
 
 
-def _bush(b: town_lib._Builder) -> None:
+def _bush(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   r = rng.uniform(0.5, 1.0)
   b.add_ellipsoid(0.0, 0.0, 0.6 * r, r, r * rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.9),
                   Material.VEGETATION)
 
 
-def _wall(b: town_lib._Builder) -> None:
+def _wall(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   b.add_box(0.0, 0.0, -0.3, rng.uniform(0.8, 1.8), rng.uniform(4.0, 15.0), 0.3,
             rng.uniform(0, 2 * math.pi), Material.WALL)
 
 
-def _building(b: town_lib._Builder) -> None:
+def _building(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   # Lot-sized but not block-sized, so that one view still shows a good part of it.
   length, width, height = rng.uniform(8.0, 20.0), rng.uniform(6.0, 16.0), rng.uniform(4.0, 20.0)
@@ -234,7 +235,7 @@ def make_object(label: int | str, rng: np.random.Generator) -> synthetic.Town:
     label = CLASSES.index(label)
   if not _is_int(label) or not 0 <= label < NUM_CLASSES:
     raise ValueError(f"label must be in [0, {NUM_CLASSES}), got {label!r}")
-  b = town_lib._Builder(rng)
+  b = town_lib.PrimitiveBuilder(rng)
   _BUILDERS[label](b)
   boxes, cylinders, ellipsoids = b.pack()
   radius = max(float(np.max(np.hypot(*xy.T) + r, initial=0.0))

@@ -1,6 +1,7 @@
 """TFDS builder ``scanobjectnn``: ScanObjectNN real-world object scans, for classification.
 
-    python -m slicetr_jax.data.scanobjectnn --manual_dir=DIR [--config=pb_t50_rs] [--bad_input=skip]
+    python -m slicetr_jax.data.real.scanobjectnn --manual_dir=DIR [--config=pb_t50_rs] \\
+        [--bad_input=skip]
     builders.prepare_manual(scanobjectnn.builder("pb_t50_rs"), DIR)
     source = tfds.data_source("scanobjectnn/pb_t50_rs", data_dir=...)["train"]
 
@@ -31,7 +32,7 @@ files carry no names; this is the order that code using the release commonly giv
 far as we know, that of the paper's per-class tables), not read from the files. A custom
 :class:`ScanObjectNNConfig` may set other ``class_names``.
 
-Conversion (:mod:`~slicetr_jax.data.h5_objects`): ``points`` (2048, 4) float32 x, y, z,
+Conversion (:mod:`~slicetr_jax.data.real.h5_objects`): ``points`` (2048, 4) float32 x, y, z,
 intensity 0 (the release has no intensity). The release is taken to be y-up, like ModelNet40's
 HDF5 release, and the project slices objects about z, so with ``up_axis='y'`` (the default)
 points are rotated by +90 degrees about x, (x, y, z) -> (x, -z, y). This is an assumption: a
@@ -58,8 +59,9 @@ from typing import Sequence
 import tensorflow_datasets as tfds
 
 # Aliased: the builders' `bad_input` argument (the policy) would hide the module's name.
-from slicetr_jax.data import bad_input as bad_input_lib
-from slicetr_jax.data import builders, h5_objects
+from slicetr_jax.data import builders
+from slicetr_jax.data.real import bad_input as bad_input_lib
+from slicetr_jax.data.real import h5_objects
 
 H5_FOLDER = "h5_files"
 SPLITS = ("train", "test")
@@ -163,7 +165,7 @@ def builder(config: str | ScanObjectNNConfig = "pb_t50_rs",
 
 
 def main(argv: list[str]) -> int:
-  """``python -m slicetr_jax.data.scanobjectnn --manual_dir=DIR [--config=...]``."""
+  """``python -m slicetr_jax.data.real.scanobjectnn --manual_dir=DIR [--config=...]``."""
   return builders.manual_main(ScanObjectNN, CONFIGS, argv)
 
 

@@ -1,0 +1,349 @@
+"""``train_and_evaluate(config, workdir)``: one run of any task, as a function.
+
+``train.py`` is a flag-parsing shell around it; tests, notebooks and ``bench/`` call it (or
+:func:`build`, the same steps without the loop) directly. The sections follow the run: mesh,
+data, model, steps, loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import pathlib
+import sys
+import time
+from typing import Any, Callable, Iterator, Mapping
+
+import jax
+import ml_collections
+import numpy as np
+import optax
+import tqdm
+
+from slicetr_jax import tasks as tasks_lib
+from slicetr_jax.data import datasets, pipeline
+from slicetr_jax.slicing import SliceConfig
+from slicetr_jax.training import (checkpoint, interrupts, mesh as mesh_lib, monitor, optim,
+                                  prefetch, recipe, state as state_lib)
+from slicetr_jax.training.state import TrainState
+
+
+class ConfigError(ValueError):
+  """A mistake in a run's config or inputs that the user can fix; the message says which."""
+
+
+@dataclasses.dataclass
+class Run:
+  """Everything :func:`build` sets up for a run, before its loop.
+
+  Attributes:
+    task: the job (``slicetr_jax.tasks``).
+    mesh, rules, batch_sharding: where arrays live.
+    model_config, slice_config: the network and its slicing.
+    tx: the optimizer.
+    state: the train state (fresh, fine-tuned from ``init_from``, or restored).
+    meta: what the checkpoints keep beside the state (task, model, config, statistics).
+    train_fn: the train step with its arguments bound, not jitted.
+    train_step: ``(state, batch) -> (state, metrics)``, jitted, the state donated.
+    eval_step: ``(state, batch, key) -> metrics``, jitted.
+    batches: the prefetching iterator of global training batches (None without data).
+    eval_batches: a function returning a fresh iterator of local eval batches.
+    num_steps, steps_per_epoch: the budget.
+    ckpt: the checkpoint manager; resumed_at: the step restored, or None.
+  """
+
+  task: tasks_lib.Task
+  mesh: jax.sharding.Mesh
+  rules: mesh_lib.Rules
+  batch_sharding: jax.sharding.NamedSharding
+  model_config: Any
+  slice_config: SliceConfig
+  tx: optax.GradientTransformation
+  state: TrainState
+  meta: dict[str, Any]
+  train_fn: functools.partial
+  train_step: Callable
+  eval_step: Callable
+  batches: Any
+  eval_batches: Callable[[], Iterator[dict[str, np.ndarray]]]
+  num_steps: int
+  steps_per_epoch: int
+  ckpt: Any
+  resumed_at: int | None
+
+
+def _loader(config, source, batch_size: int, seed: int, epochs: int | None, shuffle: bool = True):
+  return pipeline.make_loader(source, pipeline.PipelineConfig(
+      batch_size=batch_size // jax.process_count(), max_points=config.max_points, seed=seed,
+      num_epochs=epochs, shuffle=shuffle))
+
+
+def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig,
+                   tx: optax.GradientTransformation, meta: Mapping[str, Any],
+                   config: ml_collections.ConfigDict, shardings: TrainState,
+                   batch_sharding: jax.sharding.Sharding, donate: bool = True
+                   ) -> tuple[functools.partial, Callable, Callable]:
+  """(train step with its arguments bound, the same jitted, eval step jitted) of ``task``, with
+  the run's shardings.
+
+  The train step donates its state (unless ``donate`` is False) and returns metrics averaged
+  over the global batch.
+  """
+  args = dict(model_config=model_config, slice_config=slice_config, **task.step_args(meta))
+  train = functools.partial(task.train_step, tx=tx, **args, **task.train_args(config))
+  train_step = jax.jit(train, in_shardings=(shardings, batch_sharding),
+                       out_shardings=(shardings, None), donate_argnums=0 if donate else ())
+  eval_step = jax.jit(functools.partial(task.eval_step, **args),
+                      in_shardings=(shardings, batch_sharding, None))
+  return train, train_step, eval_step
+
+
+def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None, *,
+          show: bool = True, donate: bool = True, meta: Mapping[str, Any] | None = None,
+          steps_per_epoch: int = 1, model_overrides: Mapping[str, Any] | None = None) -> Run:
+  """Sets up a run: mesh, data, model, optimizer, state (restored from ``workdir`` when it holds
+  a checkpoint) and the jitted steps.
+
+  Args:
+    config: a resolved recipe (``configs/*.py`` with its overrides).
+    workdir: where checkpoints go; None builds a run with no checkpoints (``bench/``).
+    show: progress bars for the one-off work (translation statistics).
+    donate: the train step donates its state.
+    meta: None opens the dataset. Given, the run has no input pipeline (``bench/`` feeds its
+      own batches) and this is the task's meta from the data (``num_classes``, translation
+      statistics).
+    steps_per_epoch: without a dataset, the epoch length of the learning-rate schedule.
+    model_overrides: ``ModelConfig`` fields set after the recipe's (benchmarks, ablations).
+
+  Raises:
+    ConfigError: a mistake the user can fix (sizes, dataset, split, init_from, workdir).
+  """
+  task = tasks_lib.get(config.task)
+  is_lead = jax.process_index() == 0
+
+  # --- Mesh -----------------------------------------------------------------------------------
+  try:
+    rules = mesh_lib.check_rules(config.mesh.rules)
+    mesh = mesh_lib.make_mesh(config.mesh.data, config.mesh.model)
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
+  for name in ("batch_size", "eval_batch_size"):
+    size = config[name]
+    if size < 1 or size % mesh.shape["data"] or size % jax.process_count():
+      raise ConfigError(f"{name}={size} must be a positive multiple of the "
+                        f"{mesh.shape['data']} data shards and {jax.process_count()} processes")
+  batch_sharding = mesh_lib.batch_sharding(mesh, rules)
+
+  # --- Data -----------------------------------------------------------------------------------
+  data = meta is None
+  if data:
+    try:
+      builder = datasets.prepare(config.dataset, config.data_dir, config.manual_dir,
+                                 config.bad_input)
+      train_source = datasets.open_split(builder, config.train_split)
+      eval_source = datasets.open_split(builder, config.eval_split)
+    except (ValueError, FileNotFoundError) as e:
+      raise ConfigError(str(e)) from None
+    info = builder.info
+    for name in task.features:
+      if name not in info.features:
+        raise ConfigError(f"task {task.name!r} needs a {name!r} feature; {config.dataset} has "
+                          f"{', '.join(info.features)}")
+    dataset_meta = task.dataset_meta(info)
+    steps_per_epoch = len(train_source) // config.batch_size
+    if steps_per_epoch == 0:
+      raise ConfigError(f"batch_size={config.batch_size} is larger than the {len(train_source)} "
+                        f"examples of {config.dataset}:{config.train_split}")
+  else:
+    train_source = eval_source = None
+    dataset_meta = dict(meta)
+  num_steps = config.num_steps or config.num_epochs * steps_per_epoch
+
+  # --- Model ----------------------------------------------------------------------------------
+  slice_config = SliceConfig(**config.slicing)
+  try:
+    model_config = task.model_config(config, dataset_meta).replace(**(model_overrides or {}))
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
+  if model_config.points_per_slice != slice_config.points_per_slice:
+    raise ConfigError(f"slicing.points_per_slice={slice_config.points_per_slice} must equal the "
+                      f"{config.model!r} preset's D={model_config.points_per_slice}")
+
+  # --- Optimizer and state --------------------------------------------------------------------
+  try:
+    tx = optim.make_optimizer(config.optimizer, steps_per_epoch)
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
+  abstract_state, shardings = state_lib.state_shardings(model_config, tx, mesh, rules)
+  batches = None
+  if data:
+    # Global device batches, built on a thread `config.prefetch` steps ahead of the loop.
+    batches = prefetch.Prefetcher(
+        iter(_loader(config, train_source, config.batch_size, config.seed, None)),
+        lambda b: mesh_lib.global_batch(b, batch_sharding, task.batch_keys), depth=config.prefetch)
+  ckpt, resumed_at = None, None
+  if workdir is not None:
+    workdir = pathlib.Path(workdir).expanduser()
+    if workdir.exists() and not workdir.is_dir():
+      raise ConfigError(f"--workdir={workdir} is a file, not a directory")
+    ckpt = checkpoint.manager(workdir, keep=config.keep_checkpoints)
+    resumed_at = ckpt.latest_step()
+  if resumed_at is not None:
+    meta = {**dataset_meta, **checkpoint.read_meta(ckpt)}
+    if (meta.get("task"), meta.get("model")) != (task.name, config.model):
+      raise ConfigError(f"{workdir} holds a {meta.get('task')} run of model "
+                        f"{meta.get('model')!r}, not {task.name} of {config.model!r}; use another "
+                        "--workdir (or --config.init_from to fine-tune from it)")
+    state = checkpoint.restore(ckpt, abstract_state, shardings, batches)
+    if is_lead:
+      print(f"resumed from {ckpt.directory} at step {resumed_at}", file=sys.stderr)
+  else:
+    state = state_lib.create(model_config, tx, shardings, jax.random.key(config.seed))
+    meta = {"task": task.name, "dataset": config.dataset, "model": config.model, **dataset_meta}
+    if config.init_from:
+      try:
+        params, batch_stats, step = checkpoint.load_backbone(config.init_from, abstract_state,
+                                                             shardings)
+      except (FileNotFoundError, ValueError) as e:
+        raise ConfigError(str(e)) from None
+      state = state_lib.with_backbone(state, params, batch_stats)
+      meta["init_from"] = f"{pathlib.Path(config.init_from).expanduser().resolve()} @ {step}"
+      if is_lead:
+        print(f"backbone from {meta['init_from']}; heads fresh", file=sys.stderr)
+    if train_source is not None:
+      meta.update(task.fit_meta(train_source, show and is_lead))
+  meta["config"] = recipe.to_json(config)  # the config of the latest save: eval.py reads it
+
+  # --- Steps ----------------------------------------------------------------------------------
+  try:
+    train_fn, train_step, eval_step = step_functions(task, model_config, slice_config, tx, meta, config,
+                                           shardings, batch_sharding, donate)
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
+  eval_batches = ((lambda: iter(_loader(config, eval_source, config.eval_batch_size, 0, 1,
+                                        shuffle=False)))
+                  if eval_source is not None else (lambda: iter(())))
+  return Run(task=task, mesh=mesh, rules=rules, batch_sharding=batch_sharding,
+             model_config=model_config, slice_config=slice_config, tx=tx, state=state, meta=meta,
+             train_fn=train_fn, train_step=train_step, eval_step=eval_step, batches=batches,
+             eval_batches=eval_batches, num_steps=num_steps, steps_per_epoch=steps_per_epoch,
+             ckpt=ckpt, resumed_at=resumed_at)
+
+
+def evaluate_during_training(run: Run, state: TrainState, max_batches: int) -> dict[str, float]:
+  """Mean eval metrics (``eval_`` keys) over the eval split, or its first ``max_batches``."""
+  sums, batches = {}, 0
+  for i, batch in enumerate(run.eval_batches()):
+    if i == max_batches:
+      break
+    metrics = jax.device_get(run.eval_step(
+        state, mesh_lib.global_batch(batch, run.batch_sharding, run.task.batch_keys),
+        jax.random.fold_in(jax.random.key(0), i)))
+    for k, v in metrics.items():
+      sums[k] = sums.get(k, 0.0) + np.asarray(v, np.float64)
+    batches += 1
+  return run.task.reduce_eval(sums, batches) if batches else {}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path
+                       ) -> dict[str, Any]:
+  """Trains ``config``'s task in ``workdir``, resuming from its latest checkpoint.
+
+  Writes ``<workdir>/metrics.jsonl`` (one JSON line per logged step), TensorBoard events and
+  checkpoints (the state, the input position and the meta, resolved config included); shows a
+  progress bar on the lead process. SIGINT / SIGTERM save a checkpoint and end the run early.
+
+  Returns:
+    The summary: ``steps`` (done), ``num_steps``, ``resumed_at``, ``stopped_by`` (a signal
+    number or None), ``seconds``, ``frames_per_s`` (median over the logged windows, or None),
+    ``train`` and ``eval`` (the last logged metrics), ``checkpoint`` (latest step directory),
+    ``kept`` (saved steps), ``metrics`` (the JSONL path), ``tensorboard`` (a path or None),
+    ``title`` and ``summary_keys``.
+
+  Raises:
+    ConfigError: a mistake the user can fix.
+    interrupts.Diverged: the loss became non-finite; its message names the last good
+      checkpoint. Nothing was saved past it.
+  """
+  started = time.perf_counter()
+  workdir = pathlib.Path(workdir).expanduser()
+  run = build(config, workdir)
+  task, ckpt, batches, num_steps = run.task, run.ckpt, run.batches, run.num_steps
+  is_lead = jax.process_index() == 0
+  state = run.state
+
+  # --- Loop -----------------------------------------------------------------------------------
+  writer = monitor.MetricWriter(workdir, enabled=is_lead, tensorboard=config.tensorboard)
+  first = int(jax.device_get(state.step))
+  bar = tqdm.tqdm(total=num_steps, initial=first, disable=not is_lead, unit="step",
+                  desc=f"{task.name} {config.variant}")
+  window, unchecked, timed, tick = [], [], 0, time.perf_counter()
+  last_train, last_eval, frames_per_s, stopped_by = {}, {}, [], None
+
+  def check_finite():
+    bad = interrupts.first_non_finite(*zip(*jax.device_get(unchecked))) if unchecked else None
+    unchecked.clear()
+    if bad:
+      raise interrupts.Diverged(*bad)
+
+  try:
+    with mesh_lib.activate(run.mesh, run.rules), interrupts.StopRequest() as stop:
+      for step in range(first + 1, num_steps + 1):
+        state, metrics = run.train_step(state, next(batches))
+        window.append(metrics)
+        unchecked.append((step, metrics["loss"]))
+        if step == first + 1:  # frames/s leaves out compilation
+          jax.block_until_ready(metrics)
+          tick = time.perf_counter()
+        else:
+          timed += 1
+        bar.update(1)
+        record = {}
+        if step % config.log_every == 0 or step == num_steps:
+          check_finite()
+          last_train = {k: float(np.mean(jax.device_get([m[k] for m in window])))
+                        for k in window[0]}
+          if timed:
+            last_train["frames_per_s"] = timed * config.batch_size / (time.perf_counter() - tick)
+            frames_per_s.append(last_train["frames_per_s"])
+          window, timed, tick = [], 0, time.perf_counter()
+          bar.set_postfix({short: f"{last_train[k]:.3g}" for k, short in task.shown.items()
+                           if k in last_train})
+          record.update(last_train)
+        paused = time.perf_counter()  # frames/s counts training only
+        if step % config.eval_every == 0 or step == num_steps:
+          last_eval = evaluate_during_training(run, state, config.eval_batches)
+          record.update(last_eval)
+        signum = stop.agreed() if (jax.process_count() == 1 or step % config.log_every == 0) \
+            else None
+        if step % config.checkpoint_every == 0 or step == num_steps or signum:
+          check_finite()  # never checkpoint a diverged state
+          state = checkpoint.save(ckpt, state, batches, run.meta)
+        tick += time.perf_counter() - paused
+        writer.write(step, record)
+        if signum:
+          stopped_by = signum
+          break
+  except interrupts.Diverged as e:
+    ckpt.wait_until_finished()
+    bar.close()
+    last_good = ckpt.latest_step()
+    raise interrupts.Diverged(e.step, e.value, last_good=(
+        f"step {last_good} in {ckpt.directory}" if last_good is not None
+        else "none (no checkpoint was written yet)")) from None
+  finally:
+    batches.close()
+    writer.close()
+  bar.close()
+  ckpt.wait_until_finished()
+
+  latest = ckpt.latest_step()
+  return {"title": f"{task.name} ({config.variant})", "steps": int(jax.device_get(state.step)),
+          "num_steps": num_steps, "resumed_at": run.resumed_at, "stopped_by": stopped_by,
+          "seconds": time.perf_counter() - started,
+          "frames_per_s": float(np.median(frames_per_s)) if frames_per_s else None,
+          "train": last_train, "eval": last_eval,
+          "checkpoint": str(ckpt.directory / str(latest)) if latest is not None else None,
+          "kept": list(ckpt.all_steps()), "metrics": str(writer.path),
+          "tensorboard": str(writer.tensorboard_dir) if writer.tensorboard_dir else None,
+          "summary_keys": task.summary_keys}
