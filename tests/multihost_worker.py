@@ -16,10 +16,10 @@ import jax
 import numpy as np
 import optax
 
-from slicetr_jax import model
+from slicetr_jax import model, tasks
 from slicetr_jax.slicing import SliceConfig
 from slicetr_jax.training import (checkpoint, distributed, mesh as mesh_lib, prefetch,
-                                  state as state_lib, steps)
+                                  state as state_lib)
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--coordinator")
@@ -39,8 +39,9 @@ mesh = mesh_lib.make_mesh()  # data over every process's devices
 abstract_state, shardings = state_lib.state_shardings(config, tx, mesh)
 state = state_lib.create(config, tx, shardings, jax.random.key(0))
 sharding = mesh_lib.batch_sharding(mesh)
-step = steps.jit_train_step(lambda s, b: steps.pretext_train_step(
-    s, b, model_config=config, slice_config=slicing, tx=tx), shardings, sharding)
+step = jax.jit(lambda s, b: tasks.get("pretext").train_step(
+    s, b, model_config=config, slice_config=slicing, tx=tx),
+    in_shardings=(shardings, sharding), out_shardings=(shardings, None), donate_argnums=0)
 losses = []
 for i in range(3):
   rng = np.random.default_rng(i)

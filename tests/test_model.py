@@ -72,7 +72,7 @@ def test_analytic_flops_match_xla_cost_analysis(head):
     (dict(points_per_slice=100, num_heads=16), "num_heads"),
     (dict(num_slices=30), "num_slices"),
     (dict(head="segment"), "head"),
-    (dict(num_classes=10), "num_classes"),  # pretext has 24
+    (dict(num_classes=0), "num_classes"),
     (dict(dropout_rate=1.0), "dropout_rate"),
     (dict(dtype="int8"), "dtype"),
     (dict(attention="flash"), "attention"),

@@ -1,5 +1,5 @@
-"""The prefetching iterator of train.py: order, the saved position, errors; and that position
-in a checkpoint."""
+"""The prefetching iterator of train.py (Grain's thread): order, the saved position, errors;
+and that position in a checkpoint."""
 
 import json
 import time
@@ -58,11 +58,11 @@ def test_errors_and_the_end_reach_the_consumer():
   assert list(p) == [0]
 
 
-def test_set_state_after_prefetching_started_is_refused():
+def test_set_state_after_prefetching_started_reads_on_from_there():
   p = Prefetcher(Counter(), lambda x: x, depth=2)
-  next(p)
-  with pytest.raises(RuntimeError, match="after prefetching started"):
-    p.set_state(b'{"i": 0}')
+  assert [next(p), next(p)] == [0, 1]  # the thread has read ahead
+  p.set_state(b'{"i": 7}')
+  assert [next(p), next(p)] == [7, 8] and json.loads(p.get_state()) == {"i": 9}
   p.close()
   with pytest.raises(ValueError, match="depth"):
     Prefetcher(Counter(), lambda x: x, depth=-1)
