@@ -69,9 +69,10 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 # The slowest files first (longest first), so that the two xdist workers finish together:
 # `--dist loadfile` hands out whole files in collection order, and a long file collected last
 # would run alone at the end.
-SLOW_FIRST = ("test_train.py", "test_train_tasks.py", "test_model.py", "test_eval.py",
-              "test_model_options.py",
-              "test_distributed.py", "test_training.py", "test_notebook.py")
+# Measured on 2026-12-16 (--durations): test_train 10 min, test_model 6.5, test_training 5.3,
+# test_train_tasks 4, test_distributed 3.3, test_eval and test_model_options 2.8 each.
+SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_train_tasks.py",
+              "test_distributed.py", "test_eval.py", "test_model_options.py", "test_notebook.py")
 
 
 def pytest_collection_modifyitems(items):
