@@ -118,8 +118,15 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   Raises:
     ConfigError: a mistake the user can fix (sizes, dataset, split, init_from, workdir).
   """
-  task = tasks_lib.get(config.task)
+  try:
+    task = tasks_lib.get(config.task)
+  except ValueError as e:
+    raise ConfigError(str(e)) from None
   is_lead = jax.process_index() == 0
+  if workdir is not None:
+    workdir = pathlib.Path(workdir).expanduser()
+    if workdir.exists() and not workdir.is_dir():
+      raise ConfigError(f"--workdir={workdir} is a file, not a directory")
 
   # --- Mesh -----------------------------------------------------------------------------------
   try:
@@ -183,9 +190,6 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
         lambda b: mesh_lib.global_batch(b, batch_sharding, task.batch_keys), depth=config.prefetch)
   ckpt, resumed_at = None, None
   if workdir is not None:
-    workdir = pathlib.Path(workdir).expanduser()
-    if workdir.exists() and not workdir.is_dir():
-      raise ConfigError(f"--workdir={workdir} is a file, not a directory")
     ckpt = checkpoint.manager(workdir, keep=config.keep_checkpoints)
     resumed_at = ckpt.latest_step()
   if resumed_at is not None:
