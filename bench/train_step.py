@@ -190,7 +190,7 @@ def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: s
   host_batch = synthetic_batch(rng, batch_size, max_points, job.batch_keys)
   # train.py reads the task's statistics off the training split; here, off the batch.
   meta = job.fit_meta([dict(zip(host_batch, row)) for row in zip(*host_batch.values())], False)
-  run = loop.build(config, None, meta=meta, donate=donate, steps_per_epoch=STEPS_PER_EPOCH,
+  run = loop.build(config, None, task_meta=meta, donate=donate, steps_per_epoch=STEPS_PER_EPOCH,
                    model_overrides=overrides)
   batch = mesh_lib.global_batch(host_batch, run.batch_sharding, job.batch_keys)
   return Run(config, run.model_config, run.slice_config, run.tx, run.state, host_batch, batch,

@@ -20,12 +20,11 @@ def config(name: str, data_dir, **overrides):
   as ``a__b`` or in a dict passed as ``**{"a.b": v}``)."""
   c = recipe.load(name, ROOT / "configs")
   for key, value in {**FAST, "data_dir": str(data_dir), **overrides}.items():
-    node, *path = key.replace("__", ".").split(".")
-    target = c
-    parts = [node, *path]
-    for part in parts[:-1]:
-      target = target[part]
-    target[parts[-1]] = value
+    *parents, field = key.replace("__", ".").split(".")
+    node = c
+    for part in parents:
+      node = node[part]
+    node[field] = value
   return c
 
 

@@ -64,7 +64,11 @@ def saved_config(workdir: str | pathlib.Path, step: int | None = None
     ValueError: the checkpoint predates saved configs; pass the recipe (``--config``).
   """
   _, mngr, step = checkpoint.find(workdir, "checkpoint", step)
-  meta = checkpoint.read_meta(mngr, step)
+  return _config_in(checkpoint.read_meta(mngr, step), workdir, step)
+
+
+def _config_in(meta: Mapping[str, Any], workdir: str | pathlib.Path, step: int
+               ) -> ml_collections.ConfigDict:
   if "config" not in meta:
     raise ValueError(f"{workdir}: the checkpoint at step {step} holds no config (written before "
                      "configs were saved); pass the recipe it was trained with (--config)")
@@ -88,9 +92,9 @@ def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict | None =
     ValueError: the checkpoint holds another task or model than ``config``.
   """
   _, mngr, step = checkpoint.find(workdir, "checkpoint", step)
-  if config is None:
-    config = saved_config(workdir, step)
   meta = checkpoint.read_meta(mngr, step)
+  if config is None:
+    config = _config_in(meta, workdir, step)
   if (meta.get("task"), meta.get("model")) != (config.task, config.model):
     raise ValueError(f"{workdir} holds a {meta.get('task')} run of model {meta.get('model')!r}, "
                      f"but the config is {config.task} of {config.model!r}; pass the recipe it "

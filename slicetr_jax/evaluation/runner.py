@@ -93,9 +93,9 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
     ValueError: a config, dataset or split that does not fit the checkpoint.
   """
   workdir = pathlib.Path(workdir).expanduser().resolve()
-  variables, infer = inference.load(workdir, config, step)
   if config is None:
-    config = inference.saved_config(workdir, infer.step)
+    config = inference.saved_config(workdir, step)
+  variables, infer = inference.load(workdir, config, step)
   task = tasks.get(config.task)
   batch_size = batch_size or config.eval_batch_size
   print(f"checkpoint {workdir / 'checkpoints' / str(infer.step)}", file=sys.stderr)

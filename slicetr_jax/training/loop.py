@@ -99,7 +99,7 @@ def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig
 
 
 def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None, *,
-          show: bool = True, donate: bool = True, meta: Mapping[str, Any] | None = None,
+          show: bool = True, donate: bool = True, task_meta: Mapping[str, Any] | None = None,
           steps_per_epoch: int = 1, model_overrides: Mapping[str, Any] | None = None) -> Run:
   """Sets up a run: mesh, data, model, optimizer, state (restored from ``workdir`` when it holds
   a checkpoint) and the jitted steps.
@@ -109,9 +109,9 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
     workdir: where checkpoints go; None builds a run with no checkpoints (``bench/``).
     show: progress bars for the one-off work (translation statistics).
     donate: the train step donates its state.
-    meta: None opens the dataset. Given, the run has no input pipeline (``bench/`` feeds its
-      own batches) and this is the task's meta from the data (``num_classes``, translation
-      statistics).
+    task_meta: None opens the dataset. Given, the run has no input pipeline (``bench/``
+      feeds its own batches) and this is the task's meta from the data (``num_classes``,
+      translation statistics).
     steps_per_epoch: without a dataset, the epoch length of the learning-rate schedule.
     model_overrides: ``ModelConfig`` fields set after the recipe's (benchmarks, ablations).
 
@@ -142,7 +142,7 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   batch_sharding = mesh_lib.batch_sharding(mesh, rules)
 
   # --- Data -----------------------------------------------------------------------------------
-  data = meta is None
+  data = task_meta is None
   if data:
     try:
       builder = datasets.prepare(config.dataset, config.data_dir, config.manual_dir,
@@ -163,7 +163,7 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
                         f"examples of {config.dataset}:{config.train_split}")
   else:
     train_source = eval_source = None
-    dataset_meta = dict(meta)
+    dataset_meta = dict(task_meta)
   num_steps = config.num_steps or config.num_epochs * steps_per_epoch
 
   # --- Model ----------------------------------------------------------------------------------
@@ -220,8 +220,8 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
 
   # --- Steps ----------------------------------------------------------------------------------
   try:
-    train_fn, train_step, eval_step = step_functions(task, model_config, slice_config, tx, meta, config,
-                                           shardings, batch_sharding, donate)
+    train_fn, train_step, eval_step = step_functions(
+        task, model_config, slice_config, tx, meta, config, shardings, batch_sharding, donate)
   except ValueError as e:
     raise ConfigError(str(e)) from None
   eval_batches = ((lambda: iter(_loader(config, eval_source, config.eval_batch_size, 0, 1,
