@@ -1,0 +1,337 @@
+"""Scan-to-map registration: Gauss-Newton on SE(3) against a :class:`VoxelMap`'s Gaussians.
+
+    scans = jax.vmap(prepare_scan)(points, valid)           # (B, N, 3) centroids + masks
+    out = register(vmap, scans, priors, RegistrationConfig())  # priors: (B, 4, 4) world poses
+
+Per level, coarse to fine, a ``lax.while_loop`` of damped Gauss-Newton steps: each scan point
+meets the Gaussians of its voxel and its face neighbours (VGICP's correspondences), weighted by
+a Geman-McClure kernel whose width follows the level's resolution. Start hypotheses (yaw offsets,
+a translation grid around the prior) all run the coarsest level; the best by fitness goes on.
+Everything is ``vmap``-ed over frames, with static shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from slicetr_jax import geometry
+from slicetr_jax.registration import voxel_map as vm
+from slicetr_jax.registration.scan import prepare_scan
+
+_HIGHEST = jax.lax.Precision.HIGHEST
+# Condition numbers are capped here (a matrix with no information at all gets the cap).
+MAX_CONDITION = 1e12
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationConfig:
+  """How scans are prepared and registered (hashable: it is a static argument of the jit).
+
+  Attributes:
+    num_points: scan centroids kept per frame (N).
+    voxel: the scan's down-sampling voxel, meters.
+    covariance_voxel: voxel of the scan's own covariances, meters.
+    source_covariances: GICP (the scan's covariances join the map's) rather than
+      point-to-distribution (the map's alone).
+    max_range, min_range: scan points kept, meters from the sensor.
+    iterations: Gauss-Newton steps at most, per map level (coarse to fine); one entry is used
+      for every level.
+    neighbors: voxels each point meets, per map level (one entry: every level): 1 (its own),
+      7 (and the face neighbours) or 27.
+    kernel_width: the Geman-McClure kernel's width, as a share of the level's resolution
+      (a point-to-plane distance, meters = kernel_width * resolution).
+    damping: Levenberg's relative damping of the normal equations.
+    rotation_tolerance, translation_tolerance: a level has converged when a step is smaller
+      (radians, meters).
+    inlier_distance: a point is an inlier when its point-to-plane distance to a Gaussian of the
+      finest level is below this, meters; ``fitness`` is the inlier share.
+    min_fitness: the least fitness for ``converged``.
+    yaw_hypotheses: K starts at yaw offsets 2 pi k / K around the prior (2 absorbs the
+      network's heading flips).
+    yaw_grid: small yaw offsets (radians) tried around each of those, e.g. (-0.17, 0.0, 0.17).
+    translation_grid: offsets (meters) of a square grid of starts in x and y around the prior
+      (e.g. (-2.0, 0.0, 2.0): 9 starts per yaw); empty: the prior's position only.
+  """
+
+  num_points: int = 2048
+  voxel: float = 0.5
+  covariance_voxel: float = 1.0
+  source_covariances: bool = False
+  max_range: float = 120.0
+  min_range: float = 1.0
+  iterations: tuple[int, ...] = (20,)
+  neighbors: tuple[int, ...] = (7,)
+  kernel_width: float = 1.0
+  damping: float = 1e-3
+  rotation_tolerance: float = 1e-5
+  translation_tolerance: float = 1e-4
+  inlier_distance: float = 0.2
+  min_fitness: float = 0.3
+  yaw_hypotheses: int = 1
+  yaw_grid: tuple[float, ...] = ()
+  translation_grid: tuple[float, ...] = ()
+
+  def __post_init__(self):
+    def fail(field, expected):
+      raise ValueError(f"RegistrationConfig.{field}={getattr(self, field)!r}: expected "
+                       f"{expected}")
+    if self.num_points < 1:
+      fail("num_points", "an integer >= 1")
+    for field in ("voxel", "covariance_voxel", "max_range", "kernel_width", "inlier_distance"):
+      if not getattr(self, field) > 0:
+        fail(field, "> 0")
+    if not 0 <= self.min_range < self.max_range:
+      fail("min_range", f"in [0, max_range={self.max_range})")
+    if not self.iterations or any(int(i) < 1 for i in self.iterations):
+      fail("iterations", "one or more integers >= 1 (per map level)")
+    if not self.neighbors or any(k not in (1, 7, 27) for k in self.neighbors):
+      fail("neighbors", "one or more of 1, 7 or 27 (per map level)")
+    if self.yaw_hypotheses < 1:
+      fail("yaw_hypotheses", "an integer >= 1")
+    if not 0 <= self.min_fitness <= 1:
+      fail("min_fitness", "in [0, 1]")
+
+  def per_level(self, field: str, levels: int) -> tuple[int, ...]:
+    """``iterations`` or ``neighbors`` for a map of ``levels`` levels."""
+    value = tuple(int(v) for v in getattr(self, field))
+    if len(value) == 1:
+      return value * levels
+    if len(value) != levels:
+      raise ValueError(f"RegistrationConfig.{field}={value}: one entry, or one per map level "
+                       f"({levels})")
+    return value
+
+  def hypotheses(self) -> np.ndarray:
+    """(H, 3) start offsets [dx, dy, dyaw] around the prior, the prior itself first."""
+    small = sorted(set(self.yaw_grid) | {0.0}, key=abs)
+    yaws = [2 * math.pi * k / self.yaw_hypotheses + d for k in range(self.yaw_hypotheses)
+            for d in small]
+    grid = sorted(set(self.translation_grid) | {0.0}, key=abs) if self.translation_grid else [0.0]
+    offsets = [(dx, dy, yaw) for yaw in yaws for dx, dy in itertools.product(grid, grid)]
+    offsets.sort(key=lambda o: (abs(o[2]), abs(o[0]) + abs(o[1])))
+    return np.asarray(offsets, np.float32)
+
+
+def _offsets(neighbors: int) -> np.ndarray:
+  if neighbors == 1:
+    return np.zeros((1, 3), np.float32)
+  cube = np.asarray(list(itertools.product((-1, 0, 1), repeat=3)), np.float32)
+  if neighbors == 27:
+    return cube
+  return cube[np.abs(cube).sum(axis=1) <= 1]
+
+
+def _skew(v: jax.Array) -> jax.Array:
+  """(..., 3) -> (..., 3, 3) cross-product matrices."""
+  z = jnp.zeros_like(v[..., 0])
+  return jnp.stack([jnp.stack([z, -v[..., 2], v[..., 1]], -1),
+                    jnp.stack([v[..., 2], z, -v[..., 0]], -1),
+                    jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _exp_so3(w: jax.Array) -> jax.Array:
+  """Rodrigues: (3,) rotation vector -> (3, 3)."""
+  theta2 = jnp.sum(w * w)
+  theta = jnp.sqrt(theta2 + 1e-30)
+  small = theta2 < 1e-10
+  a = jnp.where(small, 1 - theta2 / 6, jnp.sin(theta) / theta)
+  b = jnp.where(small, 0.5 - theta2 / 24, (1 - jnp.cos(theta)) / (theta2 + 1e-30))
+  k = _skew(w)
+  return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+def _matches(level: vm.Level, scan: Mapping[str, jax.Array], rot: jax.Array, trans: jax.Array,
+             offsets: jax.Array, config: RegistrationConfig):
+  """The points in the map frame and their Gaussians: q (N, 3), e (N, K, 3) residuals,
+  info (N, K, 3, 3), found (N, K)."""
+  q = jnp.matmul(scan["xyz"], rot.T, precision=_HIGHEST) + trans
+  probes = q[:, None, :] + offsets * level.resolution
+  index, found = vm.lookup(level, probes)
+  found &= scan["valid"][:, None]
+  e = q[:, None, :] - level.means[index]
+  if config.source_covariances:
+    cov = level.covs[index] + jnp.where(
+        scan["has_cov"][:, None, None, None],
+        (rot @ scan["covs"] @ rot.T)[:, None], 0.0)
+    info = jnp.linalg.inv(cov)
+  else:
+    info = level.infos[index]
+  return q, e, info, found, index
+
+
+def _normal_equations(q, e, info, found, width2):
+  """Robust Gauss-Newton normal equations H (6, 6), g (6,) for the left perturbation
+  [rotation, translation], and the robust cost."""
+  s = jnp.einsum("nki,nkij,nkj->nk", e, info, e)
+  w = jnp.where(found, (width2 / (width2 + s)) ** 2, 0.0)
+  wi = w[..., None, None] * info
+  big_w = wi.sum(axis=1)                                # (N, 3, 3)
+  u = jnp.einsum("nkij,nkj->ni", wi, e)                  # (N, 3)
+  jac = jnp.concatenate([-_skew(q), jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), q.shape[:1]
+                                                     + (3, 3))], axis=-1)  # (N, 3, 6)
+  h = jnp.einsum("nia,nij,njb->ab", jac, big_w, jac, precision=_HIGHEST)
+  g = jnp.einsum("nia,ni->a", jac, u, precision=_HIGHEST)
+  cost = jnp.sum(jnp.where(found, width2 * s / (width2 + s), 0.0))
+  return h, g, cost
+
+
+def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
+                 config: RegistrationConfig, tolerance_scale: float = 1.0):
+  """Damped Gauss-Newton at one level: (rot, trans, steps taken, converged). A coarser level
+  only has to hand over to the next, so its tolerances are ``tolerance_scale`` times looser."""
+  offsets = jnp.asarray(_offsets(neighbors))
+  # The kernel's width as a Mahalanobis distance: a point-to-plane distance of
+  # kernel_width * resolution over the plane's normal deviation sqrt(PLANE_EPS).
+  width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
+  max_step = level.resolution
+
+  def body(state):
+    rot, trans, it, _ = state
+    q, e, info, found, _ = _matches(level, scan, rot, trans, offsets, config)
+    h, g, _ = _normal_equations(q, e, info, found, width2)
+    damped = h + config.damping * jnp.diag(jnp.diag(h)) + 1e-9 * jnp.eye(6, dtype=h.dtype)
+    delta = -jnp.linalg.solve(damped, g)
+    delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+    # A step never jumps further than a voxel or 0.2 rad: the linearization holds that far.
+    w, v = delta[:3], delta[3:]
+    w = w * jnp.minimum(1.0, 0.2 / (jnp.linalg.norm(w) + 1e-12))
+    v = v * jnp.minimum(1.0, max_step / (jnp.linalg.norm(v) + 1e-12))
+    step = _exp_so3(w)
+    rot, trans = step @ rot, step @ trans + v
+    done = (jnp.linalg.norm(w) < config.rotation_tolerance * tolerance_scale) & (
+        jnp.linalg.norm(v) < config.translation_tolerance * tolerance_scale)
+    return rot, trans, it + 1, done
+
+  def cond(state):
+    _, _, it, done = state
+    return (it < iterations) & ~done
+
+  return jax.lax.while_loop(cond, body, (rot, trans, jnp.int32(0), jnp.bool_(False)))
+
+
+def _quality(level, scan, rot, trans, inlier_distance: float, neighbors: int,
+             config: RegistrationConfig):
+  """fitness (inlier share of the valid points), RMSE of the inliers' point-to-plane distance,
+  the 6x6 information matrix, and its condition number (rotation scaled to meters at the
+  scan's RMS range, so that rotations and translations weigh alike)."""
+  offsets = jnp.asarray(_offsets(neighbors))
+  q, e, info, found, index = _matches(level, scan, rot, trans, offsets, config)
+  dist = jnp.abs(jnp.einsum("nki,nki->nk", e, level.normals[index]))
+  dist = jnp.where(found, dist, jnp.inf)
+  best = jnp.min(dist, axis=1)
+  inlier = best < inlier_distance
+  n_valid = jnp.maximum(jnp.sum(scan["valid"]), 1)
+  fitness = jnp.sum(inlier) / n_valid
+  rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
+  width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
+  h, _, _ = _normal_equations(q, e, info, found & (dist < inlier_distance), width2)
+  local = jnp.where(scan["valid"][:, None], scan["xyz"], 0.0)
+  length = jnp.sqrt(jnp.sum(local ** 2) / n_valid) + 1e-6
+  scale = jnp.concatenate([jnp.full((3,), 1 / length), jnp.ones((3,))])
+  eig = jnp.linalg.eigvalsh(h * scale[:, None] * scale[None, :])
+  condition = jnp.where(eig[-1] > 0, eig[-1] / jnp.maximum(eig[0], eig[-1] / MAX_CONDITION),
+                        MAX_CONDITION)
+  return fitness, rmse, h, condition
+
+
+def _start(prior_rot, prior_trans, offset):
+  """A hypothesis: the prior turned by offset[2] about the world's z at the sensor, moved by
+  offset[:2]."""
+  c, s = jnp.cos(offset[2]), jnp.sin(offset[2])
+  zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+  turn = jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                    jnp.stack([zero, zero, one])])
+  return turn @ prior_rot, prior_trans + jnp.stack([offset[0], offset[1], zero])
+
+
+def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Array,
+                 config: RegistrationConfig) -> dict[str, jax.Array]:
+  """Registers one prepared scan (:func:`prepare_scan`) from a (4, 4) world prior.
+
+  Returns:
+    ``matrix`` (4, 4) and ``pose`` (6,) world poses; ``fitness``, ``rmse`` (m),
+    ``iterations`` (all levels), ``converged``, ``information`` (6, 6), ``condition``,
+    ``hypothesis`` (the index of the winning start).
+  """
+  origin = jnp.asarray(vmap.origin, jnp.float32)
+  prior = jnp.asarray(prior, jnp.float32)
+  finite = jnp.all(jnp.isfinite(prior))
+  prior = jnp.where(finite, prior, jnp.eye(4, dtype=jnp.float32))
+  rot0, trans0 = prior[:3, :3], prior[:3, 3] - origin
+  iters = config.per_level("iterations", len(vmap.levels))
+  neighbors = config.per_level("neighbors", len(vmap.levels))
+  coarse = vmap.levels[0]
+  fine_resolution = vmap.levels[-1].resolution
+
+  starts = jnp.asarray(config.hypotheses())
+  rots, transes = jax.vmap(_start, in_axes=(None, None, 0))(rot0, trans0, starts)
+  if starts.shape[0] > 1:
+    def coarse_run(r, t):
+      r, t, it, _ = _solve_level(coarse, scan, r, t, iters[0], neighbors[0], config,
+                                 coarse.resolution / fine_resolution)
+      fit, rmse, _, _ = _quality(coarse, scan, r, t, coarse.resolution / 4, neighbors[0], config)
+      return r, t, it, fit - 1e-3 * rmse
+    rs, ts, its, scores = jax.vmap(coarse_run)(rots, transes)
+    best = jnp.argmax(scores)
+    rot, trans, total = rs[best], ts[best], jnp.sum(its)
+    first = 1
+  else:
+    best, rot, trans, total, first = jnp.int32(0), rots[0], transes[0], jnp.int32(0), 0
+  done = jnp.bool_(True)
+  for level, cap, k in zip(vmap.levels[first:], iters[first:], neighbors[first:]):
+    rot, trans, it, done = _solve_level(level, scan, rot, trans, cap, k, config,
+                                        level.resolution / fine_resolution)
+    total = total + it
+  fine = vmap.levels[-1]
+  fitness, rmse, info, condition = _quality(fine, scan, rot, trans, config.inlier_distance,
+                                            neighbors[-1], config)
+  good = jnp.all(jnp.isfinite(rot)) & jnp.all(jnp.isfinite(trans)) & finite
+  rot = jnp.where(good, rot, rot0)
+  trans = jnp.where(good, trans, trans0)
+  fitness = jnp.where(good, fitness, 0.0)
+  matrix = jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(rot).at[:3, 3].set(trans + origin)
+  return {
+      "matrix": matrix, "pose": geometry.matrix_to_pose(matrix),
+      "fitness": fitness, "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
+      "converged": good & done & (fitness >= config.min_fitness),
+      "information": jnp.where(good, info, 0.0), "condition": jnp.where(good, condition,
+                                                                       MAX_CONDITION),
+      "hypothesis": best.astype(jnp.int32),
+  }
+
+
+def register(vmap: vm.VoxelMap, scans: Mapping[str, jax.Array], priors: jax.Array,
+             config: RegistrationConfig = RegistrationConfig()) -> dict[str, jax.Array]:
+  """:func:`register_one` over a batch: ``scans`` (B, N, ...) from ``vmap(prepare_scan)``,
+  ``priors`` (B, 4, 4) world poses, or (B, 6) pose vectors. Outputs gain a leading B."""
+  priors = jnp.asarray(priors, jnp.float32)
+  if priors.ndim == 2 and priors.shape[-1] == 6:
+    priors = geometry.pose_to_matrix(priors)
+  if priors.ndim != 3 or priors.shape[1:] != (4, 4):
+    raise ValueError(f"register expects priors (B, 4, 4) or (B, 6), got {priors.shape}")
+  return jax.vmap(register_one, in_axes=(None, 0, 0, None))(vmap, scans, priors, config)
+
+
+def prepare(points: jax.Array, valid: jax.Array, config: RegistrationConfig
+            ) -> dict[str, jax.Array]:
+  """:func:`prepare_scan` over a batch (B, P, C) / (B, P) with ``config``'s settings."""
+  return jax.vmap(lambda p, v: prepare_scan(
+      p, v, num_points=config.num_points, voxel=config.voxel,
+      covariance_voxel=config.covariance_voxel, max_range=config.max_range,
+      min_range=config.min_range, covariances=config.source_covariances))(points, valid)
+
+
+def _prepare_and_register(vmap, points, valid, priors, config):
+  return register(vmap, prepare(points, valid, config), priors, config)
+
+
+prepare_and_register = jax.jit(_prepare_and_register, static_argnames=("config",))
+prepare_and_register.__doc__ = """Jitted :func:`prepare` then :func:`register`: points (B, P, C),
+valid (B, P), priors (B, 4, 4) or (B, 6) world poses."""
