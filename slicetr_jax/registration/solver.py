@@ -52,12 +52,19 @@ class RegistrationConfig:
       (radians, meters).
     inlier_distance: a point is an inlier when its point-to-plane distance to a Gaussian of the
       finest level is below this, meters; ``fitness`` is the inlier share.
-    min_fitness: the least fitness for ``converged``.
+    min_fitness, min_structure_fitness: the least fitness and structure fitness (that of the
+      points above the local ground: walls, poles, trees) for ``converged``.
     yaw_hypotheses: K starts at yaw offsets 2 pi k / K around the prior (2 absorbs the
       network's heading flips).
     yaw_grid: small yaw offsets (radians) tried around each of those, e.g. (-0.17, 0.0, 0.17).
     translation_grid: offsets (meters) of a square grid of starts in x and y around the prior
       (e.g. (-2.0, 0.0, 2.0): 9 starts per yaw); empty: the prior's position only.
+    search_radius: > 0 turns on the global search before the solver: the scan's bird's-eye
+      structure, turned to ``search_yaws`` headings, is correlated (by FFT) with the map's over
+      every shift within this many meters of the prior, and the ``search_candidates`` best
+      (heading, shift) pairs join the starts. For priors meters and tens of degrees off (the
+      network's), where no local solver converges.
+    bev_range: scan points within this many meters of the sensor make its bird's-eye grid.
   """
 
   num_points: int = 2048
@@ -67,16 +74,21 @@ class RegistrationConfig:
   max_range: float = 120.0
   min_range: float = 1.0
   iterations: tuple[int, ...] = (20,)
-  neighbors: tuple[int, ...] = (7,)
-  kernel_width: float = 1.0
+  neighbors: tuple[int, ...] = (1,)
+  kernel_width: float = 2.0
   damping: float = 1e-3
   rotation_tolerance: float = 1e-5
   translation_tolerance: float = 1e-4
   inlier_distance: float = 0.2
-  min_fitness: float = 0.3
+  min_fitness: float = 0.5
+  min_structure_fitness: float = 0.3
   yaw_hypotheses: int = 1
-  yaw_grid: tuple[float, ...] = ()
+  yaw_grid: tuple[float, ...] = (-0.15, 0.15)
   translation_grid: tuple[float, ...] = ()
+  search_radius: float = 0.0
+  search_yaws: int = 36
+  search_candidates: int = 4
+  bev_range: float = 50.0
 
   def __post_init__(self):
     def fail(field, expected):
@@ -97,6 +109,12 @@ class RegistrationConfig:
       fail("yaw_hypotheses", "an integer >= 1")
     if not 0 <= self.min_fitness <= 1:
       fail("min_fitness", "in [0, 1]")
+    if not self.search_radius >= 0:
+      fail("search_radius", ">= 0 meters (0: no global search)")
+    if self.search_yaws < 1 or not 1 <= self.search_candidates <= self.search_yaws:
+      fail("search_candidates", f"in [1, search_yaws={self.search_yaws}]")
+    if not self.bev_range > 0:
+      fail("bev_range", "> 0")
 
   def per_level(self, field: str, levels: int) -> tuple[int, ...]:
     """``iterations`` or ``neighbors`` for a map of ``levels`` levels."""
@@ -216,9 +234,10 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
   return jax.lax.while_loop(cond, body, (rot, trans, jnp.int32(0), jnp.bool_(False)))
 
 
-def _quality(level, scan, rot, trans, inlier_distance: float, neighbors: int,
+def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int,
              config: RegistrationConfig):
-  """fitness (inlier share of the valid points), RMSE of the inliers' point-to-plane distance,
+  """fitness (inlier share of the valid points), structure fitness (that of the structure
+  points, :func:`_structure`: ground matches anywhere, walls only where they belong), RMSE of the inliers' point-to-plane distance,
   the 6x6 information matrix, and its condition number (rotation scaled to meters at the
   scan's RMS range, so that rotations and translations weigh alike)."""
   offsets = jnp.asarray(_offsets(neighbors))
@@ -229,6 +248,8 @@ def _quality(level, scan, rot, trans, inlier_distance: float, neighbors: int,
   inlier = best < inlier_distance
   n_valid = jnp.maximum(jnp.sum(scan["valid"]), 1)
   fitness = jnp.sum(inlier) / n_valid
+  tall = _structure(vmap, scan, rot, config)
+  structure_fitness = jnp.sum(inlier & tall) / jnp.maximum(jnp.sum(tall), 1)
   rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
   width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
   h, _, _ = _normal_equations(q, e, info, found & (dist < inlier_distance), width2)
@@ -238,7 +259,7 @@ def _quality(level, scan, rot, trans, inlier_distance: float, neighbors: int,
   eig = jnp.linalg.eigvalsh(h * scale[:, None] * scale[None, :])
   condition = jnp.where(eig[-1] > 0, eig[-1] / jnp.maximum(eig[0], eig[-1] / MAX_CONDITION),
                         MAX_CONDITION)
-  return fitness, rmse, h, condition
+  return fitness, structure_fitness, rmse, h, condition
 
 
 def _start(prior_rot, prior_trans, offset):
@@ -249,6 +270,79 @@ def _start(prior_rot, prior_trans, offset):
   turn = jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
                     jnp.stack([zero, zero, one])])
   return turn @ prior_rot, prior_trans + jnp.stack([offset[0], offset[1], zero])
+
+
+def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Array,
+                trans0: jax.Array, config: RegistrationConfig) -> tuple[jax.Array, jax.Array]:
+  """The global search: (C, 3, 3) rotations and (C, 3) local translations of the best
+  (heading, shift) pairs, C = ``search_candidates``.
+
+  The scan, levelled by the prior's roll and pitch, keeps its structure points (more than the
+  map's ``bev_height`` above the lowest point of their 3 x 3 cell neighbourhood, as the map's
+  bird's-eye grid was made); for each heading they are rasterized at the sensor's prior
+  position, and one FFT correlation with the map's grid scores every shift at once.
+  """
+  r = vmap.bev_resolution
+  half = int(math.ceil(config.bev_range / r))
+  size = 2 * half + 1                                  # S: the scan grid
+  reach = int(math.ceil(config.search_radius / r))     # W: shifts -W..W cells
+  crop = size + 2 * reach                              # L: the map crop
+  yaw0 = jnp.arctan2(rot0[1, 0], rot0[0, 0])
+  level = _rot_z(-yaw0) @ rot0                         # the prior's roll and pitch only
+  xyz = jnp.matmul(scan["xyz"], level.T, precision=_HIGHEST)
+  tall = _structure(vmap, scan, rot0, config)
+
+  corner = jnp.floor(trans0[:2] / r).astype(jnp.int32) - half   # the scan grid's map cell
+  padded = jnp.pad(vmap.bev, half + reach)
+  window = jax.lax.dynamic_slice(padded, (corner[0] + half, corner[1] + half), (crop, crop))
+  window_f = jnp.fft.rfft2(window)
+  yaws = yaw0 + 2 * math.pi * jnp.arange(config.search_yaws) / config.search_yaws
+
+  def score(yaw):
+    c, s_ = jnp.cos(yaw), jnp.sin(yaw)
+    world = trans0[:2] + jnp.stack([c * xyz[:, 0] - s_ * xyz[:, 1],
+                                    s_ * xyz[:, 0] + c * xyz[:, 1]], axis=1)
+    cell = jnp.floor(world / r).astype(jnp.int32) - corner
+    inside = tall & jnp.all((cell >= 0) & (cell < size), axis=1)
+    cell = jnp.where(inside[:, None], cell, 0)
+    grid = jnp.zeros((crop, crop)).at[cell[:, 0], cell[:, 1]].max(inside.astype(jnp.float32))
+    corr = jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(grid)) * window_f, s=(crop, crop))
+    corr = corr[:2 * reach + 1, :2 * reach + 1]
+    best = jnp.argmax(corr)
+    return corr.reshape(-1)[best], jnp.stack([best // (2 * reach + 1), best % (2 * reach + 1)])
+
+  scores, shifts = jax.vmap(score)(yaws)
+  top = jnp.argsort(-scores)[:config.search_candidates]
+  shift = (shifts[top] - reach).astype(jnp.float32) * r
+  rots = jax.vmap(lambda y: _rot_z(y) @ level)(yaws[top])
+  transes = jnp.concatenate([trans0[:2] + shift, jnp.broadcast_to(trans0[2:], (len(top), 1))],
+                            axis=1)
+  return rots, transes
+
+
+def _structure(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: jax.Array,
+               config: RegistrationConfig) -> jax.Array:
+  """(N,) which scan points are structure: within ``bev_range``, and more than the map's
+  ``bev_height`` above the lowest point of their 3 x 3 bird's-eye neighbourhood, with the scan
+  levelled by ``rot``'s roll and pitch (the test that made the map's bird's-eye grid)."""
+  r = vmap.bev_resolution
+  half = int(math.ceil(config.bev_range / r))
+  size = 2 * half + 1
+  yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+  xyz = jnp.matmul(scan["xyz"], (_rot_z(-yaw) @ rot).T, precision=_HIGHEST)
+  near = scan["valid"] & (jnp.linalg.norm(xyz[:, :2], axis=1) < config.bev_range)
+  own = jnp.clip(jnp.floor(xyz[:, :2] / r).astype(jnp.int32) + half, 0, size - 1)
+  ground = jnp.full((size, size), jnp.inf).at[own[:, 0], own[:, 1]].min(
+      jnp.where(near, xyz[:, 2], jnp.inf))
+  ground = jax.lax.reduce_window(ground, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
+  return near & (xyz[:, 2] > ground[own[:, 0], own[:, 1]] + vmap.bev_height)
+
+
+def _rot_z(yaw: jax.Array) -> jax.Array:
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+  return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                    jnp.stack([zero, zero, one])])
 
 
 def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Array,
@@ -272,12 +366,17 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
 
   starts = jnp.asarray(config.hypotheses())
   rots, transes = jax.vmap(_start, in_axes=(None, None, 0))(rot0, trans0, starts)
-  if starts.shape[0] > 1:
+  if config.search_radius > 0:
+    found_rots, found_transes = _bev_search(vmap, scan, rot0, trans0, config)
+    rots = jnp.concatenate([rots, found_rots])
+    transes = jnp.concatenate([transes, found_transes])
+  if rots.shape[0] > 1:
     def coarse_run(r, t):
       r, t, it, _ = _solve_level(coarse, scan, r, t, iters[0], neighbors[0], config,
                                  coarse.resolution / fine_resolution)
-      fit, rmse, _, _ = _quality(coarse, scan, r, t, coarse.resolution / 4, neighbors[0], config)
-      return r, t, it, fit - 1e-3 * rmse
+      fit, structure_fit, rmse, _, _ = _quality(vmap, coarse, scan, r, t, coarse.resolution / 4,
+                                                neighbors[0], config)
+      return r, t, it, fit + structure_fit - 1e-3 * rmse
     rs, ts, its, scores = jax.vmap(coarse_run)(rots, transes)
     best = jnp.argmax(scores)
     rot, trans, total = rs[best], ts[best], jnp.sum(its)
@@ -290,17 +389,19 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
                                         level.resolution / fine_resolution)
     total = total + it
   fine = vmap.levels[-1]
-  fitness, rmse, info, condition = _quality(fine, scan, rot, trans, config.inlier_distance,
-                                            neighbors[-1], config)
+  fitness, structure_fitness, rmse, info, condition = _quality(
+      vmap, fine, scan, rot, trans, config.inlier_distance, neighbors[-1], config)
   good = jnp.all(jnp.isfinite(rot)) & jnp.all(jnp.isfinite(trans)) & finite
   rot = jnp.where(good, rot, rot0)
   trans = jnp.where(good, trans, trans0)
   fitness = jnp.where(good, fitness, 0.0)
+  structure_fitness = jnp.where(good, structure_fitness, 0.0)
   matrix = jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(rot).at[:3, 3].set(trans + origin)
   return {
       "matrix": matrix, "pose": geometry.matrix_to_pose(matrix),
-      "fitness": fitness, "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
-      "converged": good & done & (fitness >= config.min_fitness),
+      "fitness": fitness, "structure_fitness": structure_fitness, "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
+      "converged": good & done & (fitness >= config.min_fitness)
+                   & (structure_fitness >= config.min_structure_fitness),
       "information": jnp.where(good, info, 0.0), "condition": jnp.where(good, condition,
                                                                        MAX_CONDITION),
       "hypothesis": best.astype(jnp.int32),

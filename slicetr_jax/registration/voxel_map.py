@@ -13,7 +13,6 @@ kilometers of map.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -70,12 +69,20 @@ class VoxelMap:
 
   Attributes:
     levels: the :class:`Level` s, coarsest first.
+    bev: (nx, ny) float32 bird's-eye occupancy of structure (1 where a column holds map points
+      more than ``bev_height`` above its neighbourhood's lowest point: walls, poles, trees; 0
+      on open ground), for the global search over x, y and yaw.
     origin: (3,) world position of the local frame's origin (the grid's lower corner), float64
       on the host, static so that it never rounds to float32.
+    bev_resolution: the bird's-eye cell edge, meters.
+    bev_height: meters above the local ground that count as structure.
   """
 
   levels: tuple[Level, ...]
+  bev: jax.Array
   origin: tuple[float, float, float] = struct.field(pytree_node=False)
+  bev_resolution: float = struct.field(pytree_node=False, default=1.0)
+  bev_height: float = struct.field(pytree_node=False, default=0.5)
 
   @property
   def resolutions(self) -> tuple[float, ...]:
@@ -113,14 +120,38 @@ def _level_stats(local: np.ndarray, resolution: float, min_points: int
           "dims": dims.astype(np.int64)}
 
 
-def build(points: np.ndarray, resolutions: Sequence[float] = (2.0, 1.0, 0.5),
-          min_points: int = 4) -> VoxelMap:
+def min_filter3(grid: np.ndarray) -> np.ndarray:
+  """The minimum over each cell's 3 x 3 neighbourhood of a 2-D grid (edges: what is there)."""
+  padded = np.pad(grid, 1, constant_values=np.inf)
+  out = np.full_like(grid, np.inf)
+  for dx in range(3):
+    for dy in range(3):
+      out = np.minimum(out, padded[dx:dx + grid.shape[0], dy:dy + grid.shape[1]])
+  return out
+
+
+def _bev(local: np.ndarray, resolution: float, height: float) -> np.ndarray:
+  """The structure occupancy grid of local points (see :class:`VoxelMap`)."""
+  cells = np.floor(local[:, :2] / resolution).astype(np.int64)
+  dims = cells.max(axis=0) + 1
+  ground = np.full(dims, np.inf)
+  np.minimum.at(ground, (cells[:, 0], cells[:, 1]), local[:, 2])
+  ground = min_filter3(ground)
+  tall = local[:, 2] > ground[cells[:, 0], cells[:, 1]] + height
+  count = np.zeros(dims, np.int64)
+  np.add.at(count, (cells[tall, 0], cells[tall, 1]), 1)
+  return (count >= 2).astype(np.float32)
+
+
+def build(points: np.ndarray, resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5),
+          min_points: int = 4, bev_resolution: float = 1.0, bev_height: float = 0.5) -> VoxelMap:
   """Builds the map from world points (host NumPy).
 
   Args:
     points: (M, C>=3) map points in the world frame (``map.npy``, or :func:`points_of_split`).
     resolutions: voxel edges in meters, coarse to fine (strictly decreasing).
     min_points: fewest points a voxel needs for a Gaussian (3 define a plane).
+    bev_resolution, bev_height: the bird's-eye structure grid (:class:`VoxelMap`).
 
   Returns:
     The :class:`VoxelMap`. Non-finite rows are dropped.
@@ -138,6 +169,9 @@ def build(points: np.ndarray, resolutions: Sequence[float] = (2.0, 1.0, 0.5),
       a <= b for a, b in zip(resolutions, resolutions[1:])):
     raise ValueError(f"voxel map: resolutions must be > 0 and strictly decreasing (coarse to "
                      f"fine), got {resolutions}")
+  if not bev_resolution > 0 or not bev_height >= 0:
+    raise ValueError(f"voxel map: bev_resolution={bev_resolution} must be > 0 and "
+                     f"bev_height={bev_height} >= 0")
   if min_points < 3:
     raise ValueError(f"voxel map: min_points must be >= 3 (a plane), got {min_points}")
   if len(xyz) < min_points:
@@ -154,7 +188,9 @@ def build(points: np.ndarray, resolutions: Sequence[float] = (2.0, 1.0, 0.5),
     dims = tuple(int(d) for d in stats.pop("dims"))
     levels.append(Level(**{k: jnp.asarray(v) for k, v in stats.items()}, resolution=r,
                         dims=dims))
-  return VoxelMap(levels=tuple(levels), origin=tuple(float(o) for o in origin))
+  return VoxelMap(levels=tuple(levels), bev=jnp.asarray(_bev(local, bev_resolution, bev_height)),
+                  origin=tuple(float(o) for o in origin), bev_resolution=bev_resolution,
+                  bev_height=bev_height)
 
 
 def voxel_keys(level: Level, local: jax.Array) -> jax.Array:
@@ -211,7 +247,9 @@ def save(path: str | os.PathLike, vmap: VoxelMap, **metadata) -> pathlib.Path:
   for i, level in enumerate(vmap.levels):
     for name in _ARRAYS:
       arrays[f"level{i}_{name}"] = np.asarray(getattr(level, name))
+  arrays["bev"] = np.asarray(vmap.bev)
   header = {"format": FORMAT, "version": VERSION, "origin": list(vmap.origin),
+            "bev_resolution": vmap.bev_resolution, "bev_height": vmap.bev_height,
             "levels": [{"resolution": l.resolution, "dims": list(l.dims)} for l in vmap.levels],
             "metadata": metadata, "sha256": _digest(arrays)}
   path.parent.mkdir(parents=True, exist_ok=True)
@@ -244,7 +282,7 @@ def _read(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
   if header.get("version") != VERSION:
     raise ValueError(f"voxel map {path}: version {header.get('version')!r}; this slicetr_jax "
                      f"reads version {VERSION}; rebuild the map")
-  expected = {f"level{i}_{n}" for i in range(len(header["levels"])) for n in _ARRAYS}
+  expected = {f"level{i}_{n}" for i in range(len(header["levels"])) for n in _ARRAYS} | {"bev"}
   if set(arrays) != expected:
     raise ValueError(f"voxel map {path}: arrays {sorted(set(arrays) ^ expected)} missing or "
                      "unexpected")
@@ -267,9 +305,7 @@ def load(path: str | os.PathLike) -> VoxelMap:
     levels.append(Level(**{n: jnp.asarray(arrays[f"level{i}_{n}"]) for n in _ARRAYS},
                         resolution=float(spec["resolution"]),
                         dims=tuple(int(d) for d in spec["dims"])))
-  return VoxelMap(levels=tuple(levels), origin=tuple(float(o) for o in header["origin"]))
-
-
-def replace_levels(vmap: VoxelMap, keep: Sequence[int]) -> VoxelMap:
-  """The map with only the levels at indices ``keep`` (e.g. the finest for a warm start)."""
-  return dataclasses.replace(vmap, levels=tuple(vmap.levels[i] for i in keep))
+  return VoxelMap(levels=tuple(levels), bev=jnp.asarray(arrays["bev"]),
+                  origin=tuple(float(o) for o in header["origin"]),
+                  bev_resolution=float(header["bev_resolution"]),
+                  bev_height=float(header["bev_height"]))
