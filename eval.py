@@ -3,13 +3,17 @@
     python eval.py --workdir=/tmp/loc                                  # the run's eval_split
     python eval.py --workdir=/tmp/loc --split=test,test_far --step=600
     python eval.py --workdir=/tmp/loc --scans=DIR --out=poses.csv
+    python eval.py --workdir=/tmp/loc --refine                         # + registration to the map
+    python eval.py --workdir=/tmp/loc --scans=DIR --map=town.npz       # scans, refined
     python eval.py --config=localize:tiny --config.data_dir=D --workdir=/tmp/loc
 
 The run's resolved config is saved with its checkpoints, so ``--workdir`` alone is enough;
 ``--config`` (a recipe and its overrides) replaces it. For every split, it writes
 ``<workdir>/eval/<split>/``: ``metrics.json``, ``report.md`` (the paper's table layouts),
 ``predictions.csv`` and PNG plots. With ``--scans`` it instead localizes every ``*.bin`` scan
-(KITTI Velodyne format: float32 x, y, z, intensity) of a folder into a CSV. The work itself is
+(KITTI Velodyne format: float32 x, y, z, intensity) of a folder into a CSV. ``--refine``
+registers every regressed pose against the map (``--map``, else one built from the dataset's
+training frames) and reports both side by side. The work itself is
 ``slicetr_jax.evaluation.runner.evaluate`` and ``runner.localize_scans``.
 """
 
@@ -38,6 +42,10 @@ flags.DEFINE_integer("batch_size", None, "Frames per call (default: the config's
 flags.DEFINE_string("out_dir", None, "Where reports go (default: <workdir>/eval).")
 flags.DEFINE_string("scans", None, "Localize the *.bin scans of this folder instead.")
 flags.DEFINE_string("out", None, "With --scans: the CSV to write (default: <scans>/poses.csv).")
+flags.DEFINE_bool("refine", False, "Register the regressed poses against the map and report "
+                  "both (localization runs).")
+flags.DEFINE_string("map", None, "The map for --refine or --scans (a build_map .npz; default for "
+                    "--refine: built from the dataset's refine.map_split).")
 flags.mark_flags_as_required(["workdir"])
 
 
@@ -48,10 +56,11 @@ def main(argv: list[str]) -> None:
   try:
     if FLAGS.scans:
       runner.localize_scans(FLAGS.config, FLAGS.workdir, FLAGS.scans, FLAGS.out, step=FLAGS.step,
-                            batch_size=FLAGS.batch_size)
+                            batch_size=FLAGS.batch_size, map_path=FLAGS.map)
     else:
       runner.evaluate(FLAGS.config, FLAGS.workdir, FLAGS.split, step=FLAGS.step,
-                      batch_size=FLAGS.batch_size, out_dir=FLAGS.out_dir)
+                      batch_size=FLAGS.batch_size, out_dir=FLAGS.out_dir, refine=FLAGS.refine,
+                      map_path=FLAGS.map)
   except (ValueError, FileNotFoundError) as e:
     raise SystemExit(f"eval.py: {e}") from None
   print(f"eval.py: {monitor.duration(time.perf_counter() - started)}", file=sys.stderr)

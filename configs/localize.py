@@ -8,6 +8,7 @@ Without ``init_from`` this is the paper's "baseline" (no pre-training).
 
 import ml_collections
 
+from slicetr_jax.registration import refine
 from slicetr_jax.training import recipe
 
 
@@ -23,4 +24,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.batch_size = 8
   c.eval_batch_size = 8  # the paper tests with 2; eval-mode results do not depend on it
   c.num_epochs = 40 if tiny else 50
+  # Stage 2, eval.py --refine: the map and the registration's settings (docs/registration.md).
+  c.refine = refine.default_config()
   return c

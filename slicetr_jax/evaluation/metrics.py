@@ -30,7 +30,7 @@ TRANSLATION_AXES = ("x", "y", "z")
 ROTATION_AXES = ("roll", "pitch", "yaw")  # the pose vector's order
 PAPER_ROTATION_ORDER = ("yaw", "roll", "pitch")  # the order the paper's tables print
 # (meters, degrees) pairs for the ``within_*`` shares.
-THRESHOLDS = ((1.0, 2.0), (5.0, 5.0))
+THRESHOLDS = ((0.1, 0.5), (1.0, 2.0), (5.0, 5.0))
 
 
 def _poses(name: str, value: Any) -> np.ndarray:

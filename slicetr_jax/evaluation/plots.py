@@ -174,6 +174,75 @@ def error_cdf(path: str | os.PathLike, translation_error_m: np.ndarray,
   return _save(fig, path)
 
 
+def refinement_cdf(path: str | os.PathLike, before: tuple[np.ndarray, np.ndarray],
+                   after: tuple[np.ndarray, np.ndarray], *, labels: tuple[str, str] = (
+                       "regressed", "refined"), title: str = "Error CDF before and after "
+                   "registration") -> pathlib.Path:
+  """Translation and rotation error CDFs of two pose sources on log axes (errors span
+  centimeters to hundreds of meters), with the 0.1 m / 0.5° and 1 m / 2° marks.
+
+  Args:
+    path: the PNG to write.
+    before, after: each (translation_error_m (N,), rotation_error_deg (N,)), N >= 1.
+    labels: the two curves' names.
+  """
+  fn = "refinement_cdf"
+  curves = []
+  for name, (t, r) in zip(labels, (before, after)):
+    t = _checked(fn, f"{name} translation", t, (None,), "(N,)")
+    _nonempty(fn, f"{name} translation", t)
+    r = _checked(fn, f"{name} rotation", r, (t.shape[0],), f"(N,) (N={t.shape[0]})")
+    curves.append((name, t, r))
+  fig = Figure(figsize=(10, 4), layout="constrained")
+  for ax, col, unit, marks in zip(fig.subplots(1, 2), (1, 2), ("m", "deg"),
+                                  ((0.1, 1.0), (0.5, 2.0))):
+    for i, (name, *values) in enumerate(curves):
+      v = np.sort(np.maximum(values[col - 1][np.isfinite(values[col - 1])], 1e-4))
+      ax.step(v, np.arange(1, len(v) + 1) / max(len(v), 1), where="post", color=f"C{i}",
+              label=f"{name} (median {np.median(v):.3g} {unit})")
+    for m in marks:
+      ax.axvline(m, color="0.5", linestyle=":", linewidth=1)
+    ax.set_xscale("log")
+    ax.set_ylim(0.0, 1.02)
+    ax.set_xlabel(f"{'translation' if col == 1 else 'rotation'} error ({unit}, log scale)")
+    ax.set_ylabel("fraction of frames")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+  fig.suptitle(title)
+  return _save(fig, path)
+
+
+def convergence_basin(path: str | os.PathLike, translation_m: np.ndarray,
+                      success_by_translation: dict[str, np.ndarray], yaw_deg: np.ndarray,
+                      success_by_yaw: dict[str, np.ndarray], *,
+                      title: str = "Convergence basin") -> pathlib.Path:
+  """Success rate against the initial translation error and against the initial yaw error,
+  one curve per method.
+
+  Args:
+    translation_m: (T,) initial translation errors (meters); success_by_translation: method ->
+      (T,) success rates in [0, 1].
+    yaw_deg: (Y,) initial yaw errors (degrees); success_by_yaw: method -> (Y,) rates.
+  """
+  fn = "convergence_basin"
+  t = _checked(fn, "translation_m", translation_m, (None,), "(T,)")
+  y = _checked(fn, "yaw_deg", yaw_deg, (None,), "(Y,)")
+  fig = Figure(figsize=(10, 4), layout="constrained")
+  ax_t, ax_y = fig.subplots(1, 2)
+  for ax, x, rates, label in ((ax_t, t, success_by_translation, "initial translation error (m)"),
+                              (ax_y, y, success_by_yaw, "initial yaw error (°)")):
+    for i, (name, rate) in enumerate(rates.items()):
+      rate = _checked(fn, name, rate, (x.shape[0],), f"({x.shape[0]},)")
+      ax.plot(x, rate, marker="o", color=f"C{i}", label=name)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel(label)
+    ax.set_ylabel("success rate (0.1 m, 0.5°)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left")
+  fig.suptitle(title)
+  return _save(fig, path)
+
+
 def axis_histograms(path: str | os.PathLike, translation_errors: np.ndarray,
                     rotation_errors_deg: np.ndarray, *,
                     title: str = "Per-axis errors") -> pathlib.Path:

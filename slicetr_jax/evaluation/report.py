@@ -16,6 +16,7 @@ from slicetr_jax.evaluation import metrics, plots
 PREDICTIONS = "predictions.csv"
 TRAJECTORY, CDF, HISTOGRAMS = "trajectory.png", "error_cdf.png", "axis_errors.png"
 CURVES, CONFUSION = "training_curves.png", "confusion.png"
+REFINEMENT_CDF = "refinement_cdf.png"
 
 
 def _f(value: float, digits: int = 3) -> str:
@@ -69,12 +70,43 @@ def localization_lines(scores: Mapping[str, Any]) -> list[str]:
       ["rotation angle error (°): mean / median / max",
        " / ".join(_f(m[k]) for k in ("rotation_angle_deg", "rotation_angle_median_deg",
                                      "rotation_angle_max_deg"))],
+      ["frames within 0.1 m and 0.5°", f"{m['within_0.1m_0.5deg']:.1%}"],
       ["frames within 1 m and 2°", f"{m['within_1m_2deg']:.1%}"],
       ["frames within 5 m and 5°", f"{m['within_5m_5deg']:.1%}"],
   ])
   lines += ["", "Translation error: Euclidean. Rotation angle: the geodesic angle of the "
             "relative rotation.", "", "## Plots", "", f"![trajectory]({TRAJECTORY})",
             f"![error CDF]({CDF})", f"![per-axis errors]({HISTOGRAMS})"]
+  return lines
+
+
+def refinement_lines(scores: Mapping[str, Any]) -> list[str]:
+  """The regressed and the refined poses side by side (``scores`` of a ``--refine`` eval:
+  the refined scores, with ``regressed`` and ``registration`` beside them)."""
+  before, after = scores["regressed"]["overall"], scores["overall"]
+  reg = scores["registration"]
+  lines = ["## Two stages: regressed, then registered against the map", "",
+           "### Perth-WA protocol (paper Table II): mean absolute error, maximum", ""]
+  lines += _table(["poses"] + TABLE2_HEADER, [["regressed"] + table2_row(before),
+                                              ["refined"] + table2_row(after)])
+  lines += ["", "### Apollo-SouthBay protocol (paper Table III): RMSE", ""]
+  lines += _table(["poses"] + TABLE2_HEADER, [["regressed"] + table3_row(before),
+                                              ["refined"] + table3_row(after)])
+  lines += ["", "### Shares of frames", ""]
+  lines += _table(["within", "regressed", "refined"], [
+      [label, f"{before[key]:.1%}", f"{after[key]:.1%}"] for label, key in (
+          ("0.1 m and 0.5°", "within_0.1m_0.5deg"), ("1 m and 2°", "within_1m_2deg"),
+          ("5 m and 5°", "within_5m_5deg"))])
+  lines += ["", "### Registration", ""]
+  lines += _table(["figure", "value"], [
+      ["frames converged", f"{reg['converged']:.1%}"],
+      ["fitness (inlier share): median", f"{reg['fitness_median']:.3f}"],
+      ["structure fitness: median", f"{reg['structure_fitness_median']:.3f}"],
+      ["solver time per frame (ms)", f"{reg['ms_per_frame']:.1f}"],
+      ["map", str(reg["map"])],
+  ])
+  lines += ["", "A frame whose registration did not converge keeps its regressed pose in the "
+            "refined rows.", "", f"![error CDF before and after]({REFINEMENT_CDF})", ""]
   return lines
 
 
@@ -105,18 +137,33 @@ def _ids(result: Mapping[str, np.ndarray]) -> list[str]:
 
 
 def poses_csv(path: pathlib.Path, result: Mapping[str, np.ndarray]) -> None:
-  """One row per frame: ids, true and predicted poses, translation and rotation errors."""
-  pred, ids = result["prediction"], _ids(result)
+  """One row per frame: ids, true and predicted poses, translation and rotation errors. After
+  ``--refine`` the predicted pose is the regressed one, followed by the refined pose, its
+  errors, and the registration's fitness, structure fitness and converged flag."""
+  refined = "regressed" in result
+  pred = result["regressed"] if refined else result["prediction"]
+  ids = _ids(result)
   axes = metrics.TRANSLATION_AXES + metrics.ROTATION_AXES
   e = metrics.pose_errors(pred, result["pose"])
+  header = (ids + [f"true_{a}" for a in axes] + [f"pred_{a}" for a in axes]
+            + ["translation_error_m", "rotation_angle_deg"])
+  if refined:
+    er = metrics.pose_errors(result["prediction"], result["pose"])
+    header += ([f"refined_{a}" for a in axes] + ["refined_translation_error_m",
+               "refined_rotation_angle_deg", "fitness", "structure_fitness", "converged"])
   with open(path, "w", newline="") as f:
     out = csv.writer(f)
-    out.writerow(ids + [f"true_{a}" for a in axes] + [f"pred_{a}" for a in axes]
-                 + ["translation_error_m", "rotation_angle_deg"])
+    out.writerow(header)
     for i in range(len(pred)):
-      out.writerow([int(result[k][i]) for k in ids] + [f"{v:.6g}" for v in result["pose"][i]]
-                   + [f"{v:.6g}" for v in pred[i]]
-                   + [f"{e.translation_norm[i]:.6g}", f"{np.rad2deg(e.rotation_angle[i]):.6g}"])
+      row = ([int(result[k][i]) for k in ids] + [f"{v:.6g}" for v in result["pose"][i]]
+             + [f"{v:.6g}" for v in pred[i]]
+             + [f"{e.translation_norm[i]:.6g}", f"{np.rad2deg(e.rotation_angle[i]):.6g}"])
+      if refined:
+        row += ([f"{v:.6g}" for v in result["prediction"][i]]
+                + [f"{er.translation_norm[i]:.6g}", f"{np.rad2deg(er.rotation_angle[i]):.6g}",
+                   f"{result['fitness'][i]:.4f}", f"{result['structure_fitness'][i]:.4f}",
+                   int(result["converged"][i])])
+      out.writerow(row)
 
 
 def labels_csv(path: pathlib.Path, result: Mapping[str, np.ndarray], names: Sequence[str]) -> None:
@@ -152,7 +199,13 @@ def localization_files(out: pathlib.Path, result: Mapping[str, np.ndarray],
                    track_ids=result.get("sequence_id"))
   plots.error_cdf(out / CDF, e.translation_norm, np.rad2deg(e.rotation_angle))
   plots.axis_histograms(out / HISTOGRAMS, e.translation, np.rad2deg(e.rotation))
-  return localization_lines(scores)
+  if "regressed" not in result:
+    return localization_lines(scores)
+  b = metrics.pose_errors(result["regressed"], result["pose"])
+  plots.refinement_cdf(out / REFINEMENT_CDF, (b.translation_norm, np.rad2deg(b.rotation_angle)),
+                       (e.translation_norm, np.rad2deg(e.rotation_angle)))
+  return refinement_lines(scores) + ["## The refined poses in detail", ""] + localization_lines(
+      scores)
 
 
 def classification_files(out: pathlib.Path, scores: Mapping[str, Any],

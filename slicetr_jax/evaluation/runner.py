@@ -14,6 +14,7 @@ import datetime
 import json
 import pathlib
 import sys
+import time
 from typing import Any, Mapping, Sequence
 
 import ml_collections
@@ -24,6 +25,8 @@ from slicetr_jax import tasks
 from slicetr_jax.data import datasets
 from slicetr_jax.data.real import kitti
 from slicetr_jax.evaluation import inference, report
+from slicetr_jax.registration import refine as refine_lib
+from slicetr_jax.registration import voxel_map
 
 
 def predict_split(variables: Mapping[str, Any], config: inference.InferenceConfig,
@@ -34,8 +37,9 @@ def predict_split(variables: Mapping[str, Any], config: inference.InferenceConfi
   Returns:
     ``prediction``: localize (N, 6) poses; pretext (N, 24) the label predicted for each frame
     shuffled by each permutation; classify (N, C) logits. Plus the examples' own features of
-    the task's ``carried`` (e.g. ``pose`` (N, 6)) that the dataset has. Examples with a
-    ``sequence_id`` and ``frame_id`` come back sorted by them, in drive order.
+    the task's ``carried`` (e.g. ``pose`` (N, 6)) that the dataset has, and ``index`` (N,),
+    each row's position in ``source``. Examples with a ``sequence_id`` and ``frame_id`` come
+    back sorted by them, in drive order.
   """
   n = len(source)
   if n == 0:
@@ -55,7 +59,7 @@ def predict_split(variables: Mapping[str, Any], config: inference.InferenceConfi
                                         config.max_points)
       outputs.append(task.per_example(inference.predict_batch(variables, config, batch), real))
       bar.update(real)
-  result = {"prediction": np.concatenate(outputs)}
+  result = {"prediction": np.concatenate(outputs), "index": np.arange(n)}
   result.update({k: np.stack(v) for k, v in carried.items()})
   if "sequence_id" in result and "frame_id" in result:  # drive order, for plots and the CSV
     order = np.lexsort((result["frame_id"], result["sequence_id"]))
@@ -74,7 +78,8 @@ def read_log(workdir: str | pathlib.Path) -> list[dict]:
 def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Path,
              splits: Sequence[str] | None = None, *, step: int | None = None,
              batch_size: int | None = None, out_dir: str | pathlib.Path | None = None,
-             show_progress: bool = True) -> dict[str, dict[str, Any]]:
+             show_progress: bool = True, refine: bool = False,
+             map_path: str | pathlib.Path | None = None) -> dict[str, dict[str, Any]]:
   """Scores a run's checkpoint on whole splits and writes one report per split.
 
   Args:
@@ -84,9 +89,15 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
     step: the checkpoint step (default: the latest).
     batch_size: frames per call (default: the config's ``eval_batch_size``).
     out_dir: where reports go, one folder per split (default: ``<workdir>/eval``).
+    refine: register every regressed pose against the map (a task that predicts poses), and
+      report both (:func:`refine_result`).
+    map_path: the map for ``refine`` (default: the config's ``refine.map``, else one built from
+      its ``refine.map_split`` and cached as ``<out_dir>/map.npz``).
 
   Returns:
-    split -> the task's scores (what ``metrics.json`` holds under ``metrics``).
+    split -> the task's scores (what ``metrics.json`` holds under ``metrics``); with
+    ``refine``, those of the refined poses, plus ``regressed`` (the network's) and
+    ``registration`` (converged share, fitness, time).
 
   Raises:
     FileNotFoundError: no checkpoint, or no such step.
@@ -106,27 +117,103 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
   groups = datasets.report_groups(builder)
   training_log = read_log(workdir)
   out_root = pathlib.Path(out_dir).expanduser() if out_dir else workdir / "eval"
+  if refine or map_path:
+    if not task.predicts_poses:
+      raise ValueError(f"--refine needs a task that predicts poses, not {task.name}")
+    block, reg_config = refine_settings(config)
+    vmap, map_name = load_map(builder, block, map_path, out_root / "map.npz", show_progress)
   out = {}
   for split, source in sources.items():
     result = predict_split(variables, infer, source, batch_size, desc=f"eval {split}",
                            show_progress=show_progress)
     scores = task.score(result, groups=groups, **context)
+    if refine or map_path:
+      result, scores = refine_result(task, result, scores, source, vmap, reg_config, block,
+                                     groups=groups, map_name=map_name, desc=f"refine {split}",
+                                     show_progress=show_progress, **context)
     header = {"task": task.name, "dataset": config.dataset, "split": split,
               "model": config.model, "checkpoint": str(workdir / "checkpoints" / str(infer.step)),
               "step": infer.step, "examples": len(source),
               "evaluated": datetime.datetime.now().isoformat(timespec="seconds")}
     path = report.write(out_root / split.replace("/", "_"), task=task, result=result,
                         scores=scores, header=header, training_log=training_log, **context)
-    print(f"{split}: {task.headline(scores)}  ->  {path}")
+    if "regressed" in scores:
+      before, after = scores["regressed"]["overall"], scores["overall"]
+      print(f"{split}: regressed {task.headline(scores['regressed'])}; refined within 0.1 m/0.5° "
+            f"{after['within_0.1m_0.5deg']:.0%} (regressed {before['within_0.1m_0.5deg']:.0%}),"
+            f" converged {scores['registration']['converged']:.0%}  ->  {path}")
+    else:
+      print(f"{split}: {task.headline(scores)}  ->  {path}")
     out[split] = scores
   return out
 
 
+def refine_settings(config: ml_collections.ConfigDict) -> tuple[ml_collections.ConfigDict, Any]:
+  """The run's ``refine`` block over the defaults (a run saved before the block existed gets
+  the defaults), and its :class:`~slicetr_jax.registration.RegistrationConfig`."""
+  block = refine_lib.default_config()
+  for key, value in dict(config.get("refine") or {}).items():
+    block[key] = value
+  return block, refine_lib.registration_config(block)
+
+
+def load_map(builder: Any, block: ml_collections.ConfigDict,
+             map_path: str | pathlib.Path | None, cache: pathlib.Path,
+             show_progress: bool = True) -> tuple[voxel_map.VoxelMap, str]:
+  """(the map, what it is): ``map_path``, else ``block.map``, else the dataset's
+  ``block.map_split`` built and cached at ``cache``."""
+  path = map_path or block.map
+  if path:
+    return voxel_map.load(pathlib.Path(path).expanduser()), str(path)
+  vmap = refine_lib.dataset_map(builder, block.map_split, resolutions=block.resolutions,
+                                voxel=block.map_voxel, cache=cache, show_progress=show_progress)
+  return vmap, f"{builder.name}:{block.map_split} ({cache})"
+
+
+def refine_result(task: Any, result: dict[str, np.ndarray], scores: dict[str, Any],
+                  source: Sequence[Mapping[str, Any]], vmap: voxel_map.VoxelMap,
+                  reg_config: Any, block: ml_collections.ConfigDict, *, groups=None,
+                  map_name: str = "", desc: str = "refine", show_progress: bool = True,
+                  **context) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+  """Registers the regressed poses of ``result`` against the map.
+
+  Returns:
+    The result with ``prediction`` the refined poses (a frame that did not converge keeps
+    the regressed one), ``regressed`` the network's, and the registration's outputs; and the
+    scores of the refined poses with ``regressed`` (``scores``) and ``registration`` added.
+  """
+  frames = [np.asarray(source[int(i)]["points"]) for i in result["index"]]
+  started = time.perf_counter()
+  reg = refine_lib.refine_frames(vmap, frames, result["prediction"], reg_config,
+                                 batch_size=block.batch_size, max_points=block.max_points,
+                                 show_progress=show_progress, desc=desc)
+  seconds = time.perf_counter() - started
+  result = dict(result)
+  result["regressed"] = result["prediction"]
+  result["prediction"] = np.where(reg["converged"][:, None], reg["pose"], result["regressed"])
+  result.update({k: reg[k] for k in refine_lib.OUTPUTS})
+  refined = task.score(result, groups=groups, **context)
+  refined["regressed"] = scores
+  refined["registration"] = {
+      "converged": float(np.mean(reg["converged"])),
+      "fitness_median": float(np.median(reg["fitness"])),
+      "structure_fitness_median": float(np.median(reg["structure_fitness"])),
+      "iterations_median": float(np.median(reg["iterations"])),
+      "ms_per_frame": 1e3 * seconds / len(frames), "map": map_name,
+      "config": {k: v for k, v in block.to_dict().items()}}
+  return result, refined
+
+
 def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Path,
                    folder: str | pathlib.Path, out: str | pathlib.Path | None = None, *,
-                   step: int | None = None, batch_size: int | None = None) -> pathlib.Path:
+                   step: int | None = None, batch_size: int | None = None,
+                   map_path: str | pathlib.Path | None = None) -> pathlib.Path:
   """Writes ``file, x, y, z, roll, pitch, yaw`` (meters, radians) for every ``*.bin`` scan
   (KITTI Velodyne format) of ``folder`` into ``out`` (default ``<folder>/poses.csv``).
+
+  With ``map_path`` (a map of ``python -m slicetr_jax.registration.build_map``), each pose is
+  then registered against the map: the columns become the regressed pose, the refined pose
+  (``refined_x`` ...), ``fitness``, ``structure_fitness`` and ``converged``.
 
   Raises:
     ValueError: the run does not predict poses, or the folder holds no scans.
@@ -142,16 +229,31 @@ def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | path
   files = sorted(folder.glob("*.bin"))
   if not files:
     raise ValueError(f"--scans={folder}: no *.bin files there")
+  if map_path:
+    block, reg_config = refine_settings(config)
+    vmap = voxel_map.load(pathlib.Path(map_path).expanduser())
+  header = ["file", "x", "y", "z", "roll", "pitch", "yaw"]
+  if map_path:
+    header += [f"refined_{a}" for a in header[1:]] + ["fitness", "structure_fitness",
+                                                      "converged"]
   rows = []
   for start in tqdm.trange(0, len(files), batch_size, desc="localize", unit="batch"):
     chunk = files[start:start + batch_size]
-    poses = inference.predict_poses(variables, infer, [kitti.read_velodyne_bin(f) for f in chunk],
-                                    batch_size=batch_size)
-    rows += [[f.name, *(f"{v:.6f}" for v in pose)] for f, pose in zip(chunk, poses)]
+    scans = [kitti.read_velodyne_bin(f) for f in chunk]
+    poses = inference.predict_poses(variables, infer, scans, batch_size=batch_size)
+    fields = [[f"{v:.6f}" for v in pose] for pose in poses]
+    if map_path:
+      reg = refine_lib.refine_frames(vmap, scans, poses, reg_config, batch_size=block.batch_size,
+                                     max_points=block.max_points, show_progress=False)
+      for i, row in enumerate(fields):
+        row += ([f"{v:.6f}" for v in reg["pose"][i]]
+                + [f"{reg['fitness'][i]:.4f}", f"{reg['structure_fitness'][i]:.4f}",
+                   str(int(reg["converged"][i]))])
+    rows += [[f.name, *row] for f, row in zip(chunk, fields)]
   out.parent.mkdir(parents=True, exist_ok=True)
   with open(out, "w", newline="") as f:
     writer = csv.writer(f)
-    writer.writerow(["file", "x", "y", "z", "roll", "pitch", "yaw"])
+    writer.writerow(header)
     writer.writerows(rows)
   print(f"{len(rows)} poses -> {out}")
   return out

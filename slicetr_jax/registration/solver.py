@@ -28,6 +28,8 @@ from slicetr_jax.registration.scan import prepare_scan
 _HIGHEST = jax.lax.Precision.HIGHEST
 # Condition numbers are capped here (a matrix with no information at all gets the cap).
 MAX_CONDITION = 1e12
+# A level settles when its last step is under this many times the tolerances (see _solve_level).
+SETTLED = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +85,7 @@ class RegistrationConfig:
   min_fitness: float = 0.5
   min_structure_fitness: float = 0.3
   yaw_hypotheses: int = 1
-  yaw_grid: tuple[float, ...] = (-0.15, 0.15)
+  yaw_grid: tuple[float, ...] = (-0.26, -0.13, 0.13, 0.26)
   translation_grid: tuple[float, ...] = ()
   search_radius: float = 0.0
   search_yaws: int = 36
@@ -223,15 +225,19 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
     v = v * jnp.minimum(1.0, max_step / (jnp.linalg.norm(v) + 1e-12))
     step = _exp_so3(w)
     rot, trans = step @ rot, step @ trans + v
-    done = (jnp.linalg.norm(w) < config.rotation_tolerance * tolerance_scale) & (
-        jnp.linalg.norm(v) < config.translation_tolerance * tolerance_scale)
-    return rot, trans, it + 1, done
+    # The step relative to the tolerances: the loop stops below 1; a level that ran out of
+    # iterations still counts as converged below SETTLED (a small limit cycle, not a drift).
+    ratio = jnp.maximum(jnp.linalg.norm(w) / (config.rotation_tolerance * tolerance_scale),
+                        jnp.linalg.norm(v) / (config.translation_tolerance * tolerance_scale))
+    return rot, trans, it + 1, ratio
 
   def cond(state):
-    _, _, it, done = state
-    return (it < iterations) & ~done
+    _, _, it, ratio = state
+    return (it < iterations) & (ratio >= 1.0)
 
-  return jax.lax.while_loop(cond, body, (rot, trans, jnp.int32(0), jnp.bool_(False)))
+  rot, trans, it, ratio = jax.lax.while_loop(
+      cond, body, (rot, trans, jnp.int32(0), jnp.float32(jnp.inf)))
+  return rot, trans, it, ratio < SETTLED
 
 
 def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int,
