@@ -243,9 +243,10 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
 def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int,
              config: RegistrationConfig):
   """fitness (inlier share of the valid points), structure fitness (that of the structure
-  points, :func:`_structure`: ground matches anywhere, walls only where they belong), RMSE of the inliers' point-to-plane distance,
-  the 6x6 information matrix, and its condition number (rotation scaled to meters at the
-  scan's RMS range, so that rotations and translations weigh alike)."""
+  points, :func:`_structure`: ground matches anywhere, walls only where they belong), RMSE
+  of the inliers' point-to-plane distance, the 6x6 information matrix of the inliers
+  ([rotation, translation], left perturbation), and the condition number of its translation
+  part with the rotation marginalized out."""
   offsets = jnp.asarray(_offsets(neighbors))
   q, e, info, found, index = _matches(level, scan, rot, trans, offsets, config)
   dist = jnp.abs(jnp.einsum("nki,nki->nk", e, level.normals[index]))
@@ -259,10 +260,11 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
   width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
   h, _, _ = _normal_equations(q, e, info, found & (dist < inlier_distance), width2)
-  local = jnp.where(scan["valid"][:, None], scan["xyz"], 0.0)
-  length = jnp.sqrt(jnp.sum(local ** 2) / n_valid) + 1e-6
-  scale = jnp.concatenate([jnp.full((3,), 1 / length), jnp.ones((3,))])
-  eig = jnp.linalg.eigvalsh(h * scale[:, None] * scale[None, :])
+  # The translation's own information, with the rotation marginalized out (Schur complement):
+  # its condition number is large where the scene lets the scan slide (a straight corridor).
+  rr, rt, tt = h[:3, :3], h[:3, 3:], h[3:, 3:]
+  marginal = tt - rt.T @ jnp.linalg.solve(rr + 1e-9 * jnp.eye(3, dtype=h.dtype), rt)
+  eig = jnp.linalg.eigvalsh(0.5 * (marginal + marginal.T))
   condition = jnp.where(eig[-1] > 0, eig[-1] / jnp.maximum(eig[0], eig[-1] / MAX_CONDITION),
                         MAX_CONDITION)
   return fitness, structure_fitness, rmse, h, condition
@@ -357,7 +359,8 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
 
   Returns:
     ``matrix`` (4, 4) and ``pose`` (6,) world poses; ``fitness``, ``rmse`` (m),
-    ``iterations`` (all levels), ``converged``, ``information`` (6, 6), ``condition``,
+    ``iterations`` (all levels), ``converged``, ``information`` (6, 6), ``condition`` (of the
+    translation's marginal information: large where the scan can slide, as in a corridor),
     ``hypothesis`` (the index of the winning start).
   """
   origin = jnp.asarray(vmap.origin, jnp.float32)
