@@ -66,6 +66,8 @@ class RegistrationConfig:
       every shift within this many meters of the prior, and the ``search_candidates`` best
       (heading, shift) pairs join the starts. For priors meters and tens of degrees off (the
       network's), where no local solver converges.
+    search_max_tilt: the search levels the scan by the prior's roll and pitch when its tilt
+      is under this (radians), else takes the sensor as level (an untrained network's tilt).
     bev_range: scan points within this many meters of the sensor make its bird's-eye grid.
   """
 
@@ -90,6 +92,7 @@ class RegistrationConfig:
   search_radius: float = 0.0
   search_yaws: int = 36
   search_candidates: int = 4
+  search_max_tilt: float = 0.35
   bev_range: float = 50.0
 
   def __post_init__(self):
@@ -187,8 +190,9 @@ def _matches(level: vm.Level, scan: Mapping[str, jax.Array], rot: jax.Array, tra
 
 
 def _normal_equations(q, e, info, found, width2):
-  """Robust Gauss-Newton normal equations H (6, 6), g (6,) for the left perturbation
-  [rotation, translation], and the robust cost."""
+  """Robust Gauss-Newton normal equations H (6, 6), g (6,) for a perturbation [rotation,
+  translation] about the sensor (``q``: the points relative to it, world axes), and the
+  robust cost."""
   s = jnp.einsum("nki,nkij,nkj->nk", e, info, e)
   w = jnp.where(found, (width2 / (width2 + s)) ** 2, 0.0)
   wi = w[..., None, None] * info
@@ -215,7 +219,7 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
   def body(state):
     rot, trans, it, _ = state
     q, e, info, found, _ = _matches(level, scan, rot, trans, offsets, config)
-    h, g, _ = _normal_equations(q, e, info, found, width2)
+    h, g, _ = _normal_equations(q - trans, e, info, found, width2)
     damped = h + config.damping * jnp.diag(jnp.diag(h)) + 1e-9 * jnp.eye(6, dtype=h.dtype)
     delta = -jnp.linalg.solve(damped, g)
     delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
@@ -224,7 +228,7 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
     w = w * jnp.minimum(1.0, 0.2 / (jnp.linalg.norm(w) + 1e-12))
     v = v * jnp.minimum(1.0, max_step / (jnp.linalg.norm(v) + 1e-12))
     step = _exp_so3(w)
-    rot, trans = step @ rot, step @ trans + v
+    rot, trans = step @ rot, trans + v  # turned about the sensor, then moved
     # The step relative to the tolerances: the loop stops below 1; a level that ran out of
     # iterations still counts as converged below SETTLED (a small limit cycle, not a drift).
     ratio = jnp.maximum(jnp.linalg.norm(w) / (config.rotation_tolerance * tolerance_scale),
@@ -245,7 +249,7 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   """fitness (inlier share of the valid points), structure fitness (that of the structure
   points, :func:`_structure`: ground matches anywhere, walls only where they belong), RMSE
   of the inliers' point-to-plane distance, the 6x6 information matrix of the inliers
-  ([rotation, translation], left perturbation), and the condition number of its translation
+  ([rotation about the sensor, translation]), and the condition number of its translation
   part with the rotation marginalized out."""
   offsets = jnp.asarray(_offsets(neighbors))
   q, e, info, found, index = _matches(level, scan, rot, trans, offsets, config)
@@ -259,7 +263,7 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   structure_fitness = jnp.sum(inlier & tall) / jnp.maximum(jnp.sum(tall), 1)
   rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
   width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
-  h, _, _ = _normal_equations(q, e, info, found & (dist < inlier_distance), width2)
+  h, _, _ = _normal_equations(q - trans, e, info, found & (dist < inlier_distance), width2)
   # The translation's own information, with the rotation marginalized out (Schur complement):
   # its condition number is large where the scene lets the scan slide (a straight corridor).
   rr, rt, tt = h[:3, :3], h[:3, 3:], h[3:, 3:]
@@ -376,7 +380,9 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
   starts = jnp.asarray(config.hypotheses())
   rots, transes = jax.vmap(_start, in_axes=(None, None, 0))(rot0, trans0, starts)
   if config.search_radius > 0:
-    found_rots, found_transes = _bev_search(vmap, scan, rot0, trans0, config)
+    level = jnp.where(rot0[2, 2] > math.cos(config.search_max_tilt), rot0,
+                      _rot_z(jnp.arctan2(rot0[1, 0], rot0[0, 0])))
+    found_rots, found_transes = _bev_search(vmap, scan, level, trans0, config)
     rots = jnp.concatenate([rots, found_rots])
     transes = jnp.concatenate([transes, found_transes])
   if rots.shape[0] > 1:
