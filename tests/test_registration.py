@@ -2,6 +2,7 @@
 of known transforms on ray-cast town scans, batch = single frame, the global search), the
 information matrix on a corridor, and bad input."""
 
+import dataclasses
 import json
 import zipfile
 
@@ -62,11 +63,13 @@ def town_solved(town):
   single = [jax.device_get(reg.prepare_and_register(town["map"], points[i:i + 1],
                                                     valid[i:i + 1], priors[i:i + 1], CONFIG))
             for i in range(len(priors))]
-  return batch, single, priors
+  vmapped = jax.device_get(reg.prepare_and_register(
+      town["map"], points, valid, priors, dataclasses.replace(CONFIG, batching="vmap")))
+  return batch, single, priors, vmapped
 
 
 def test_the_solver_recovers_known_transforms_of_ray_cast_scans(town, town_solved):
-  out, _, priors = town_solved
+  out, _, priors, _ = town_solved
   t0, r0 = _errors({"pose": priors}, town["pose"])
   assert np.all(t0 > 1.5) and np.all(r0 > 5)  # the starts are really off
   t, r = _errors(out, town["pose"])
@@ -82,11 +85,12 @@ def test_the_solver_recovers_known_transforms_of_ray_cast_scans(town, town_solve
 
 
 def test_batch_results_equal_single_frame_results(town_solved):
-  batch, single, _ = town_solved
-  for i, one in enumerate(single):
-    np.testing.assert_allclose(batch["matrix"][i], one["matrix"][0], atol=2e-5)
-    for key in ("fitness", "structure_fitness", "converged", "iterations"):
-      np.testing.assert_allclose(batch[key][i], one[key][0], atol=1e-6, err_msg=key)
+  batch, single, _, vmapped = town_solved  # frame after frame (the CPU's default), and vmap
+  for out in (batch, vmapped):
+    for i, one in enumerate(single):
+      np.testing.assert_allclose(out["matrix"][i], one["matrix"][0], atol=2e-5)
+      for key in ("fitness", "structure_fitness", "converged", "iterations"):
+        np.testing.assert_allclose(out[key][i], one[key][0], atol=1e-6, err_msg=key)
 
 
 def test_the_global_search_finds_a_pose_far_outside_the_local_basin(town):

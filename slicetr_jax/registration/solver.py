@@ -69,6 +69,10 @@ class RegistrationConfig:
     search_max_tilt: the search levels the scan by the prior's roll and pitch when its tilt
       is under this (radians), else takes the sensor as level (an untrained network's tilt).
     bev_range: scan points within this many meters of the sensor make its bird's-eye grid.
+    batching: how a batch runs: 'vmap' (one program over the frames: each loop runs until
+      the batch's slowest frame is done) or 'map' (``lax.map``, frame after frame: each stops
+      on its own; on a CPU 35-40% faster at batch 8, docs/registration.md); 'auto': 'map' on a
+      CPU, 'vmap' on an accelerator.
   """
 
   num_points: int = 2048
@@ -94,6 +98,7 @@ class RegistrationConfig:
   search_candidates: int = 4
   search_max_tilt: float = 0.35
   bev_range: float = 50.0
+  batching: str = "auto"
 
   def __post_init__(self):
     def fail(field, expected):
@@ -120,6 +125,8 @@ class RegistrationConfig:
       fail("search_candidates", f"in [1, search_yaws={self.search_yaws}]")
     if not self.bev_range > 0:
       fail("bev_range", "> 0")
+    if self.batching not in ("auto", "vmap", "map"):
+      fail("batching", "'auto', 'vmap' or 'map'")
 
   def per_level(self, field: str, levels: int) -> tuple[int, ...]:
     """``iterations`` or ``neighbors`` for a map of ``levels`` levels."""
@@ -432,6 +439,11 @@ def register(vmap: vm.VoxelMap, scans: Mapping[str, jax.Array], priors: jax.Arra
     priors = geometry.pose_to_matrix(priors)
   if priors.ndim != 3 or priors.shape[1:] != (4, 4):
     raise ValueError(f"register expects priors (B, 4, 4) or (B, 6), got {priors.shape}")
+  batching = config.batching
+  if batching == "auto":
+    batching = "map" if jax.default_backend() == "cpu" else "vmap"
+  if batching == "map":
+    return jax.lax.map(lambda a: register_one(vmap, a[0], a[1], config), (scans, priors))
   return jax.vmap(register_one, in_axes=(None, 0, 0, None))(vmap, scans, priors, config)
 
 
