@@ -5,7 +5,7 @@ scans, the same map and the same starts.
                                  [--kitti] [--json OUT] [--quick] [--data-dir DIR]
 
 Synthetic: the ``test`` frames of ``synthetic_town/tiny`` against its ``map.npy``, each started
-from its ground truth moved by x, y offsets uniform in +-max-translation and a yaw uniform in
+from its ground truth moved by up to max-translation (uniform over the disk) and a yaw uniform in
 +-max-yaw-deg (about the world's z at the sensor), from a fixed seed. The methods run round
 robin per chunk of 8 starts (the first method of a chunk rotates), so that a slow spell of this
 shared machine hits them all alike:
@@ -67,9 +67,9 @@ GICP_SCHEDULE = (8.0, 4.0, 2.0, 1.0, 0.5)  # max correspondence distance per sta
 VGICP_LEVELS = (4.0, 2.0, 1.0, 0.5)
 O3D_SCHEDULE = ((1.0, 8.0), (1.0, 4.0), (0.5, 2.0), (0.5, 1.0), (0.25, 0.5))  # (voxel, max dist)
 STAGE_ITERATIONS = 20
-# This project's solver as the benchmark runs it (the brief's settings) and the map's levels.
+# This project's solver as the benchmark runs it (the library's defaults) and the map's levels.
 OURS_RESOLUTIONS = (4.0, 2.0, 1.0, 0.5)
-OURS_CONFIG = dict(kernel_width=2.0, yaw_grid=(-0.15, 0.15), neighbors=(1,))
+OURS_CONFIG = {}
 # The settings that meet the KITTI agreement target (2 cm, 0.05 deg from small_gicp) on the
 # consistent map: a 0.25 m level and a finer, larger scan.
 KITTI_RESOLUTIONS = (4.0, 2.0, 1.0, 0.5, 0.25)
@@ -83,8 +83,10 @@ KITTI_QUERY = 5
 def perturb(pose: np.ndarray, rng: np.random.Generator, max_translation: float,
             max_yaw: float) -> np.ndarray:
   """``pose`` (4, 4) turned about the world's z at the sensor by a yaw uniform in +-max_yaw
-  (radians) and moved by x, y offsets each uniform in +-max_translation (meters)."""
-  dx, dy = rng.uniform(-max_translation, max_translation, 2)
+  (radians) and moved horizontally by up to max_translation (meters), uniform over the disk."""
+  radius = max_translation * math.sqrt(rng.uniform())
+  heading = rng.uniform(0, 2 * math.pi)
+  dx, dy = radius * math.cos(heading), radius * math.sin(heading)
   yaw = rng.uniform(-max_yaw, max_yaw)
   c, s = math.cos(yaw), math.sin(yaw)
   out = np.array(pose, np.float64)
@@ -406,7 +408,7 @@ def run_kitti(args, open3d_ok) -> dict | None:
   scans, truths = inputs
   truth, query = truths[KITTI_QUERY], scans[KITTI_QUERY]
   starts = kitti_starts(truth)
-  ours_variants = [("slicetr_jax, bench settings", OURS_RESOLUTIONS, OURS_CONFIG),
+  ours_variants = [("slicetr_jax, defaults", OURS_RESOLUTIONS, OURS_CONFIG),
                    ("slicetr_jax, KITTI settings", KITTI_RESOLUTIONS, KITTI_CONFIG)]
   if not args.quick:
     ours_variants += [
@@ -486,7 +488,8 @@ def print_kitti(result):
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--trials", type=int, default=60)
-  parser.add_argument("--max-translation", type=float, default=3.0, help="meters, in x and y")
+  parser.add_argument("--max-translation", type=float, default=3.0,
+                      help="meters, horizontal distance")
   parser.add_argument("--max-yaw-deg", type=float, default=15.0)
   parser.add_argument("--kitti", action="store_true", help="also the KITTI agreement runs")
   parser.add_argument("--json", type=pathlib.Path, help="write the numbers here")
