@@ -91,6 +91,41 @@ def test_scans_are_refined_against_a_map_file(run, tmp_path):
     assert np.linalg.norm(refined - truth[:3]) < 0.1 < np.linalg.norm(regressed - truth[:3])
 
 
+def test_inference_localize_runs_both_stages(run):
+  from slicetr_jax.evaluation import inference
+  from slicetr_jax.registration import refine
+  variables, infer = inference.load(run["workdir"])
+  test = datasets.open_split(run["town"], "test")
+  frames = [test[i]["points"] for i in range(3)]
+  vmap = voxel_map.load(run["workdir"] / "eval" / "map.npz")
+  settings = refine.registration_config({"num_points": 1024, "search_radius": 160.0})
+  out = inference.localize(variables, infer, frames, vmap, settings)
+  truth = np.stack([test[i]["pose"] for i in range(3)])
+  np.testing.assert_allclose(out["regressed"], inference.predict_poses(variables, infer, frames),
+                             atol=1e-5)
+  assert np.all(np.linalg.norm(out["regressed"][:, :3] - truth[:, :3], axis=1) > 1.0)
+  good = out["converged"]
+  assert good.sum() >= 2
+  assert np.all(np.linalg.norm(out["pose"][good, :3] - truth[good, :3], axis=1) < 0.1)
+  np.testing.assert_array_equal(out["pose"][~good], out["regressed"][~good])
+
+
+def test_a_map_of_any_split_is_built_from_its_poses(run, tmp_path):
+  from slicetr_jax.registration import refine
+  vmap = refine.dataset_map(run["town"], "test_far", cache=tmp_path / "far.npz",
+                            show_progress=False)
+  header = voxel_map.read_header(tmp_path / "far.npz")
+  assert header["metadata"]["split"] == "test_far"
+  far = datasets.open_split(run["town"], "test_far")
+  # The map covers test_far's drive: its first sensor position lies inside the map's grid.
+  local = np.asarray(far[0]["pose"][:3], np.float64) - np.asarray(vmap.origin)
+  dims = np.asarray(vmap.levels[0].dims) * vmap.levels[0].resolution
+  assert np.all(local[:2] > 0) and np.all(local[:2] < dims[:2])
+  again = refine.dataset_map(run["town"], "test_far", cache=tmp_path / "far.npz")  # cached
+  np.testing.assert_array_equal(np.asarray(again.levels[-1].keys),
+                                np.asarray(vmap.levels[-1].keys))
+
+
 def test_refine_needs_a_pose_task_and_a_readable_map(run, tmp_path):
   bad = tmp_path / "bad.npz"
   bad.write_bytes(b"not a map")

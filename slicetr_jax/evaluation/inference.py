@@ -2,6 +2,7 @@
 
     variables, infer = inference.load("/tmp/loc")           # params + BatchNorm statistics
     poses = inference.predict_poses(variables, infer, frames)  # (B, 6) meters and radians
+    out = inference.localize(variables, infer, frames, vmap)   # + registration to the map
 
 Frames go in as they come from a sensor: a list of (N_i, 3 or 4) arrays, in the sensor frame.
 Slicing, and for localization the translation normalization, happen inside, exactly as in the
@@ -198,3 +199,29 @@ def predict_poses(variables: Variables, config: InferenceConfig, frames: Sequenc
   out = [predict_batch(variables, config, batch)[:real]
          for batch, real in batches(frames, batch_size, config.max_points)]
   return np.concatenate(out).astype(np.float32)
+
+
+def localize(variables: Variables, config: InferenceConfig, frames: Sequence[Any],
+             vmap: Any, registration: Any = None, batch_size: int = 8,
+             show_progress: bool = False) -> dict[str, np.ndarray]:
+  """Both stages: :func:`predict_poses`, then each pose registered against the map.
+
+  Args:
+    vmap: a ``slicetr_jax.registration.VoxelMap`` (``registration.load(path)``).
+    registration: a ``RegistrationConfig`` (default: the recipes' ``refine`` defaults, with the
+      global search for the network's priors).
+
+  Returns:
+    ``regressed`` (B, 6), the network's poses; ``pose`` (B, 6), the refined ones (a frame whose
+    registration did not converge keeps its regressed pose); ``registered`` (B, 6), the
+    registration's own result; and its ``fitness``, ``structure_fitness``, ``converged``,
+    ``rmse``, ``iterations``, ``condition`` per frame.
+  """
+  from slicetr_jax.registration import refine  # the second stage, only when asked for
+  regressed = predict_poses(variables, config, frames, batch_size)
+  settings = registration or refine.registration_config(None)
+  out = refine.refine_frames(vmap, list(frames), regressed, settings, batch_size=batch_size,
+                             show_progress=show_progress)
+  pose = np.where(out["converged"][:, None], out["pose"], regressed).astype(np.float32)
+  return {"regressed": regressed, "pose": pose, "registered": out["pose"],
+          **{k: out[k] for k in refine.OUTPUTS}}
