@@ -458,7 +458,7 @@ def fmt(value, spec):
 
 
 def print_synthetic(result, args):
-  print(f"\n## Synthetic: synthetic_town/tiny test, {result['trials']} starts (x, y +-"
+  print(f"\n## Synthetic: synthetic_town/tiny test, {result['trials']} starts (up to "
         f"{args.max_translation:g} m, yaw +-{args.max_yaw_deg:g} deg), scans padded to "
         f"{result['max_points']}; success: within {SUCCESS_M * 100:g} cm and {SUCCESS_DEG:g} deg\n")
   print("| method | frames/s b1 | frames/s b8 | ms/frame (median, b1) | t median cm | t p90 cm "
