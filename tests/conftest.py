@@ -69,10 +69,13 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 # The slowest files first (longest first), so that the two xdist workers finish together:
 # `--dist loadfile` hands out whole files in collection order, and a long file collected last
 # would run alone at the end.
-# Measured on 2026-12-16 (--durations): test_train 10 min, test_model 6.5, test_training 5.3,
-# test_train_tasks 4, test_distributed 3.3, test_eval and test_model_options 2.8 each.
-SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_train_tasks.py",
-              "test_distributed.py", "test_eval.py", "test_model_options.py", "test_notebook.py")
+# Ordered by the suite's --durations of 2026-12-16 (machine shared; the longest single items:
+# test_training's 8-device subprocess 288 s, test_model's learning test 136 s, test_distributed
+# 105 s, test_train's quickstart run 104 s); the registration files last, 1 to 1.5 min each.
+SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_distributed.py",
+              "test_train_tasks.py", "test_eval.py", "test_model_options.py",
+              "test_registration_peers.py", "test_refine_eval.py", "test_readme.py",
+              "test_registration.py", "test_notebook.py")
 
 
 def pytest_collection_modifyitems(items):

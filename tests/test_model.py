@@ -13,7 +13,7 @@ from slicetr_jax import losses, model, pretext
 from slicetr_jax.model import summary
 from slicetr_jax.slicing import SliceConfig, slice_frame
 
-from scenes import street_frame
+from scenes import pad, street_frame
 
 TINY = model.get_preset("tiny")
 TASKS = {"pretext": TINY, "classify": TINY.replace(head="classification", num_classes=40),
@@ -206,8 +206,12 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
   8 × 24 (frame, permutation) pairs, in eval mode, within 1000 steps (it takes ~700)."""
   config = TINY
   slicing = SliceConfig(points_per_slice=config.points_per_slice)
-  frames = jnp.stack([slice_frame(street_frame(seed), None, slicing)[0]
-                      for seed in range(NUM_FRAMES)])
+  # Padded to one length (valid masks), so that one compiled slicer serves all 8 frames; op by
+  # op, each frame's own length compiled every slicing op again (~12 s).
+  scans = [street_frame(seed) for seed in range(NUM_FRAMES)]
+  slice_one = jax.jit(slice_frame, static_argnames="config")
+  frames = jnp.stack([slice_one(*pad(scan, max(map(len, scans))), config=slicing)[0]
+                      for scan in scans])
   v = model.init(config, jax.random.key(0))
   tx = optax.adam(1e-3)
 

@@ -122,13 +122,23 @@ QUICKSTART = {5: (3.5527470111846924, 0.02500000037252903, 14442.6953125),
 QUICKSTART_EVAL = {10: (4.916006565093994, 0.0), 20: (5.568742752075195, 0.0)}
 
 
-def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(tfds_dir, tmp_path):
+# The quickstart's recipe as it stands, for the 20 steps above; checkpoints at 10 and 20 (which
+# the resume test needs; saving changes nothing in the run). Every pretext run of this file
+# uses these settings, so they share one compiled train step and eval step.
+QUICKSTART_RUN = {"num_steps": 20, "eval_every": 10, "eval_batches": 2, "checkpoint_every": 10}
+
+
+def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(straight):
+  """The `straight` run is the quickstart's recipe, unchanged but for the 20-step budget and
+  the eval and checkpoint intervals."""
+  workdir, summary = straight
   c = recipe.load("pretext:tiny", CONFIGS_DIR)
-  c.data_dir = str(tfds_dir)
-  c.num_steps, c.eval_every, c.eval_batches, c.checkpoint_every = 20, 10, 2, 20
-  summary = loop.train_and_evaluate(c, tmp_path)
+  c.data_dir = checkpoint.read_meta(checkpoint.manager(workdir))["config"]["data_dir"]
+  for key, value in QUICKSTART_RUN.items():
+    c[key] = value
+  assert checkpoint.read_meta(checkpoint.manager(workdir))["config"] == recipe.to_json(c)
   assert summary["steps"] == 20
-  logged = {m["step"]: m for m in metrics(tmp_path)}
+  logged = {m["step"]: m for m in metrics(workdir)}
   assert sorted(logged) == [5, 10, 15, 20]
   for step, (loss, accuracy, grad_norm) in QUICKSTART.items():
     got = logged[step]
@@ -143,9 +153,9 @@ def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(tfds_dir, 
 
 @pytest.fixture(scope="module")
 def straight(tfds_dir, tmp_path_factory):
-  """20 pretext steps in one run (checkpoints at 10 and 20)."""
+  """20 pretext steps of the quickstart's recipe in one run (checkpoints at 10 and 20)."""
   workdir = tmp_path_factory.mktemp("straight")
-  summary = train("pretext:tiny", tfds_dir, workdir, num_steps=20)
+  summary = train("pretext:tiny", tfds_dir, workdir, QUICKSTART_RUN)
   return workdir, summary
 
 
@@ -167,7 +177,8 @@ def test_the_checkpoint_keeps_the_resolved_config(straight):
   workdir, _ = straight
   meta = checkpoint.read_meta(checkpoint.manager(workdir))
   saved = recipe.from_json(meta["config"])
-  assert saved.task == "pretext" and saved.num_steps == 20 and saved.max_points == 2048
+  assert saved.task == "pretext" and saved.num_steps == 20 and saved.max_points == 16384
+  assert (saved.eval_batches, saved.checkpoint_every) == (2, 10)  # overrides, not the recipe's
   assert tuple(map(tuple, saved.mesh.rules)) == mesh_lib.DEFAULT_RULES
 
 
@@ -181,7 +192,7 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, 
   shutil.rmtree(tmp_path / "tensorboard", ignore_errors=True)
   lines = [m for m in metrics(workdir) if m["step"] <= 10]
   (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
-  second = train("pretext:tiny", tfds_dir, tmp_path, num_steps=20)
+  second = train("pretext:tiny", tfds_dir, tmp_path, QUICKSTART_RUN)
   assert second["resumed_at"] == 10
   a, b = restore_params(workdir), restore_params(tmp_path)
   assert int(a.step) == int(b.step) == 20
@@ -204,7 +215,7 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, st
   workdir = tmp_path / "run"
   shutil.copytree(straight[0], workdir)
   with pytest.raises(interrupts.Diverged, match="non-finite.*at step 2") as e:
-    train("pretext:tiny", tfds_dir, workdir, num_steps=40,
+    train("pretext:tiny", tfds_dir, workdir, QUICKSTART_RUN, num_steps=40,
           **{"optimizer.learning_rate": 1e38})
   assert "last good checkpoint is step 20" in str(e.value)
   assert steps_saved(workdir) == [10, 20]
@@ -226,18 +237,19 @@ def _wait_for(predicate, proc, timeout=300):
 def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds_dir,
                                                                             compilation_cache,
                                                                             tmp_path):
+  # The recipe's own settings, as the `straight` run's: its compiled train step is in the cache.
   flags = ["--config.num_steps=400", "--config.checkpoint_every=5", "--config.eval_every=1000"]
   env = process_env(compilation_cache)
-  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags), env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
+                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   ckpts = tmp_path / "checkpoints"
   _wait_for(lambda: ckpts.is_dir() and any(s >= 10 for s in steps_saved(tmp_path)), proc)
   proc.send_signal(signal.SIGKILL)
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
 
-  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags), env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
+                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   _wait_for(lambda: any(m["step"] > complete[-1] + 5 for m in metrics(tmp_path)), proc)
   proc.send_signal(signal.SIGTERM)
   out, err = proc.communicate(timeout=300)
@@ -268,7 +280,9 @@ def test_init_from_loads_the_backbone_and_leaves_fresh_heads(straight):
   workdir, _ = straight
   pretext = restore_params(workdir)
   config_ = model.get_preset("tiny", head="pose")
-  tx = optax.adam(1e-3)
+  # The localize recipe's optimizer: this state is the one tests/test_train_tasks.py's
+  # localize run creates, one compiled initializer for both (the persistent cache).
+  tx = optim.make_optimizer(recipe.load("localize:tiny", CONFIGS_DIR).optimizer, 1)
   abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
   fresh = state_lib.create(config_, tx, shardings, jax.random.key(0))
   params, batch_stats, step = checkpoint.load_backbone(workdir, abstract, shardings)

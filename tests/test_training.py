@@ -33,101 +33,120 @@ def test_state_shardings_cover_every_leaf():
   assert jax.tree_util.tree_structure(abstract) == jax.tree_util.tree_structure(shardings)
 
 
+# The two tests on 8 simulated CPU devices share one subprocess (one start-up, one import of
+# JAX, Orbax and the pipeline): it runs both parts, each in its own try, and prints one RESULT
+# line; each test then asserts its own part.
 SCRIPT = textwrap.dedent('''
-    import tempfile, ml_collections, numpy as np, jax, optax
+    import json, pathlib, sys, tempfile, traceback, ml_collections, numpy as np, jax, optax
+    sys.path.insert(0, sys.argv[3])
+    from train_runs import config as run_config, metrics
     from slicetr_jax import model
     from slicetr_jax.slicing import SliceConfig
     from slicetr_jax import tasks
-    from slicetr_jax.training import checkpoint, loop, mesh as mesh_lib, state as state_lib
+    from slicetr_jax.training import checkpoint, loop, mesh as mesh_lib, optim, state as state_lib
     from jax.sharding import PartitionSpec as P
     assert jax.device_count() == 8
-    config, tx = model.get_preset("tiny"), optax.sgd(1e-2)
-    slicing = SliceConfig(points_per_slice=config.points_per_slice)
-    rng = np.random.default_rng(0)
-    batch = {"points": (rng.normal(size=(8, 2048, 4)) * 10).astype(np.float32),
-             "valid": rng.random((8, 2048)) < 0.9}
     query = lambda s: s.params["backbone"]["local_features"]["transformer1"]["mha1"]["query"]["kernel"]
+    result = {}
 
-    def one_step(mesh):
-      abstract, shardings = state_lib.state_shardings(config, tx, mesh)
-      state = state_lib.create(config, tx, shardings, jax.random.key(0))
-      init = jax.tree_util.tree_map(np.asarray, state.params)  # before the donating step
-      sharding = mesh_lib.batch_sharding(mesh)
-      _, step, _ = loop.step_functions(tasks.get("pretext"), config, slicing, tx, {},
-                                       ml_collections.ConfigDict({"yaw_jitter_deg": 0.0}),
-                                       shardings, sharding)
-      return step(state, mesh_lib.global_batch(batch, sharding)), init
+    def mesh_4x2():
+      config, tx = model.get_preset("tiny"), optax.sgd(1e-2)
+      slicing = SliceConfig(points_per_slice=config.points_per_slice)
+      rng = np.random.default_rng(0)
+      batch = {"points": (rng.normal(size=(8, 2048, 4)) * 10).astype(np.float32),
+               "valid": rng.random((8, 2048)) < 0.9}
 
-    (single, m1), init = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
-    (state, m8), _ = one_step(mesh_lib.make_mesh(4, 2))
-    # Attention kernels really are split over 'model': each device holds half the columns.
-    assert query(state).sharding.spec == P(None, "model")
-    assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
-    assert int(state.step) == 1
-    # The batch is reduced in another order on 8 devices (BatchNorm's statistics above all).
-    np.testing.assert_allclose(float(m8["loss"]), float(m1["loss"]), rtol=2e-4)
-    np.testing.assert_allclose(float(m8["grad_norm"]), float(m1["grad_norm"]), rtol=1e-2)
-    # The updates differ by 8% of their size, no more than rounding alone moves this step: on
-    # one device, switching BatchNorm's variance between its two exact formulas moves the
-    # update by 8.7% (docs/training.md). A wrong sharding would be off by ~100%.
-    norm = lambda t: float(optax.tree.norm(t))
-    diff = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, single.params))
-    update = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), single.params, init))
-    assert update > 0 and diff < 0.15 * update, (diff, update)
+      def one_step(mesh):
+        abstract, shardings = state_lib.state_shardings(config, tx, mesh)
+        state = state_lib.create(config, tx, shardings, jax.random.key(0))
+        init = jax.tree_util.tree_map(np.asarray, state.params)  # before the donating step
+        sharding = mesh_lib.batch_sharding(mesh)
+        _, step, _ = loop.step_functions(tasks.get("pretext"), config, slicing, tx, {},
+                                         ml_collections.ConfigDict({"yaw_jitter_deg": 0.0}),
+                                         shardings, sharding)
+        return step(state, mesh_lib.global_batch(batch, sharding)), init
 
-    # Save on the 4x2 mesh, restore onto a data-parallel 8x1 one.
-    class It:
-      def get_state(self): return b'{"position": 3}'
-      def set_state(self, s): self.s = s
-    mngr = checkpoint.manager(tempfile.mkdtemp())
-    checkpoint.save(mngr, state, It())
-    mngr.wait_until_finished()
-    abstract, data_shardings = state_lib.state_shardings(config, tx, mesh_lib.make_mesh(8, 1))
-    it = It()
-    restored = checkpoint.restore(mngr, abstract, data_shardings, it)
-    assert query(restored).sharding.mesh.shape["data"] == 8
-    assert query(restored).addressable_shards[0].data.shape == query(restored).shape  # whole
-    np.testing.assert_array_equal(np.asarray(query(restored)), np.asarray(query(state)))
-    assert int(restored.step) == 1 and it.s == b'{"position": 3}'
-    print("OK")
+      (single, m1), init = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
+      (state, m8), _ = one_step(mesh_lib.make_mesh(4, 2))
+      # Attention kernels really are split over 'model': each device holds half the columns.
+      assert query(state).sharding.spec == P(None, "model")
+      assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
+      assert int(state.step) == 1
+      # The batch is reduced in another order on 8 devices (BatchNorm's statistics above all).
+      np.testing.assert_allclose(float(m8["loss"]), float(m1["loss"]), rtol=2e-4)
+      np.testing.assert_allclose(float(m8["grad_norm"]), float(m1["grad_norm"]), rtol=1e-2)
+      # The updates differ by 8% of their size, no more than rounding alone moves this step: on
+      # one device, switching BatchNorm's variance between its two exact formulas moves the
+      # update by 8.7% (docs/training.md). A wrong sharding would be off by ~100%.
+      norm = lambda t: float(optax.tree.norm(t))
+      diff = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), state.params, single.params))
+      update = norm(jax.tree_util.tree_map(lambda a, b: np.asarray(a) - np.asarray(b), single.params, init))
+      assert update > 0 and diff < 0.15 * update, (diff, update)
+
+      # Save on the 4x2 mesh, restore onto a data-parallel 8x1 one.
+      class It:
+        def get_state(self): return b'{"position": 3}'
+        def set_state(self, s): self.s = s
+      mngr = checkpoint.manager(tempfile.mkdtemp())
+      checkpoint.save(mngr, state, It())
+      mngr.wait_until_finished()
+      abstract, data_shardings = state_lib.state_shardings(config, tx, mesh_lib.make_mesh(8, 1))
+      it = It()
+      restored = checkpoint.restore(mngr, abstract, data_shardings, it)
+      assert query(restored).sharding.mesh.shape["data"] == 8
+      assert query(restored).addressable_shards[0].data.shape == query(restored).shape  # whole
+      np.testing.assert_array_equal(np.asarray(query(restored)), np.asarray(query(state)))
+      assert int(restored.step) == 1 and it.s == b'{"position": 3}'
+      return "OK"
+
+    def fsdp():
+      losses = {}
+      for name, rules in (("default", mesh_lib.DEFAULT_RULES), ("fsdp", mesh_lib.FSDP_RULES)):
+        workdir = pathlib.Path(sys.argv[2]) / name
+        c = run_config("pretext:tiny", sys.argv[1], num_steps=3, log_every=1, eval_every=3,
+                       **{"mesh.rules": rules, "optimizer.learning_rate": 1e-6})
+        loop.train_and_evaluate(c, workdir)
+        losses[name] = [m["loss"] for m in metrics(workdir)] + [metrics(workdir)[-1]["eval_loss"]]
+        model_config = tasks.get("pretext").model_config(c)
+        abstract, shardings = state_lib.state_shardings(
+            model_config, optim.make_optimizer(c.optimizer, 1), mesh_lib.make_mesh(), rules)
+        losses[name + "_spec"] = str(query(shardings).spec)
+        losses[name + "_shard_rows"] = query(shardings).shard_shape(query(abstract).shape)[0]
+      return losses
+
+    for name, part in (("mesh_4x2", mesh_4x2), ("fsdp", fsdp)):
+      try:
+        result[name] = part()
+      except BaseException:
+        result[name] = {"error": traceback.format_exc()}
+    print("RESULT " + json.dumps(result))
 ''')
 
 
-def test_a_4x2_mesh_step_equals_the_1_device_step_and_restores_onto_another_mesh():
+@pytest.fixture(scope="module")
+def eight_devices(tfds_dir, tmp_path_factory):
+  """The RESULT of SCRIPT, run once on 8 simulated CPU devices."""
+  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
+  result = subprocess.run([sys.executable, "-c", SCRIPT, str(tfds_dir),
+                           str(tmp_path_factory.mktemp("eight_devices")), str(ROOT / "tests")],
+                          capture_output=True, text=True, timeout=900, env=env)
+  assert result.returncode == 0 and "RESULT " in result.stdout, result.stderr[-4000:]
+  return json.loads(result.stdout.split("RESULT ", 1)[1])
+
+
+def _part(result, name):
+  got = result[name]
+  assert not (isinstance(got, dict) and "error" in got), got["error"][-4000:]
+  return got
+
+
+def test_a_4x2_mesh_step_equals_the_1_device_step_and_restores_onto_another_mesh(eight_devices):
   """8 simulated CPU devices. SGD, so that the parameter comparison is meaningful: Adam's
   first update is lr·sign(g), which turns rounding in near-zero gradients into full steps."""
-  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
-  result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
-                          timeout=600, env=env)
-  assert result.returncode == 0 and "OK" in result.stdout, result.stderr[-4000:]
+  assert _part(eight_devices, "mesh_4x2") == "OK"
 
 
-FSDP_SCRIPT = textwrap.dedent('''
-    import json, pathlib, sys, numpy as np, jax
-    sys.path.insert(0, sys.argv[3])
-    from train_runs import config, metrics
-    from slicetr_jax import tasks
-    from slicetr_jax.training import loop, mesh as mesh_lib, optim, state as state_lib
-    assert jax.device_count() == 8
-    losses = {}
-    for name, rules in (("default", mesh_lib.DEFAULT_RULES), ("fsdp", mesh_lib.FSDP_RULES)):
-      workdir = pathlib.Path(sys.argv[2]) / name
-      c = config("pretext:tiny", sys.argv[1], num_steps=3, log_every=1, eval_every=3,
-                 **{"mesh.rules": rules, "optimizer.learning_rate": 1e-6})
-      loop.train_and_evaluate(c, workdir)
-      losses[name] = [m["loss"] for m in metrics(workdir)] + [metrics(workdir)[-1]["eval_loss"]]
-      model_config = tasks.get("pretext").model_config(c)
-      abstract, shardings = state_lib.state_shardings(
-          model_config, optim.make_optimizer(c.optimizer, 1), mesh_lib.make_mesh(), rules)
-      query = lambda s: s.params["backbone"]["local_features"]["transformer1"]["mha1"]["query"]["kernel"]
-      losses[name + "_spec"] = str(query(shardings).spec)
-      losses[name + "_shard_rows"] = query(shardings).shard_shape(query(abstract).shape)[0]
-    print("RESULT " + json.dumps(losses))
-''')
-
-
-def test_fsdp_rules_shard_the_parameters_over_data_and_train_to_the_same_loss(tfds_dir,
-                                                                              tmp_path):
+def test_fsdp_rules_shard_the_parameters_over_data_and_train_to_the_same_loss(eight_devices):
   """8 simulated CPU devices: the FSDP rule set (one --config.mesh.rules override) splits the
   kernels over 'data' and gives the losses of the default rules, which replicate them.
 
@@ -136,12 +155,7 @@ def test_fsdp_rules_shard_the_parameters_over_data_and_train_to_the_same_loss(tf
   two runs' step-2 losses differ by 7% from that alone. With small steps every logged loss must
   agree to rounding, so a wrong sharding (a gradient or statistic reduced over the wrong
   devices) would show."""
-  env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
-  result = subprocess.run([sys.executable, "-c", FSDP_SCRIPT, str(tfds_dir), str(tmp_path),
-                           str(ROOT / "tests")], capture_output=True, text=True, timeout=600,
-                          env=env)
-  assert result.returncode == 0, result.stderr[-4000:]
-  got = json.loads(result.stdout.split("RESULT ", 1)[1])
+  got = _part(eight_devices, "fsdp")
   assert got["default_spec"] == "P(None, 'model')"
   assert got["fsdp_spec"] == "P('data', 'model')"
   assert got["fsdp_shard_rows"] == got["default_shard_rows"] // 8

@@ -15,11 +15,11 @@ FAST = {"slicing.sort": "xla", "max_points": 2048, "batch_size": 16, "eval_batch
         "eval_batches": 1, "log_every": 5, "eval_every": 10, "checkpoint_every": 10}
 
 
-def config(name: str, data_dir, **overrides):
-  """The recipe ``name`` with the FAST settings, ``data_dir`` and ``overrides`` (dotted keys
-  as ``a__b`` or in a dict passed as ``**{"a.b": v}``)."""
+def config(name: str, data_dir, settings=FAST, **overrides):
+  """The recipe ``name`` with ``settings`` (the FAST ones unless given), ``data_dir`` and
+  ``overrides`` (dotted keys as ``a__b`` or in a dict passed as ``**{"a.b": v}``)."""
   c = recipe.load(name, ROOT / "configs")
-  for key, value in {**FAST, "data_dir": str(data_dir), **overrides}.items():
+  for key, value in {**settings, "data_dir": str(data_dir), **overrides}.items():
     *parents, field = key.replace("__", ".").split(".")
     node = c
     for part in parents:
@@ -28,13 +28,13 @@ def config(name: str, data_dir, **overrides):
   return c
 
 
-def train(name: str, data_dir, workdir, **overrides) -> dict:
-  """``train_and_evaluate`` of the recipe ``name`` (FAST settings) in ``workdir``."""
-  return loop.train_and_evaluate(config(name, data_dir, **overrides), workdir)
+def train(name: str, data_dir, workdir, settings=FAST, **overrides) -> dict:
+  """``train_and_evaluate`` of the recipe ``name`` (FAST settings unless given) in ``workdir``."""
+  return loop.train_and_evaluate(config(name, data_dir, settings, **overrides), workdir)
 
 
-def command(data_dir, name, workdir, *flags):
-  fast = [f"--config.{k}={v}" for k, v in FAST.items()]
+def command(data_dir, name, workdir, *flags, settings=FAST):
+  fast = [f"--config.{k}={v}" for k, v in settings.items()]
   return [sys.executable, str(ROOT / "train.py"), f"--config={name}", f"--workdir={workdir}",
           f"--config.data_dir={data_dir}", *fast, *flags]
 
