@@ -89,7 +89,7 @@ class RegistrationConfig:
   translation_tolerance: float = 1e-4
   inlier_distance: float = 0.2
   min_fitness: float = 0.5
-  min_structure_fitness: float = 0.3
+  min_structure_fitness: float = 0.5
   yaw_hypotheses: int = 1
   yaw_grid: tuple[float, ...] = (-0.26, -0.13, 0.13, 0.26)
   translation_grid: tuple[float, ...] = ()
