@@ -12,14 +12,13 @@ from slicetr_jax._arrays import check_shape, shape_message
 
 # Knuth's multiplicative hash: a fixed, spatially even order of the voxels, so that keeping the
 # first N of them thins the scan evenly, and the same scan always gives the same points.
-_HASH = jnp.uint32(2654435761)
+_HASH = 2654435761
 # A point's covariance counts as a surface when its middle eigenvalue is at least this share of
 # the largest; thinner (one ring of a sparse scan: a line) it has no normal, and gets none.
 _PLANAR = 0.05
 
 
-def _grid_keys(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float
-               ) -> tuple[jax.Array, jax.Array]:
+def _grid_keys(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float) -> jax.Array:
   """int32 keys of a cube of side 2 * max_range around the sensor; invalid points get the
   largest key, so they sort last."""
   half = int(max_range / voxel) + 1
@@ -29,7 +28,7 @@ def _grid_keys(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float
                      "than 2^31 keys; raise voxel or lower max_range")
   cell = jnp.floor(xyz / voxel).astype(jnp.int32) + half
   key = (cell[:, 0] * side + cell[:, 1]) * side + cell[:, 2]
-  return jnp.where(valid, key, jnp.iinfo(jnp.int32).max), valid
+  return jnp.where(valid, key, jnp.iinfo(jnp.int32).max)
 
 
 def _segments(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -45,8 +44,7 @@ def _covariances(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: floa
   """Per point, the plane-regularized covariance of the raw points in its voxel of edge
   ``voxel`` (zeros where they do not span a surface), and whether it has one."""
   n = xyz.shape[0]
-  key, _ = _grid_keys(xyz, valid, voxel, max_range)
-  order, _, seg = _segments(key)
+  order, _, seg = _segments(_grid_keys(xyz, valid, voxel, max_range))
   p = jnp.where(valid[order, None], xyz[order], 0.0)
   w = valid[order].astype(xyz.dtype)
   count = jax.ops.segment_sum(w, seg, n)
@@ -103,8 +101,7 @@ def prepare_scan(points: jax.Array, valid: jax.Array | None = None, *, num_point
     covs, has_cov = _covariances(xyz, ok, covariance_voxel, max_range)
   else:
     covs, has_cov = jnp.zeros((p, 3, 3), jnp.float32), jnp.zeros((p,), bool)
-  key, _ = _grid_keys(xyz, ok, voxel, max_range)
-  order, sorted_key, seg = _segments(key)
+  order, sorted_key, seg = _segments(_grid_keys(xyz, ok, voxel, max_range))
   w = ok[order].astype(jnp.float32)
   count = jax.ops.segment_sum(w, seg, p)
   centroid = jax.ops.segment_sum(xyz[order] * w[:, None], seg, p) / jnp.maximum(count, 1)[:, None]
@@ -115,7 +112,8 @@ def prepare_scan(points: jax.Array, valid: jax.Array | None = None, *, num_point
   seg_has = has_cov[order][first]
   seg_key = jax.ops.segment_max(sorted_key, seg, p)
   occupied = count > 0
-  rank = jnp.where(occupied, seg_key.astype(jnp.uint32) * _HASH, jnp.uint32(0xFFFFFFFF))
+  rank = jnp.where(occupied, seg_key.astype(jnp.uint32) * jnp.uint32(_HASH),
+                   jnp.uint32(0xFFFFFFFF))
   keep = jnp.argsort(rank)[:num_points] if p >= num_points else jnp.argsort(rank)
   pad = max(0, num_points - p)
   out_valid = occupied[keep]
