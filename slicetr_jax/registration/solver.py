@@ -3,11 +3,13 @@
     scans = jax.vmap(prepare_scan)(points, valid)           # (B, N, 3) centroids + masks
     out = register(vmap, scans, priors, RegistrationConfig())  # priors: (B, 4, 4) world poses
 
-Per level, coarse to fine, a ``lax.while_loop`` of damped Gauss-Newton steps: each scan point
-meets the Gaussians of its voxel and its face neighbours (VGICP's correspondences), weighted by
-a Geman-McClure kernel whose width follows the level's resolution. Start hypotheses (yaw offsets,
-a translation grid around the prior) all run the coarsest level; the best by fitness goes on.
-Everything is ``vmap``-ed over frames, with static shapes.
+Per level, coarse to fine, a ``lax.while_loop`` of damped Gauss-Newton steps, perturbed about
+the sensor: each scan point meets the Gaussian of its voxel (and optionally its neighbours',
+VGICP's correspondences), weighted by a Geman-McClure kernel whose width follows the level's
+resolution. Start hypotheses (yaw offsets, headings, a translation grid around the prior, and
+the candidates of the optional bird's-eye global search) all run the coarsest level; the best
+by fitness and structure fitness goes on. A batch runs by ``vmap`` or ``lax.map``, with static
+shapes.
 """
 
 from __future__ import annotations
@@ -421,7 +423,8 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
   matrix = jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(rot).at[:3, 3].set(trans + origin)
   return {
       "matrix": matrix, "pose": geometry.matrix_to_pose(matrix),
-      "fitness": fitness, "structure_fitness": structure_fitness, "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
+      "fitness": fitness, "structure_fitness": structure_fitness,
+      "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
       "converged": good & done & (fitness >= config.min_fitness)
                    & (structure_fitness >= config.min_structure_fitness),
       "information": jnp.where(good, info, 0.0), "condition": jnp.where(good, condition,
