@@ -69,16 +69,13 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 # The slowest files first (longest first), so that the two xdist workers finish together:
 # `--dist loadfile` hands out whole files in collection order, and a long file collected last
 # would run alone at the end.
-# Ordered by each file's summed --durations in a full run of 2026-12-16 (quiet machine; 1,217 s
-# in all): test_train 226 s, test_model 187, test_training 185, test_eval 141,
-# test_distributed 108, test_train_tasks 75, test_registration 47, test_model_options 44,
-# test_registration_peers 42, test_refine_eval 35, test_slicing 32, test_notebook 20,
-# test_readme 19, test_geometry 14, test_pretext 10; the rest under 6 s each.
-SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_eval.py",
-              "test_distributed.py", "test_train_tasks.py", "test_registration.py",
-              "test_model_options.py", "test_registration_peers.py", "test_refine_eval.py",
-              "test_slicing.py", "test_notebook.py", "test_readme.py", "test_geometry.py",
-              "test_pretext.py")
+# Ordered by the suite's --durations of 2026-12-16 (machine shared; the longest single items:
+# test_training's 8-device subprocess 288 s, test_model's learning test 136 s, test_distributed
+# 105 s, test_train's quickstart run 104 s); the registration files last, 1 to 1.5 min each.
+SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_distributed.py",
+              "test_train_tasks.py", "test_eval.py", "test_model_options.py",
+              "test_registration_peers.py", "test_refine_eval.py", "test_readme.py",
+              "test_registration.py", "test_notebook.py")
 
 
 def pytest_collection_modifyitems(items):
