@@ -117,17 +117,18 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
   groups = datasets.report_groups(builder)
   training_log = read_log(workdir)
   out_root = pathlib.Path(out_dir).expanduser() if out_dir else workdir / "eval"
-  if refine or map_path:
+  refine = refine or bool(map_path)
+  if refine:
     if not task.predicts_poses:
       raise ValueError(f"--refine needs a task that predicts poses, not {task.name}")
-    block, reg_config = refine_settings(config)
+    block, reg_config = refine_lib.settings(config.get("refine"))
     vmap, map_name = load_map(builder, block, map_path, out_root / "map.npz", show_progress)
   out = {}
   for split, source in sources.items():
     result = predict_split(variables, infer, source, batch_size, desc=f"eval {split}",
                            show_progress=show_progress)
     scores = task.score(result, groups=groups, **context)
-    if refine or map_path:
+    if refine:
       result, scores = refine_result(task, result, scores, source, vmap, reg_config, block,
                                      groups=groups, map_name=map_name, desc=f"refine {split}",
                                      show_progress=show_progress, **context)
@@ -146,15 +147,6 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
       print(f"{split}: {task.headline(scores)}  ->  {path}")
     out[split] = scores
   return out
-
-
-def refine_settings(config: ml_collections.ConfigDict) -> tuple[ml_collections.ConfigDict, Any]:
-  """The run's ``refine`` block over the defaults (a run saved before the block existed gets
-  the defaults), and its :class:`~slicetr_jax.registration.RegistrationConfig`."""
-  block = refine_lib.default_config()
-  for key, value in dict(config.get("refine") or {}).items():
-    block[key] = value
-  return block, refine_lib.registration_config(block)
 
 
 def load_map(builder: Any, block: ml_collections.ConfigDict,
@@ -230,7 +222,7 @@ def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | path
   if not files:
     raise ValueError(f"--scans={folder}: no *.bin files there")
   if map_path:
-    block, reg_config = refine_settings(config)
+    block, reg_config = refine_lib.settings(config.get("refine"))
     vmap = voxel_map.load(pathlib.Path(map_path).expanduser())
   header = ["file", "x", "y", "z", "roll", "pitch", "yaw"]
   if map_path:

@@ -16,7 +16,7 @@ import numpy as np
 import tqdm
 
 from slicetr_jax import geometry
-from slicetr_jax.data import maps
+from slicetr_jax.data import maps, pipeline
 from slicetr_jax.registration import voxel_map
 from slicetr_jax.registration.solver import RegistrationConfig, prepare_and_register
 
@@ -44,17 +44,24 @@ def default_config() -> ml_collections.ConfigDict:
   return c
 
 
-def registration_config(refine: Mapping[str, Any] | None) -> RegistrationConfig:
-  """The :class:`RegistrationConfig` of a ``refine`` block (missing fields: the defaults)."""
+def settings(refine: Mapping[str, Any] | None
+             ) -> tuple[ml_collections.ConfigDict, RegistrationConfig]:
+  """A ``refine`` block over the defaults (missing fields, or a run saved before the block
+  existed, get them), and its :class:`RegistrationConfig`."""
   merged = default_config()
   for key, value in dict(refine or {}).items():
     merged[key] = value
   fields = {k: v for k, v in merged.to_dict().items() if k not in MAP_FIELDS}
   fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
   try:
-    return RegistrationConfig(**fields)
+    return merged, RegistrationConfig(**fields)
   except TypeError as e:
     raise ValueError(f"config.refine: {e}") from None
+
+
+def registration_config(refine: Mapping[str, Any] | None) -> RegistrationConfig:
+  """The :class:`RegistrationConfig` of a ``refine`` block (missing fields: the defaults)."""
+  return settings(refine)[1]
 
 
 def map_points(builder: Any, split: str = "train", voxel: float = 0.2,
@@ -89,9 +96,9 @@ def dataset_map(builder: Any, split: str = "train", *,
   meta = {"dataset": f"{builder.name}/{builder.builder_config.name}", "split": split,
           "resolutions": list(resolutions), "voxel": voxel}
   if cache is not None and pathlib.Path(cache).exists():
-    header = voxel_map.read_header(cache)
+    vmap, header = voxel_map.load_with_header(cache)
     if header.get("metadata") == meta:
-      return voxel_map.load(cache)
+      return vmap
   vmap = voxel_map.build(map_points(builder, split, voxel, show_progress), resolutions)
   if cache is not None:
     voxel_map.save(cache, vmap, **meta)
@@ -100,19 +107,18 @@ def dataset_map(builder: Any, split: str = "train", *,
 
 def _padded(frames: Sequence[np.ndarray], max_points: int) -> tuple[np.ndarray, np.ndarray]:
   """Frames to (B, P, 3) float32 and (B, P) valid, P the longest frame (<= max_points, more
-  rows keep an even stride). Non-finite rows stay, marked invalid."""
+  rows keep an even stride: ``pipeline.pad_or_subsample``). Non-finite rows stay, marked
+  invalid."""
   rows = min(max(len(f) for f in frames), max_points)
-  points = np.zeros((len(frames), rows, 3), np.float32)
-  valid = np.zeros((len(frames), rows), bool)
+  points, valid = [], []
   for i, frame in enumerate(frames):
     frame = np.asarray(frame, np.float32)
     if frame.ndim != 2 or frame.shape[1] < 3:
       raise ValueError(f"frame {i}: expected points of shape (N, C>=3), got {frame.shape}")
-    if len(frame) > rows:
-      frame = frame[np.linspace(0, len(frame) - 1, rows).astype(int)]
-    points[i, :len(frame)] = frame[:, :3]
-    valid[i, :len(frame)] = np.all(np.isfinite(frame[:, :3]), axis=1)
-  return points, valid
+    p, v = pipeline.pad_or_subsample(frame[:, :3], rows)
+    points.append(p)
+    valid.append(v & np.all(np.isfinite(p), axis=1))
+  return np.stack(points), np.stack(valid)
 
 
 def _bucket(n: int) -> int:

@@ -256,7 +256,7 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
 def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int,
              config: RegistrationConfig):
   """fitness (inlier share of the valid points), structure fitness (that of the structure
-  points, :func:`_structure`: ground matches anywhere, walls only where they belong), RMSE
+  points, :func:`_levelled_structure`: ground matches anywhere, walls only where they belong), RMSE
   of the inliers' point-to-plane distance, the 6x6 information matrix of the inliers
   ([rotation about the sensor, translation]), and the condition number of its translation
   part with the rotation marginalized out."""
@@ -268,7 +268,7 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   inlier = best < inlier_distance
   n_valid = jnp.maximum(jnp.sum(scan["valid"]), 1)
   fitness = jnp.sum(inlier) / n_valid
-  tall = _structure(vmap, scan, rot, config)
+  tall = _levelled_structure(vmap, scan, rot, config)[-1]
   structure_fitness = jnp.sum(inlier & tall) / jnp.maximum(jnp.sum(tall), 1)
   rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
   width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
@@ -286,11 +286,8 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
 def _start(prior_rot, prior_trans, offset):
   """A hypothesis: the prior turned by offset[2] about the world's z at the sensor, moved by
   offset[:2]."""
-  c, s = jnp.cos(offset[2]), jnp.sin(offset[2])
-  zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-  turn = jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
-                    jnp.stack([zero, zero, one])])
-  return turn @ prior_rot, prior_trans + jnp.stack([offset[0], offset[1], zero])
+  move = jnp.stack([offset[0], offset[1], jnp.zeros_like(offset[0])])
+  return geometry.rotation_z(offset[2]) @ prior_rot, prior_trans + move
 
 
 def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Array,
@@ -308,10 +305,7 @@ def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Arra
   size = 2 * half + 1                                  # S: the scan grid
   reach = int(math.ceil(config.search_radius / r))     # W: shifts -W..W cells
   crop = size + 2 * reach                              # L: the map crop
-  yaw0 = jnp.arctan2(rot0[1, 0], rot0[0, 0])
-  level = _rot_z(-yaw0) @ rot0                         # the prior's roll and pitch only
-  xyz = jnp.matmul(scan["xyz"], level.T, precision=_HIGHEST)
-  tall = _structure(vmap, scan, rot0, config)
+  yaw0, level, xyz, tall = _levelled_structure(vmap, scan, rot0, config)
 
   corner = jnp.floor(trans0[:2] / r).astype(jnp.int32) - half   # the scan grid's map cell
   padded = jnp.pad(vmap.bev, half + reach)
@@ -335,35 +329,30 @@ def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Arra
   scores, shifts = jax.vmap(score)(yaws)
   top = jnp.argsort(-scores)[:config.search_candidates]
   shift = (shifts[top] - reach).astype(jnp.float32) * r
-  rots = jax.vmap(lambda y: _rot_z(y) @ level)(yaws[top])
+  rots = geometry.rotation_z(yaws[top]) @ level
   transes = jnp.concatenate([trans0[:2] + shift, jnp.broadcast_to(trans0[2:], (len(top), 1))],
                             axis=1)
   return rots, transes
 
 
-def _structure(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: jax.Array,
-               config: RegistrationConfig) -> jax.Array:
-  """(N,) which scan points are structure: within ``bev_range``, and more than the map's
-  ``bev_height`` above the lowest point of their 3 x 3 bird's-eye neighbourhood, with the scan
-  levelled by ``rot``'s roll and pitch (the test that made the map's bird's-eye grid)."""
+def _levelled_structure(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: jax.Array,
+                        config: RegistrationConfig):
+  """``rot``'s yaw, its roll and pitch alone (3, 3), the scan levelled by them (N, 3), and
+  (N,) which points are structure: within ``bev_range``, and more than the map's
+  ``bev_height`` above the lowest point of their 3 x 3 bird's-eye neighbourhood (the test
+  that made the map's bird's-eye grid)."""
   r = vmap.bev_resolution
   half = int(math.ceil(config.bev_range / r))
   size = 2 * half + 1
   yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
-  xyz = jnp.matmul(scan["xyz"], (_rot_z(-yaw) @ rot).T, precision=_HIGHEST)
+  level = geometry.rotation_z(-yaw) @ rot
+  xyz = jnp.matmul(scan["xyz"], level.T, precision=_HIGHEST)
   near = scan["valid"] & (jnp.linalg.norm(xyz[:, :2], axis=1) < config.bev_range)
   own = jnp.clip(jnp.floor(xyz[:, :2] / r).astype(jnp.int32) + half, 0, size - 1)
   ground = jnp.full((size, size), jnp.inf).at[own[:, 0], own[:, 1]].min(
       jnp.where(near, xyz[:, 2], jnp.inf))
   ground = jax.lax.reduce_window(ground, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
-  return near & (xyz[:, 2] > ground[own[:, 0], own[:, 1]] + vmap.bev_height)
-
-
-def _rot_z(yaw: jax.Array) -> jax.Array:
-  c, s = jnp.cos(yaw), jnp.sin(yaw)
-  zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-  return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
-                    jnp.stack([zero, zero, one])])
+  return yaw, level, xyz, near & (xyz[:, 2] > ground[own[:, 0], own[:, 1]] + vmap.bev_height)
 
 
 def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Array,
@@ -390,7 +379,7 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
   rots, transes = jax.vmap(_start, in_axes=(None, None, 0))(rot0, trans0, starts)
   if config.search_radius > 0:
     level = jnp.where(rot0[2, 2] > math.cos(config.search_max_tilt), rot0,
-                      _rot_z(jnp.arctan2(rot0[1, 0], rot0[0, 0])))
+                      geometry.rotation_z(jnp.arctan2(rot0[1, 0], rot0[0, 0])))
     found_rots, found_transes = _bev_search(vmap, scan, level, trans0, config)
     rots = jnp.concatenate([rots, found_rots])
     transes = jnp.concatenate([transes, found_transes])

@@ -219,11 +219,6 @@ def lookup(level: Level, local: jax.Array) -> tuple[jax.Array, jax.Array]:
   return jnp.where(found, index, 0), found
 
 
-def to_local(vmap: VoxelMap, world_xyz: np.ndarray) -> np.ndarray:
-  """World points or translations (..., 3) to the map's local frame, in float64."""
-  return np.asarray(world_xyz, np.float64) - np.asarray(vmap.origin)
-
-
 # ---- the file ----
 
 _ARRAYS = ("keys", "means", "covs", "infos", "normals", "counts")
@@ -291,6 +286,21 @@ def _read(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
   return header, arrays
 
 
+def load_with_header(path: str | os.PathLike) -> tuple[VoxelMap, dict]:
+  """:func:`load`, and the file's header (:func:`read_header`), from one read."""
+  header, arrays = _read(path)
+  levels = []
+  for i, spec in enumerate(header["levels"]):
+    levels.append(Level(**{n: jnp.asarray(arrays[f"level{i}_{n}"]) for n in _ARRAYS},
+                        resolution=float(spec["resolution"]),
+                        dims=tuple(int(d) for d in spec["dims"])))
+  vmap = VoxelMap(levels=tuple(levels), bev=jnp.asarray(arrays["bev"]),
+                  origin=tuple(float(o) for o in header["origin"]),
+                  bev_resolution=float(header["bev_resolution"]),
+                  bev_height=float(header["bev_height"]))
+  return vmap, header
+
+
 def load(path: str | os.PathLike) -> VoxelMap:
   """Reads a map written by :func:`save`.
 
@@ -299,13 +309,4 @@ def load(path: str | os.PathLike) -> VoxelMap:
     ValueError: naming ``path``, for a file that is not a map, of another version, or whose
       arrays do not match their checksum.
   """
-  header, arrays = _read(path)
-  levels = []
-  for i, spec in enumerate(header["levels"]):
-    levels.append(Level(**{n: jnp.asarray(arrays[f"level{i}_{n}"]) for n in _ARRAYS},
-                        resolution=float(spec["resolution"]),
-                        dims=tuple(int(d) for d in spec["dims"])))
-  return VoxelMap(levels=tuple(levels), bev=jnp.asarray(arrays["bev"]),
-                  origin=tuple(float(o) for o in header["origin"]),
-                  bev_resolution=float(header["bev_resolution"]),
-                  bev_height=float(header["bev_height"]))
+  return load_with_header(path)[0]
