@@ -16,7 +16,8 @@ predictions) into ``docs/results/runs/``, which is committed beside the page:
 Groups: ``reproduction`` (pretext, and localization pretrained / from scratch, 3 seeds),
 ``pretraining`` (the quickstart's shorter pre-training), ``transfer`` (Table I: classification
 fine-tuned / from scratch, 3 seeds), ``ablation`` (the interpretations, 3 seeds each) and
-``pointloc`` (Table II's PointLoc row, 3 seeds).
+``pointloc`` (Table II's PointLoc row, 3 seeds) and ``scale`` (the ``pretraining`` group's
+budget with the ``small`` preset: one step up in scale).
 """
 
 from __future__ import annotations
@@ -76,6 +77,8 @@ def _seeded(name: str, group: str, config: str, overrides: tuple[str, ...] = (),
 # budget. The head and loss options fine-tune from the pretext backbone (against
 # localize_pretrained); the input options change what the backbone reads, so a backbone
 # pre-trained on xyz would not fit them: they train from scratch (against localize_scratch).
+SMALL = ("model=small", "slicing.points_per_slice=512")
+
 ABLATIONS = {
     "rotloss_vector": (("pose_loss.rotation=vector_cosine",), PRETEXT),
     # A unit-vector output needs the length-blind loss (ModelConfig refuses it with per_angle).
@@ -88,7 +91,7 @@ RUNS: list[Run] = [
     Run(PRETEXT, "reproduction", "pretext:tiny", ("num_epochs=300",), ("test", "test_far")),
     *_seeded("localize_pretrained", "reproduction", "localize:tiny"),
     *_seeded("localize_scratch", "reproduction", "localize:tiny", init_from=None),
-    Run("pretext_quickstart", "pretraining", "pretext:tiny", (), ("test",)),
+    Run("pretext_quickstart", "pretraining", "pretext:tiny", (), ("test", "test_far")),
     Run("localize_quickstart_s0", "pretraining", "localize:tiny", ("seed=0",),
         ("test", "test_far"), "pretext_quickstart"),
     *_seeded("classify_pretrained", "transfer", "classify:tiny", splits=("test",)),
@@ -96,6 +99,11 @@ RUNS: list[Run] = [
     *[r for name, (o, init) in ABLATIONS.items()
       for r in _seeded(f"ablation_{name}", "ablation", "localize:tiny", o, init_from=init)],
     *_seeded("pointloc", "pointloc", "pointloc:tiny", init_from=None),
+    # One step up in scale: the quickstart's budget (the `pretraining` group) with the `small`
+    # preset (D = 512, 4 heads) in place of `tiny`, so that only the network differs.
+    Run("scale_pretext", "scale", "pretext:tiny", SMALL, ("test", "test_far")),
+    Run("scale_localize_s0", "scale", "localize:tiny", ("seed=0",) + SMALL,
+        ("test", "test_far"), "scale_pretext"),
 ]
 
 
@@ -168,7 +176,7 @@ def wall_seconds(wall: str) -> int:
   return (int(h.group(1)) * 3600 if h else 0) + int(m) * 60 + int(s)
 
 
-def _wall(seconds: int) -> str:
+def wall_text(seconds: int) -> str:
   h, rest = divmod(int(seconds), 3600)
   return (f"{h}h {rest // 60:02d}m {rest % 60:02d}s" if h else f"{rest // 60}m {rest % 60:02d}s")
 
@@ -179,7 +187,7 @@ def _train_summary(log: pathlib.Path, workdir: pathlib.Path) -> dict:
   records = monitor.read_metrics(workdir)  # each step once, also across resumes
   last_eval = next((r for r in reversed(records) if any(k.startswith("eval_") for k in r)), {})
   # A resumed run's log holds one summary per session: the wall time is their sum.
-  wall = _wall(sum(wall_seconds(t) for t, _ in times)) if times else None
+  wall = wall_text(sum(wall_seconds(t) for t, _ in times)) if times else None
   fps = times[-1][1] if times else None
   return {"steps": records[-1]["step"] if records else None, "wall": wall,
           "frames_per_s": float(fps) if fps else None,

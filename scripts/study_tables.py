@@ -215,6 +215,48 @@ def pretraining_block() -> str:
   return "\n".join(out)
 
 
+# (preset, its pretext run, its localization run): one budget, the quickstart's.
+SCALE = (("tiny (D = 64, 2 heads)", "pretext_quickstart", "localize_quickstart_s0"),
+         ("small (D = 512, 4 heads)", "scale_pretext", "scale_localize_s0"))
+
+
+def _toward(before: float, after: float, target: float) -> str:
+  if abs(after - target) < abs(before - target):
+    return "toward"
+  return "away from" if abs(after - target) > abs(before - target) else "no nearer to"
+
+
+def scale_block() -> str:
+  """The `scale` group against the quickstart's runs: only the network differs."""
+  out = ["| preset | pretext accuracy, `test` | `test_far` | Trans MAE (m) | Euclidean mean (m) "
+         "| yaw MAE (°) | within 5 m, 5° | training time |",
+         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+  got = []
+  for label, pretext, localize in SCALE:
+    acc = [load(pretext, split)["metrics"]["accuracy"] for split in ("test", "test_far")]
+    m = overall(localize, "test")
+    walls = [load(run, "train")["wall"] for run in (pretext, localize)]
+    total = sum(_study().wall_seconds(w) for w in walls)
+    out.append(f"| {label} | {pct(acc[0])} | {pct(acc[1])} | {m['trans_mae_m']:.2f} | "
+               f"{m['translation_error_m']:.1f} | {m['mae_yaw_deg']:.1f} | "
+               f"{pct(m['within_5m_5deg'])} | {_study().wall_text(total)} "
+               f"({walls[0]} + {walls[1]}) |")
+    got.append((acc[0], m["trans_mae_m"]))
+  out.append("| paper (Perth-WA; D = 2048, 16 heads) | ~95% (validation) | | 5.23 | | | | |")
+  steps = {(load(pretext, "train")["steps"], load(localize, "train")["steps"])
+           for _, pretext, localize in SCALE}
+  budget = (("At the same budget ({:,} pretext steps, then {:,} localization steps, one seed)"
+             .format(*steps.pop())) if len(steps) == 1 else
+            "At different budgets (pretext, localization steps: " + ", ".join(
+                f"{a:,} + {b:,}" for a, b in sorted(steps)) + "; one seed)")
+  (acc0, mae0), (acc1, mae1) = got
+  out.append(
+      f"\n{budget}, the `small` preset moves pretext accuracy from {pct(acc0)} to {pct(acc1)} "
+      f"({_toward(acc0, acc1, 0.95)} the paper's ~95%) and the Trans MAE from {mae0:.2f} to "
+      f"{mae1:.2f} m ({_toward(mae0, mae1, 5.23)} the paper's 5.23 m).")
+  return "\n".join(out)
+
+
 def compute_block() -> str:
   if not RUNS.is_dir():
     raise Missing(_shown(RUNS))
@@ -384,6 +426,7 @@ BLOCKS: dict[str, Callable[[], str]] = {
     "pointloc": pointloc_block,
     "heading": heading_block,
     "pretraining": pretraining_block,
+    "scale": scale_block,
     "localize_test_far": lambda: localize_tables("test_far"),
     "transfer": transfer_block,
     "ablation": ablation_block,

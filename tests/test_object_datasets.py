@@ -238,7 +238,7 @@ def test_modelnet40_bad_input_strict(tmp_path, kind):
     builders.prepare_manual(b, tmp_path)
   message = str(error.value)
   assert str(tmp_path / FOLDER / where) in message, message
-  assert "bad_input='skip'" in message
+  assert "--config.bad_input=skip (--bad_input=skip for a builder" in message
   assert not b.is_prepared()
 
 

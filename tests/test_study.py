@@ -66,6 +66,12 @@ def runs(tmp_path, monkeypatch) -> pathlib.Path:
     for prefix in study_tables.ABLATIONS:
       if prefix.startswith("ablation_"):
         put(f"{prefix}_s{s}", "test", localize_metrics(5.0))
+  # The scale point: a better pretext accuracy, a worse Trans MAE than the quickstart's.
+  put("scale_pretext", "test", pretext_metrics(0.62))
+  put("scale_pretext", "test_far", pretext_metrics(0.5))
+  put("scale_pretext", "train", {"steps": 2940, "wall": "58m 10s", "frames_per_s": 6.7})
+  put("scale_localize_s0", "test", localize_metrics(2.5))
+  put("scale_localize_s0", "train", {"steps": 1200, "wall": "22m 05s", "frames_per_s": 7.2})
   monkeypatch.setattr(study_tables, "RUNS", root)
   return root
 
@@ -93,6 +99,11 @@ def test_every_block_is_printed_from_the_runs(runs):
          "cosine arm's 40.0 ± 0.0 m: within the seed spreads." in text
   assert "| localize_pretrained_s0 | 1200 | 1h 04m 32s | 48.6 |" in text
   assert "From step 750 to step 1,200, seed 0's eval error (in training) went\nfrom 1.3 to 0.8 m" in text
+  assert ("| small (D = 512, 4 heads) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | 62.5% | "
+          "1h 20m 15s (58m 10s + 22m 05s) |") in text
+  assert ("At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
+          "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the paper's "
+          "~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") in text
   assert "PointLoc" not in text  # no pointloc runs collected: no row
   assert study_tables.rewrite(text)[0] == text  # a re-run of the same runs changes nothing
 
@@ -191,3 +202,12 @@ def test_the_run_table_is_consistent():
   for r in study.RUNS:
     assert r.init_from is None or r.init_from in names, r
     assert r.config.split(":")[0] in ("pretext", "localize", "classify", "pointloc")
+
+
+def test_the_scale_point_says_when_its_budget_is_the_quickstarts(runs):
+  train = json.loads((runs / "pretext_quickstart" / "train.json").read_text())
+  (runs / "pretext_quickstart" / "train.json").write_text(json.dumps({**train, "steps": 2940}))
+  text = study_tables.scale_block()
+  assert text.count("\n| ") == 4  # header rule, tiny, small, paper
+  assert ("At the same budget (2,940 pretext steps, then 1,200 localization steps, one seed), the "
+          "`small` preset") in text

@@ -37,6 +37,10 @@ def check_policy(policy: str) -> str:
   return policy
 
 
+# Where the policy is set: train.py's config, the builders' and eval.py's flags, the API.
+SKIP_HINT = "--config.bad_input=skip (--bad_input=skip for a builder; bad_input='skip' in Python)"
+
+
 class InputChecker:
   """Applies a bad-input policy while one dataset is read, and keeps the tally."""
 
@@ -54,7 +58,7 @@ class InputChecker:
     if self.policy == "strict":
       raise BadInputError(f"{self.dataset}: {where}: {message}"
                           + (f"; {hint}" if hint else "")
-                          + " (bad_input='skip' leaves such input out and counts it)")
+                          + f" ({SKIP_HINT} leaves such input out and counts it)")
     self.counts[kind] += count
     if len(self.places[kind]) < _EXAMPLES:
       self.places[kind].append(f"{where}: {message}")
