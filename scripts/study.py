@@ -77,7 +77,9 @@ def _seeded(name: str, group: str, config: str, overrides: tuple[str, ...] = (),
 # budget. The head and loss options fine-tune from the pretext backbone (against
 # localize_pretrained); the input options change what the backbone reads, so a backbone
 # pre-trained on xyz would not fit them: they train from scratch (against localize_scratch).
-SMALL = ("model=small", "slicing.points_per_slice=512")
+# The small preset's learning rate: at the recipes' 1e-3, its pretext run went unstable after
+# ~1,000 steps (gradient norm from ~100 to 5,000-12,000, accuracy back to chance).
+SMALL = ("model=small", "slicing.points_per_slice=512", "optimizer.learning_rate=3e-4")
 
 ABLATIONS = {
     "rotloss_vector": (("pose_loss.rotation=vector_cosine",), PRETEXT),
@@ -100,7 +102,7 @@ RUNS: list[Run] = [
       for r in _seeded(f"ablation_{name}", "ablation", "localize:tiny", o, init_from=init)],
     *_seeded("pointloc", "pointloc", "pointloc:tiny", init_from=None),
     # One step up in scale: the quickstart's budget (the `pretraining` group) with the `small`
-    # preset (D = 512, 4 heads) in place of `tiny`, so that only the network differs.
+    # preset (D = 512, 4 heads) in place of `tiny`, and its learning rate (SMALL).
     Run("scale_pretext", "scale", "pretext:tiny", SMALL, ("test", "test_far")),
     Run("scale_localize_s0", "scale", "localize:tiny", ("seed=0",) + SMALL,
         ("test", "test_far"), "scale_pretext"),

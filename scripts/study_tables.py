@@ -216,8 +216,8 @@ def pretraining_block() -> str:
 
 
 # (preset, its pretext run, its localization run): one budget, the quickstart's.
-SCALE = (("tiny (D = 64, 2 heads)", "pretext_quickstart", "localize_quickstart_s0"),
-         ("small (D = 512, 4 heads)", "scale_pretext", "scale_localize_s0"))
+SCALE = (("tiny (D = 64, 2 heads; Adam 1e-3)", "pretext_quickstart", "localize_quickstart_s0"),
+         ("small (D = 512, 4 heads; Adam 3e-4)", "scale_pretext", "scale_localize_s0"))
 
 
 def _toward(before: float, after: float, target: float) -> str:

@@ -99,8 +99,8 @@ def test_every_block_is_printed_from_the_runs(runs):
          "cosine arm's 40.0 ± 0.0 m: within the seed spreads." in text
   assert "| localize_pretrained_s0 | 1200 | 1h 04m 32s | 48.6 |" in text
   assert "From step 750 to step 1,200, seed 0's eval error (in training) went\nfrom 1.3 to 0.8 m" in text
-  assert ("| small (D = 512, 4 heads) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | 62.5% | "
-          "1h 20m 15s (58m 10s + 22m 05s) |") in text
+  assert ("| small (D = 512, 4 heads; Adam 3e-4) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | "
+          "62.5% | 1h 20m 15s (58m 10s + 22m 05s) |") in text
   assert ("At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
           "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the paper's "
           "~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") in text

@@ -132,11 +132,12 @@ SCRIPT = textwrap.dedent('''
 
 @pytest.fixture(scope="module")
 def eight_devices(tfds_dir, tmp_path_factory):
-  """The RESULT of SCRIPT, run once on 8 simulated CPU devices."""
+  """The RESULT of SCRIPT, run once on 8 simulated CPU devices. The timeout is a backstop only:
+  on a loaded 2-core machine the script took 708 s (231-333 s alone)."""
   env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
   result = subprocess.run([sys.executable, "-c", SCRIPT, str(tfds_dir), str(ROOT / "tests"),
                            str(tmp_path_factory.mktemp("eight_devices"))],
-                          capture_output=True, text=True, timeout=900, env=env)
+                          capture_output=True, text=True, timeout=1800, env=env)
   assert result.returncode == 0 and "RESULT " in result.stdout, result.stderr[-4000:]
   return json.loads(result.stdout.split("RESULT ", 1)[1])
 
