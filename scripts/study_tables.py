@@ -220,7 +220,11 @@ SCALE = (("tiny (D = 64, 2 heads; Adam 1e-3)", "pretext_quickstart", "localize_q
          ("small (D = 512, 4 heads; Adam 3e-4)", "scale_pretext", "scale_localize_s0"))
 
 
-def _toward(before: float, after: float, target: float) -> str:
+def _toward(before: float, after: float, target: float, higher_is_better: bool) -> str:
+  """How ``after`` stands against ``before``, seen from the paper's ``target``."""
+  sign = 1 if higher_is_better else -1
+  if sign * (after - target) > 0 >= sign * (before - target):
+    return "past"
   if abs(after - target) < abs(before - target):
     return "toward"
   return "away from" if abs(after - target) > abs(before - target) else "no nearer to"
@@ -252,8 +256,14 @@ def scale_block() -> str:
   (acc0, mae0), (acc1, mae1) = got
   out.append(
       f"\n{budget}, the `small` preset moves pretext accuracy from {pct(acc0)} to {pct(acc1)} "
-      f"({_toward(acc0, acc1, 0.95)} the paper's ~95%) and the Trans MAE from {mae0:.2f} to "
-      f"{mae1:.2f} m ({_toward(mae0, mae1, 5.23)} the paper's 5.23 m).")
+      f"({_toward(acc0, acc1, 0.95, True)} the paper's ~95%) and the Trans MAE from {mae0:.2f} "
+      f"to {mae1:.2f} m ({_toward(mae0, mae1, 5.23, False)} the paper's 5.23 m).")
+  heads = [load(localize, "test.headings") for _, _, localize in SCALE]
+  far = [overall(localize, "test_far")["trans_mae_m"] for _, _, localize in SCALE]
+  out.append(" ".join(
+      f"The {label.split()[0]} run predicts {h['pred_near_180']} of the {h['frames']} headings "
+      f"near ±180° (truth: {h['true_near_180']}); on `test_far` its Trans MAE is {f:.1f} m."
+      for (label, _, _), h, f in zip(SCALE, heads, far)))
   return "\n".join(out)
 
 

@@ -71,6 +71,10 @@ def runs(tmp_path, monkeypatch) -> pathlib.Path:
   put("scale_pretext", "test_far", pretext_metrics(0.5))
   put("scale_pretext", "train", {"steps": 2940, "wall": "58m 10s", "frames_per_s": 6.7})
   put("scale_localize_s0", "test", localize_metrics(2.5))
+  put("scale_localize_s0", "test_far", localize_metrics(4.0))
+  put("scale_localize_s0", "test.headings", {"frames": 60, "true_near_0": 20,
+                                             "true_near_180": 40, "pred_near_180": 41,
+                                             "pred_near_0": 19})
   put("scale_localize_s0", "train", {"steps": 1200, "wall": "22m 05s", "frames_per_s": 7.2})
   monkeypatch.setattr(study_tables, "RUNS", root)
   return root
@@ -104,6 +108,8 @@ def test_every_block_is_printed_from_the_runs(runs):
   assert ("At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
           "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the paper's "
           "~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") in text
+  assert ("The tiny run predicts 60 of the 60 headings near ±180° (truth: 40); on `test_far` its "
+          "Trans MAE is 16.0 m. The small run predicts 41 of the 60 headings") in text
   assert "PointLoc" not in text  # no pointloc runs collected: no row
   assert study_tables.rewrite(text)[0] == text  # a re-run of the same runs changes nothing
 
@@ -211,3 +217,11 @@ def test_the_scale_point_says_when_its_budget_is_the_quickstarts(runs):
   assert text.count("\n| ") == 4  # header rule, tiny, small, paper
   assert ("At the same budget (2,940 pretext steps, then 1,200 localization steps, one seed), the "
           "`small` preset") in text
+
+
+@pytest.mark.parametrize("before,after,target,higher,word", [
+    (0.72, 0.84, 0.95, True, "toward"), (0.72, 0.96, 0.95, True, "past"),
+    (0.72, 0.60, 0.95, True, "away from"), (12.7, 4.0, 5.23, False, "past"),
+    (12.7, 8.0, 5.23, False, "toward"), (12.7, 20.0, 5.23, False, "away from")])
+def test_a_move_is_named_against_the_papers_figure(before, after, target, higher, word):
+  assert study_tables._toward(before, after, target, higher) == word
