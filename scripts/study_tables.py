@@ -215,9 +215,12 @@ def pretraining_block() -> str:
   return "\n".join(out)
 
 
-# (preset, its pretext run, its localization run): one budget, the quickstart's.
-SCALE = (("tiny (D = 64, 2 heads; Adam 1e-3)", "pretext_quickstart", "localize_quickstart_s0"),
-         ("small (D = 512, 4 heads; Adam 3e-4)", "scale_pretext", "scale_localize_s0"))
+# The paper's figures the scale point is read against (Sec. IV, Table II).
+PAPER_PRETEXT_ACCURACY = 0.95
+PAPER_TRANS_MAE_M = 5.23
+# (preset, what it is, its pretext run, its localization run): one budget, the quickstart's.
+SCALE = (("tiny", "D = 64, 2 heads; Adam 1e-3", "pretext_quickstart", "localize_quickstart_s0"),
+         ("small", "D = 512, 4 heads; Adam 3e-4", "scale_pretext", "scale_localize_s0"))
 
 
 def _toward(before: float, after: float, target: float, higher_is_better: bool) -> str:
@@ -231,39 +234,40 @@ def _toward(before: float, after: float, target: float, higher_is_better: bool) 
 
 
 def scale_block() -> str:
-  """The `scale` group against the quickstart's runs: only the network differs."""
+  """The `scale` group against the quickstart's runs: the same budget, another network."""
   out = ["| preset | pretext accuracy, `test` | `test_far` | Trans MAE (m) | Euclidean mean (m) "
          "| yaw MAE (°) | within 5 m, 5° | training time |",
          "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-  got = []
-  for label, pretext, localize in SCALE:
+  rows, steps, said = [], set(), []
+  for name, what, pretext, localize in SCALE:
     acc = [load(pretext, split)["metrics"]["accuracy"] for split in ("test", "test_far")]
     m = overall(localize, "test")
-    walls = [load(run, "train")["wall"] for run in (pretext, localize)]
+    train = [load(run, "train") for run in (pretext, localize)]
+    walls = [t["wall"] for t in train]
     total = sum(_study().wall_seconds(w) for w in walls)
-    out.append(f"| {label} | {pct(acc[0])} | {pct(acc[1])} | {m['trans_mae_m']:.2f} | "
+    out.append(f"| {name} ({what}) | {pct(acc[0])} | {pct(acc[1])} | {m['trans_mae_m']:.2f} | "
                f"{m['translation_error_m']:.1f} | {m['mae_yaw_deg']:.1f} | "
                f"{pct(m['within_5m_5deg'])} | {_study().wall_text(total)} "
                f"({walls[0]} + {walls[1]}) |")
-    got.append((acc[0], m["trans_mae_m"]))
-  out.append("| paper (Perth-WA; D = 2048, 16 heads) | ~95% (validation) | | 5.23 | | | | |")
-  steps = {(load(pretext, "train")["steps"], load(localize, "train")["steps"])
-           for _, pretext, localize in SCALE}
+    rows.append((acc[0], m["trans_mae_m"]))
+    steps.add(tuple(t["steps"] for t in train))
+    h = load(localize, "test.headings")
+    said.append(f"The {name} run predicts {h['pred_near_180']} of the {h['frames']} headings "
+                f"near ±180° (truth: {h['true_near_180']}); on `test_far` its Trans MAE is "
+                f"{overall(localize, 'test_far')['trans_mae_m']:.1f} m.")
+  out.append(f"| paper (Perth-WA; D = 2048, 16 heads) | ~{PAPER_PRETEXT_ACCURACY:.0%} (validation) "
+             f"| | {PAPER_TRANS_MAE_M} | | | | |")
   budget = (("At the same budget ({:,} pretext steps, then {:,} localization steps, one seed)"
              .format(*steps.pop())) if len(steps) == 1 else
             "At different budgets (pretext, localization steps: " + ", ".join(
                 f"{a:,} + {b:,}" for a, b in sorted(steps)) + "; one seed)")
-  (acc0, mae0), (acc1, mae1) = got
+  (acc0, mae0), (acc1, mae1) = rows
   out.append(
       f"\n{budget}, the `small` preset moves pretext accuracy from {pct(acc0)} to {pct(acc1)} "
-      f"({_toward(acc0, acc1, 0.95, True)} the paper's ~95%) and the Trans MAE from {mae0:.2f} "
-      f"to {mae1:.2f} m ({_toward(mae0, mae1, 5.23, False)} the paper's 5.23 m).")
-  heads = [load(localize, "test.headings") for _, _, localize in SCALE]
-  far = [overall(localize, "test_far")["trans_mae_m"] for _, _, localize in SCALE]
-  out.append(" ".join(
-      f"The {label.split()[0]} run predicts {h['pred_near_180']} of the {h['frames']} headings "
-      f"near ±180° (truth: {h['true_near_180']}); on `test_far` its Trans MAE is {f:.1f} m."
-      for (label, _, _), h, f in zip(SCALE, heads, far)))
+      f"({_toward(acc0, acc1, PAPER_PRETEXT_ACCURACY, True)} the paper's "
+      f"~{PAPER_PRETEXT_ACCURACY:.0%}) and the Trans MAE from {mae0:.2f} to {mae1:.2f} m "
+      f"({_toward(mae0, mae1, PAPER_TRANS_MAE_M, False)} the paper's {PAPER_TRANS_MAE_M} m).")
+  out.append(" ".join(said))
   return "\n".join(out)
 
 
@@ -358,7 +362,7 @@ def verdict_block() -> str:
        f"**{pct(pre['accuracy'])}** on `test` ({pct(far['accuracy'])} on `test_far`) over all 24 "
        f"permutations; chance {pct(pre['chance'])}",
        "**yes, qualitatively.** Clearly learnable, but below 95%, with a 2.2 M-parameter model, "
-       "D = 64 and 340 frames" if pre["accuracy"] < 0.95 else "**yes**"),
+       "D = 64 and 340 frames" if pre["accuracy"] < PAPER_PRETEXT_ACCURACY else "**yes**"),
       ("(b) pre-training helps", "Trans MAE 13.25 → 5.23 m (−61%); Rot 1.00° → 0.59°",
        f"`test`: Trans MAE **{cell(mae['scratch'])} → {cell(mae['pretrained'])} m "
        f"({'−' if cut > 0 else '+'}{abs(100 * cut):.0f}%)**; Euclidean mean {mean('scratch', 'translation_error_m'):.1f} → "

@@ -106,8 +106,9 @@ def test_every_block_is_printed_from_the_runs(runs):
   assert ("| small (D = 512, 4 heads; Adam 3e-4) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | "
           "62.5% | 1h 20m 15s (58m 10s + 22m 05s) |") in text
   assert ("At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
-          "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the paper's "
-          "~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") in text
+          "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the "
+          "paper's ~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") \
+      in text
   assert ("The tiny run predicts 60 of the 60 headings near ±180° (truth: 40); on `test_far` its "
           "Trans MAE is 16.0 m. The small run predicts 41 of the 60 headings") in text
   assert "PointLoc" not in text  # no pointloc runs collected: no row
