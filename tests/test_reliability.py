@@ -384,8 +384,11 @@ KILLS = 12
 
 
 def save_worker(workdir: str, num_steps: int) -> None:
-  """The loop's save-then-log order on the toy state, a save every step (so that a kill lands
-  in one), resuming from the newest good step: prints ``RESUMED n`` then ``SAVE n`` lines."""
+  """The loop's log-then-save order on the toy state, a save every step (so that a kill lands
+  in one), resuming from the newest good step: prints ``RESUMED n`` then ``SAVE n`` lines.
+
+  With the save first, a suite run on 2026-12-17 lost step 18: Orbax had finalized it in the
+  background, the kill came before its row was written, and the run resumed at step 19."""
   mngr = checkpoint.manager(workdir)
   position = Position()
   resumed = checkpoint.resume(mngr, *toy_abstract(), position,
@@ -397,9 +400,9 @@ def save_worker(workdir: str, num_steps: int) -> None:
   for step in range(first + 1, num_steps + 1):
     state = advance(state)
     position.position = step
+    writer.write(step, {"loss": loss(state)})
     print(f"SAVE {step}", flush=True)
     checkpoint.save(mngr, jax.device_put(state), position, {"task": "toy", "step": step})
-    writer.write(step, {"loss": loss(state)})
   mngr.wait_until_finished()
   writer.close()
 

@@ -345,11 +345,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
           record.update(last_eval)
         signum = stop.agreed() if (jax.process_count() == 1 or step % config.log_every == 0) \
             else None
-        if step % config.checkpoint_every == 0 or step == num_steps or signum:
-          check_finite()  # never checkpoint a diverged state
+        save = step % config.checkpoint_every == 0 or step == num_steps or signum
+        if save:
+          check_finite()  # never checkpoint (nor log past) a diverged state
+        # The row before the save: a checkpoint Orbax finalizes in the background then never
+        # exists without its rows, so a kill between the two cannot lose a step on resume.
+        writer.write(step, record)
+        if save:
           state = checkpoint.save(ckpt, state, batches, run.meta)
         tick += time.perf_counter() - paused
-        writer.write(step, record)
         if signum:
           stopped_by = signum
           break
