@@ -220,17 +220,26 @@ def test_the_checkpoint_keeps_the_resolved_config(straight):
 
 
 def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, straight,
-                                                                       tmp_path):
+                                                                       tmp_path, monkeypatch):
   """The straight run's workdir as it stood after step 10 (the step-20 checkpoint and the
-  later metrics removed) is a 10-step run; restarting it to 20 must give the same state."""
+  later metrics removed) is a 10-step run; restarting it to 20 must give the same state.
+
+  The loop also writes a step's row before it saves that step (a kill between the two must
+  not leave a final checkpoint without its row): each save sees its step's row on disk."""
   workdir, _ = straight
+  save, seen = checkpoint.save, []
+
+  def save_and_see(mngr, state, *args, **kwargs):
+    seen.append((int(jax.device_get(state.step)), metrics(tmp_path)[-1]["step"]))
+    return save(mngr, state, *args, **kwargs)
+  monkeypatch.setattr(checkpoint, "save", save_and_see)
   shutil.copytree(workdir, tmp_path, dirs_exist_ok=True)
   shutil.rmtree(tmp_path / "checkpoints" / "20")
   shutil.rmtree(tmp_path / "tensorboard", ignore_errors=True)
   lines = [m for m in metrics(workdir) if m["step"] <= 10]
   (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
   second = train("pretext:tiny", tfds_dir, tmp_path, QUICKSTART_RUN)
-  assert second["resumed_at"] == 10
+  assert second["resumed_at"] == 10 and seen == [(20, 20)]
   a, b = restore_params(workdir), restore_params(tmp_path)
   assert int(a.step) == int(b.step) == 20
   for x, y in zip(jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state, a.rng)),
