@@ -35,8 +35,9 @@ def test_state_shardings_cover_every_leaf():
 
 # The two tests on 8 simulated CPU devices share one subprocess (one start-up, one import of
 # JAX, Orbax and the pipeline) and one 1-device baseline step: it runs both parts, each in its
-# own try, and prints one RESULT line; each test then asserts its own part. Three states and
-# three steps compile (1 device, 4x2, FSDP on 8x1), the slowest single item of the suite.
+# own try, and prints one RESULT line; each test then asserts its own part. Two states (1
+# device, FSDP on 8x1; the 4x2 part reshards the 1-device one) and three steps compile, the
+# slowest single item of the suite.
 SCRIPT = textwrap.dedent('''
     import json, sys, traceback, numpy as np, jax, optax
     sys.path.insert(0, sys.argv[2])
@@ -58,20 +59,27 @@ SCRIPT = textwrap.dedent('''
              "valid": rng.random((8, 2048)) < 0.9}
     sgd = optax.sgd(1e-2)
 
-    def one_step(mesh):
-      """One SGD step of the recipe's model on ``batch``, default rules; (state, metrics), init."""
+    def one_step(mesh, start=None):
+      """One SGD step of the recipe's model on ``batch``, default rules, from a fresh state or
+      from ``start`` (host arrays) placed on ``mesh``; (state, metrics), the start."""
       abstract, shardings = state_lib.state_shardings(run.model_config, sgd, mesh)
-      state = state_lib.create(run.model_config, sgd, shardings, jax.random.key(config.seed))
-      init = jax.tree_util.tree_map(np.asarray, state.params)  # before the donating step
+      if start is None:
+        state = state_lib.create(run.model_config, sgd, shardings, jax.random.key(config.seed))
+        start = jax.tree_util.tree_map(np.asarray, state)  # before the donating step
+      else:
+        state = jax.device_put(start, shardings)
       sharding = mesh_lib.batch_sharding(mesh)
       _, step, _ = loop.step_functions(run.task, run.model_config, run.slice_config, sgd, {},
                                        config, shardings, sharding)
-      return step(state, mesh_lib.global_batch(batch, sharding)), init
+      return step(state, mesh_lib.global_batch(batch, sharding)), start
 
-    (single, m1), init = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
+    (single, m1), start = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))
+    init = start.params
 
     def mesh_4x2():
-      (state, m8), _ = one_step(mesh_lib.make_mesh(4, 2))
+      # The 1-device start, resharded: a third initializer would only cost its compile, and
+      # the FSDP part checks that a sharded initializer gives the 1-device values.
+      (state, m8), _ = one_step(mesh_lib.make_mesh(4, 2), start)
       # Attention kernels really are split over 'model': each device holds half the columns.
       assert query(state).sharding.spec == P(None, "model")
       assert query(state).addressable_shards[0].data.shape[1] == query(state).shape[1] // 2
@@ -111,6 +119,10 @@ SCRIPT = textwrap.dedent('''
              "shard_rows": q.addressable_shards[0].data.shape[0], "moment_specs": moments,
              "default_spec": str(query(state_lib.state_shardings(
                  run.model_config, run.tx, mesh_lib.make_mesh(8, 1))[1]).spec)}
+      # Created on the 8x1 FSDP mesh from the same seed: the 1-device initial values, to
+      # rounding (the partitionable threefry draws the same bits on any mesh).
+      got["init_max_diff"] = max(float(np.max(np.abs(np.asarray(a) - b))) for a, b in zip(
+          jax.tree_util.tree_leaves(run.state.params), jax.tree_util.tree_leaves(init)))
       start = jax.tree_util.tree_map(np.asarray, run.state.batch_stats)
       # The recipe's Adam, but a first step's loss, gradient and BatchNorm statistics do not
       # depend on the optimizer: they must be the 1-device step's, to rounding.
@@ -169,6 +181,9 @@ def test_fsdp_rules_from_the_config_shard_the_parameters_and_give_the_1_device_s
   assert got["mesh"] == {"data": 8, "model": 1} and got["default_spec"] == "P(None, 'model')"
   assert got["spec"] == "P('data', 'model')" and got["shard_rows"] == got["rows"] // 8
   assert got["moment_specs"] == ["P('data', 'model')"] * 2, got["moment_specs"]  # mu and nu
+  # The same initial parameters: bit-identical on the AVX2 EPYC (2026-12-18); different keys
+  # or a wrong sharding would be off by ~0.1.
+  assert got["init_max_diff"] <= 1e-7, got["init_max_diff"]
   # Measured on an AVX2 EPYC (2026-12-17): loss 1.0e-4 apart, gradient norm 0.3%, statistics
   # 1.5e-5 of their move.
   np.testing.assert_allclose(got["loss"], got["loss_1"], rtol=5e-4)
