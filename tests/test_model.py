@@ -152,7 +152,9 @@ def test_jit_vmap_grad(variables):
   v, c = variables["localize"], TASKS["localize"]
   x = batch(4, b=2)
   stacked = jnp.stack([x, x * 0.5])  # (2, B, S, D, 3)
-  vmapped = jax.vmap(lambda s: model.apply(v, s, model_config=c)["pose"])(stacked)
+  # Under jit: vmap run op by op compiles every batched op on its own (5.3 s against 2.1 s).
+  vmapped = jax.jit(jax.vmap(lambda v, s: model.apply(v, s, model_config=c)["pose"],
+                             in_axes=(None, 0)))(v, stacked)
   np.testing.assert_allclose(vmapped[0], run(v, x, c)["pose"], rtol=1e-4, atol=1e-4)
 
   target = jnp.zeros((2, 6))
