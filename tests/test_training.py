@@ -121,16 +121,16 @@ SCRIPT = textwrap.dedent('''
                  run.model_config, run.tx, mesh_lib.make_mesh(8, 1))[1]).spec)}
       # Created on the 8x1 FSDP mesh from the same seed: the 1-device initial values, to
       # rounding (the partitionable threefry draws the same bits on any mesh).
-      got["init_max_diff"] = max(float(np.max(np.abs(np.asarray(a) - b))) for a, b in zip(
-          jax.tree_util.tree_leaves(run.state.params), jax.tree_util.tree_leaves(init)))
-      start = jax.tree_util.tree_map(np.asarray, run.state.batch_stats)
+      got["init_max_diff"] = max(float(np.abs(d).max()) for d in
+                                 jax.tree_util.tree_leaves(minus(run.state.params, init)))
+      stats_start = jax.tree_util.tree_map(np.asarray, run.state.batch_stats)
       # The recipe's Adam, but a first step's loss, gradient and BatchNorm statistics do not
       # depend on the optimizer: they must be the 1-device step's, to rounding.
       state, m = run.train_step(run.state, mesh_lib.global_batch(batch, run.batch_sharding))
       got["loss"], got["loss_1"] = float(m["loss"]), float(m1["loss"])
       got["grad_norm"], got["grad_norm_1"] = float(m["grad_norm"]), float(m1["grad_norm"])
       got["stats_diff"] = norm(minus(state.batch_stats, single.batch_stats))
-      got["stats_move"] = norm(minus(single.batch_stats, start))
+      got["stats_move"] = norm(minus(single.batch_stats, stats_start))
       return got
 
     for name, part in (("mesh_4x2", mesh_4x2), ("fsdp", fsdp)):
