@@ -10,7 +10,7 @@ import optax
 import pytest
 
 from slicetr_jax import losses, model, pretext
-from slicetr_jax.model import summary
+from slicetr_jax.model import batched_init, layers, summary
 from slicetr_jax.slicing import SliceConfig, slice_frame
 
 from scenes import pad, street_frame
@@ -32,6 +32,50 @@ def variables():
 
 def batch(seed=0, b=4, d=TINY.points_per_slice):
   return jax.random.normal(jax.random.key(seed), (b, 36, d, 3)) * 10.0
+
+
+# --- initialization --------------------------------------------------------------------------
+
+class _Mixed(nn.Module):
+  """Every kind of initial value the networks have: the positional embedding's normal, kernels
+  with lecun-normal and xavier-uniform draws (three of one shape), biases, BatchNorm."""
+
+  @nn.compact
+  def __call__(self, x, train=False):
+    x = model.SlicePositionalEmbedding()(x)  # (B, S, D)
+    for i in range(3):
+      x = layers.dense(x.shape[-1], ("embed", "channels"), dtype=jnp.float32)(x)
+    x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=True, name="bn")(x)
+    x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=False, name="flax_bn")(x)
+    return layers.dense(5, ("channels", "classes"), dtype=jnp.float32,
+                        kernel_init=nn.initializers.xavier_uniform())(x)
+
+
+def test_batched_init_draws_flax_s_own_values_and_shards_them():
+  """``model.init`` draws each kernel with a small cached program (model/batched_init.py);
+  every value is the one flax's own init draws in one jitted program, bit for bit. (The
+  quickstart's logged losses check the same for the whole tiny network, tests/test_train.py.)"""
+  module, sample = _Mixed(), jax.ShapeDtypeStruct((2, 8, 6), jnp.float32)
+  init_fn = lambda key, x: module.init({"params": key}, x)
+  key = jax.random.key(3)
+  want = jax.jit(init_fn)(key, jnp.zeros(sample.shape))
+  one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  for shardings in (None, [one] * len(jax.tree_util.tree_leaves(want))):
+    got = batched_init.initialize(init_fn, key, sample, shardings)
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+    for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(got),
+                            jax.tree_util.tree_leaves(want)):
+      assert g.dtype == w.dtype and np.array_equal(g, w), jax.tree_util.keystr(path)
+  # Another key draws other values through the same cached programs.
+  other = batched_init.initialize(init_fn, jax.random.key(4), sample)
+  assert not np.array_equal(other["params"]["Dense_0"]["kernel"].value,
+                            want["params"]["Dense_0"]["kernel"].value)
+  with pytest.raises(ValueError, match="2 shardings for 17 variables"):
+    batched_init.initialize(init_fn, key, sample, [one, one])
+  # Under a trace the key is not concrete: flax's init runs as it is.
+  traced = jax.jit(lambda k: batched_init.initialize(init_fn, k, sample))(key)
+  np.testing.assert_array_equal(traced["params"]["Dense_2"]["kernel"].value,
+                                want["params"]["Dense_2"]["kernel"].value)
 
 
 # --- presets ---------------------------------------------------------------------------------

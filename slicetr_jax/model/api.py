@@ -8,19 +8,21 @@
 ``x`` is what the network reads: (B, S, D, 3) slices for the Slice Transformer
 (:class:`ModelConfig`), (B, N, 3) points for PointLoc (:class:`PointLocConfig`). The train
 state, checkpoints, inference and the summary call only these functions, so a network is one
-module with ``init_boxed``, ``apply`` and ``sample_input``, one config class, and one line in
-:data:`NETWORKS` (docs/architecture.md, "A second network").
+module with a flax module class (built from its config), ``apply`` and ``sample_input``, one
+config class, and one line in :data:`NETWORKS` (docs/architecture.md, "A second network").
+Initial values are drawn in batches (``model/batched_init.py``): the same values as flax's own
+init, from a program that compiles in a fraction of its time.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping, NamedTuple, Union
+from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
 
 import flax.linen as nn
 import jax
 import numpy as np
 
-from slicetr_jax.model import network, pointloc
+from slicetr_jax.model import batched_init, network, pointloc
 from slicetr_jax.model.config import ModelConfig
 from slicetr_jax.model.pointloc import PointLocConfig
 
@@ -29,16 +31,17 @@ NetworkConfig = Union[ModelConfig, PointLocConfig]
 
 
 class Network(NamedTuple):
-  """A network's three functions; the rest of the API is built on them."""
+  """A network's flax module class and two functions; the rest of the API is built on them.
+  ``module(config).init({'params': key}, x, train=False)`` creates its variables."""
 
-  init_boxed: Callable[[Any, jax.Array], Variables]
+  module: Callable[[Any], nn.Module]
   apply: Callable[..., Any]
   sample_input: Callable[[Any, int], jax.ShapeDtypeStruct]
 
 
 NETWORKS: dict[type, Network] = {
-    ModelConfig: Network(network.init_boxed, network.apply, network.sample_input),
-    PointLocConfig: Network(pointloc.init_boxed, pointloc.apply, pointloc.sample_input),
+    ModelConfig: Network(network.SliceTransformerNet, network.apply, network.sample_input),
+    PointLocConfig: Network(pointloc.PointLocNet, pointloc.apply, pointloc.sample_input),
 }
 
 
@@ -52,9 +55,18 @@ def network_of(model_config: NetworkConfig) -> Network:
                     ) from None
 
 
-def init_boxed(model_config: NetworkConfig, key: jax.Array) -> Variables:
-  """Like :func:`init`, but kernels stay wrapped in ``nn.LogicallyPartitioned`` boxes."""
-  return network_of(model_config).init_boxed(model_config, key)
+def _flax_init(model_config: NetworkConfig) -> Callable[[jax.Array, jax.Array], Variables]:
+  module = network_of(model_config).module(model_config)
+  return lambda key, x: module.init({"params": key}, x, train=False)
+
+
+def init_boxed(model_config: NetworkConfig, key: jax.Array,
+               shardings: Sequence[Any] | None = None) -> Variables:
+  """Like :func:`init`, but kernels stay wrapped in ``nn.LogicallyPartitioned`` boxes.
+  ``shardings``: one per variable, in ``tree_leaves`` order, to create each in place
+  (``training/state.py``); ``batched_init.initialize``."""
+  return batched_init.initialize(_flax_init(model_config), key, sample_input(model_config),
+                                 shardings)
 
 
 def init(model_config: NetworkConfig, key: jax.Array) -> Variables:

@@ -6,6 +6,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from slicetr_jax.model.batched_init import deferred
 from slicetr_jax.model.layers import ConvStack, SliceAttention, SliceMLP, bn_relu, dense
 
 
@@ -33,12 +34,16 @@ class InputEmbedding(nn.Module):
     return jnp.swapaxes(x, 1, 2)  # (B, S, D)
 
 
+# One object for every init, so that batched_init's cached draw serves them all.
+_EMBEDDING_INIT = deferred(nn.initializers.normal(0.02))
+
+
 class SlicePositionalEmbedding(nn.Module):
   """Adds a learnable (S, D) embedding, one vector per slice position. (B, S, D) -> (B, S, D)."""
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    init = nn.with_logical_partitioning(nn.initializers.normal(0.02), ("slices", "embed"))
+    init = nn.with_logical_partitioning(_EMBEDDING_INIT, ("slices", "embed"))
     table = self.param("embedding", init, x.shape[1:], jnp.float32)
     return x + table.astype(x.dtype)
 

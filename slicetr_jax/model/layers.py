@@ -24,6 +24,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from slicetr_jax.model.batched_init import deferred
+
 Initializer = Callable[..., jax.Array]
 
 
@@ -32,7 +34,7 @@ def dense(features: int, axes: tuple[str, str], *, dtype, name: str | None = Non
   """nn.Dense whose kernel (in, out) and bias (out,) are named ``axes`` for sharding rules."""
   return nn.Dense(
       features, use_bias=use_bias, dtype=dtype, name=name,
-      kernel_init=nn.with_logical_partitioning(kernel_init, axes),
+      kernel_init=nn.with_logical_partitioning(deferred(kernel_init), axes),
       bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axes[1],)))
 
 

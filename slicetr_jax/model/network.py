@@ -74,13 +74,6 @@ def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
   return jax.ShapeDtypeStruct((batch, config.num_slices, config.points_per_slice, 3), jnp.float32)
 
 
-def init_boxed(model_config: ModelConfig, key: jax.Array) -> Variables:
-  """Fresh variables with kernels wrapped in ``nn.LogicallyPartitioned`` boxes; ``model.init``
-  (``model/api.py``) unboxes them."""
-  model = SliceTransformerNet(model_config)
-  return model.init({"params": key}, jnp.zeros(sample_input(model_config).shape), train=False)
-
-
 def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
           train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
   """Runs the network.

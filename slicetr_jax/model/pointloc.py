@@ -417,12 +417,6 @@ def _check_points(points: jax.Array, config: PointLocConfig) -> None:
               f"for this PointLocConfig (N={config.num_points}); got {tuple(points.shape)}")
 
 
-def init_boxed(model_config: PointLocConfig, key: jax.Array) -> Variables:
-  """Fresh variables with kernels in ``nn.LogicallyPartitioned`` boxes; deterministic in key."""
-  return PointLocNet(model_config).init(
-      {"params": key}, jnp.zeros(sample_input(model_config).shape), train=False)
-
-
 def apply(variables: Variables, points: jax.Array, *, model_config: PointLocConfig,
           train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
   """Runs PointLoc.
@@ -473,4 +467,4 @@ def get_preset(name: str, **overrides) -> PointLocConfig:
 __all__ = ["INTERPRETATIONS", "PRESETS", "GroupAll", "PointAttention", "PointLocConfig",
            "PointLocEncoder", "PointLocNet", "PoseRegressor", "SetAbstraction", "apply",
            "ball_query", "farthest_point_sample", "gather", "get_preset", "square_distances",
-           "grouping_flops", "init_boxed", "sample_input", "sample_points", "stride_sample"]
+           "grouping_flops", "sample_input", "sample_points", "stride_sample"]

@@ -58,9 +58,20 @@ def state_shardings(model_config: model_lib.NetworkConfig, tx: optax.GradientTra
 def create(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformation,
            shardings: TrainState, key: jax.Array) -> TrainState:
   """A fresh state, created directly in ``shardings`` (from :func:`state_shardings`), with no
-  full copy on one device first."""
-  init = _init_fn(model_config, tx)
-  return jax.jit(lambda k: nn.unbox(init(k)), out_shardings=shardings)(key)
+  full copy on one device first: the state of ``_init_fn``, value for value, each variable
+  drawn by a small cached program (``model/batched_init.py``) rather than one large one."""
+  init_key, state_key = jax.random.split(key)
+  variable_shardings = {"params": shardings.params, "batch_stats": shardings.batch_stats}
+  if not shardings.batch_stats:
+    del variable_shardings["batch_stats"]
+  variables = nn.unbox(model_lib.init_boxed(
+      model_config, init_key, jax.tree_util.tree_leaves(variable_shardings)))
+  params = variables["params"]
+  return TrainState(
+      step=jax.device_put(jnp.zeros((), jnp.int32), shardings.step), params=params,
+      batch_stats=variables.get("batch_stats", {}),
+      opt_state=jax.jit(tx.init, out_shardings=shardings.opt_state)(params),
+      rng=jax.device_put(jax.random.key_data(state_key), shardings.rng))
 
 
 def with_backbone(state: TrainState, params: Any, batch_stats: Any) -> TrainState:
