@@ -33,8 +33,8 @@ def make_checkpoint(workdir: str | pathlib.Path, config: ml_collections.ConfigDi
           "config": recipe.to_json(config)}
   model_config = task.model_config(config, meta)
   tx = optim.make_optimizer(config.optimizer, steps_per_epoch=1)
-  # Eagerly: compiling the initializers as one program (what train.py does) takes ~12 s per
-  # model, while op-by-op kernels are shared between the tasks' models.
+  # model.init draws with small cached programs (model/batched_init.py), which the tasks'
+  # models share.
   init_key, state_key = jax.random.split(jax.random.key(seed))
   variables = model_lib.init(model_config, init_key)
   state = TrainState(step=jnp.asarray(step, jnp.int32), params=variables["params"],
