@@ -10,8 +10,8 @@
 state, checkpoints, inference and the summary call only these functions, so a network is one
 module with a flax module class (built from its config), ``apply`` and ``sample_input``, one
 config class, and one line in :data:`NETWORKS` (docs/architecture.md, "A second network").
-Initial values are drawn in batches (``model/batched_init.py``): the same values as flax's own
-init, from a program that compiles in a fraction of its time.
+For a concrete key, ``init`` draws each value with a small cached program per (initializer,
+shape) (``model/batched_init.py``): flax's own values, compiled in a fraction of the time.
 """
 
 from __future__ import annotations
