@@ -41,8 +41,9 @@ def deferred(init: Initializer) -> Initializer:
     if state is None:
       return init(key, shape, dtype)
     calls, placeholder = state
-    value = placeholder(tuple(shape), jnp.dtype(dtype))  # a fresh object: its identity marks it
-    calls.append((value, key, init, tuple(shape), jnp.dtype(dtype)))
+    shape, dtype = tuple(shape), jnp.dtype(dtype)
+    value = placeholder(shape, dtype)  # a fresh object: its identity marks the call
+    calls.append((value, key, init, shape, dtype))
     return value
   return draw
 

@@ -33,15 +33,19 @@ class TrainState:
     return {"params": self.params, "batch_stats": self.batch_stats}
 
 
+def _state(variables: Any, opt_state: Any, state_key: jax.Array) -> TrainState:
+  """Step 0 of ``variables`` and ``opt_state``, with ``state_key`` as the state's RNG."""
+  return TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
+                    batch_stats=variables.get("batch_stats", {}), opt_state=opt_state,
+                    rng=jax.random.key_data(state_key))
+
+
 def _init_fn(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformation
              ) -> Callable[[jax.Array], TrainState]:
   def init(key: jax.Array) -> TrainState:
     init_key, state_key = jax.random.split(key)
     variables = model_lib.init_boxed(model_config, init_key)
-    params = variables["params"]
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
-                      rng=jax.random.key_data(state_key))
+    return _state(variables, tx.init(variables["params"]), state_key)
   return init
 
 
@@ -62,16 +66,11 @@ def create(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformati
   drawn by a small cached program (``model/batched_init.py``) rather than one large one."""
   init_key, state_key = jax.random.split(key)
   variable_shardings = {"params": shardings.params, "batch_stats": shardings.batch_stats}
-  if not shardings.batch_stats:
-    del variable_shardings["batch_stats"]
   variables = nn.unbox(model_lib.init_boxed(
       model_config, init_key, jax.tree_util.tree_leaves(variable_shardings)))
-  params = variables["params"]
-  return TrainState(
-      step=jax.device_put(jnp.zeros((), jnp.int32), shardings.step), params=params,
-      batch_stats=variables.get("batch_stats", {}),
-      opt_state=jax.jit(tx.init, out_shardings=shardings.opt_state)(params),
-      rng=jax.device_put(jax.random.key_data(state_key), shardings.rng))
+  opt_state = jax.jit(tx.init, out_shardings=shardings.opt_state)(variables["params"])
+  # Only the step and the RNG move: the rest is in its sharding already.
+  return jax.device_put(_state(variables, opt_state, state_key), shardings)
 
 
 def with_backbone(state: TrainState, params: Any, batch_stats: Any) -> TrainState:
