@@ -249,6 +249,26 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, 
                                     for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])]
 
 
+def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
+  """A run built again in the process (a resume, a notebook cell run again) gets the same
+  jitted steps, so it neither traces nor compiles them again; anything that defines the
+  steps (the optimizer, the pose statistics, donation) gets its own."""
+  c = config("pretext:tiny", tfds_dir)
+  a, b = [loop.build(c, None, show=False, task_meta={}) for _ in range(2)]
+  assert b.train_step is a.train_step and b.eval_step is a.eval_step and b.tx is a.tx
+
+  pose = model.get_preset("tiny", head="pose")
+  _, shardings = state_lib.state_shardings(pose, a.tx, a.mesh)
+
+  def steps(tx=a.tx, mean=0.0, donate=True):
+    meta = {"translation_mean": [0.0, 0.0, mean], "translation_std": [1.0, 1.0, 1.0]}
+    return loop.step_functions(tasks.get("localize"), pose, a.slice_config, tx, meta, c,
+                               shardings, a.batch_sharding, donate)[1]
+  assert steps() is steps()
+  assert steps(mean=1.0) is not steps() and steps(donate=False) is not steps()
+  assert steps(tx=optax.adam(1e-3)) is not steps()
+
+
 def test_a_run_of_another_task_in_the_workdir_is_refused(tfds_dir, straight, tmp_path):
   shutil.copytree(straight[0] / "checkpoints", tmp_path / "checkpoints")
   with pytest.raises(loop.ConfigError, match="holds a pretext run"):

@@ -46,7 +46,9 @@ SCRIPT = textwrap.dedent('''
     from jax.sharding import PartitionSpec as P
     assert jax.device_count() == 8
     query = lambda s: s.params["backbone"]["local_features"]["transformer1"]["mha1"]["query"]["kernel"]
-    norm = lambda t: float(optax.tree.norm(t))
+    # On the host: optax.tree.norm would compile a program per leaf shape.
+    norm = lambda t: float(np.sqrt(sum(np.sum(np.square(np.asarray(x, np.float64)))
+                                       for x in jax.tree_util.tree_leaves(t))))
     minus = lambda a, b: jax.tree_util.tree_map(lambda x, y: np.asarray(x) - np.asarray(y), a, b)
     result = {}
 

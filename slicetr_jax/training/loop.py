@@ -7,8 +7,10 @@ data, model, steps, loop.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import json
 import pathlib
 import sys
 import time
@@ -82,6 +84,21 @@ def _loader(config, source, batch_size: int, seed: int, epochs: int | None, shuf
       num_epochs=epochs, shuffle=shuffle))
 
 
+# The jitted steps of the latest runs built in this process, by everything that defines them:
+# a second build of the same run (a resume, a notebook cell run again, a sweep's repeats, the
+# tests' short runs) reuses their traces and compiled programs instead of tracing again and
+# reading the persistent cache, which costs ~2/3 of a compile on the CPU (docs/performance.md).
+_STEPS: collections.OrderedDict = collections.OrderedDict()
+_STEPS_KEPT = 8
+
+
+def _hashable(tree: Any) -> tuple:
+  """A hashable key of a pytree whose leaves are hashable or NumPy values (by their bytes)."""
+  leaves, treedef = jax.tree_util.tree_flatten(tree)
+  return treedef, tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes())
+                        if isinstance(x, (np.ndarray, np.generic)) else x for x in leaves)
+
+
 def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig,
                    tx: optax.GradientTransformation, meta: Mapping[str, Any],
                    config: ml_collections.ConfigDict, shardings: TrainState,
@@ -91,15 +108,31 @@ def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig
   the run's shardings.
 
   The train step donates its state (unless ``donate`` is False) and returns metrics averaged
-  over the global batch.
+  over the global batch. The same arguments (``tx`` the same object) return the same
+  functions, already compiled for what they ran on.
   """
   args = dict(model_config=model_config, slice_config=slice_config, **task.step_args(meta))
-  train = functools.partial(task.train_step, tx=tx, **args, **task.train_args(config))
+  train_args = task.train_args(config)
+  key = _hashable((task.name, args, train_args, tx, shardings, batch_sharding, donate))
+  if key in _STEPS:
+    _STEPS.move_to_end(key)
+    return _STEPS[key]
+  train = functools.partial(task.train_step, tx=tx, **args, **train_args)
   train_step = jax.jit(train, in_shardings=(shardings, batch_sharding),
                        out_shardings=(shardings, None), donate_argnums=0 if donate else ())
   eval_step = jax.jit(functools.partial(task.eval_step, **args),
                       in_shardings=(shardings, batch_sharding, None))
+  _STEPS[key] = train, train_step, eval_step
+  if len(_STEPS) > _STEPS_KEPT:
+    _STEPS.popitem(last=False)
   return train, train_step, eval_step
+
+
+@functools.lru_cache(maxsize=_STEPS_KEPT)
+def _optimizer(config_json: str, steps_per_epoch: int) -> optax.GradientTransformation:
+  """``optim.make_optimizer``, one object per optimizer config (so that the steps' cache can
+  know it again)."""
+  return optim.make_optimizer(json.loads(config_json), steps_per_epoch)
 
 
 def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None, *,
@@ -188,7 +221,7 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
 
   # --- Optimizer and state --------------------------------------------------------------------
   try:
-    tx = optim.make_optimizer(config.optimizer, steps_per_epoch)
+    tx = _optimizer(json.dumps(config.optimizer.to_dict(), sort_keys=True), steps_per_epoch)
   except ValueError as e:
     raise ConfigError(str(e)) from None
   abstract_state, shardings = state_lib.state_shardings(model_config, tx, mesh, rules)
