@@ -210,8 +210,8 @@ RUN_KEYS = ("sort", "dtype", "donate")  # variant keys of the run; the rest are 
 
 def parse_variant(text: str) -> dict[str, Any]:
   """'remat=block,attention=einsum' -> {'remat': 'block', 'attention': 'einsum'}; 'base' -> {}.
-  Values 'none', 'true' and 'false' read as None, True and False. Keys are :data:`RUN_KEYS`
-  or fields of ``ModelConfig``."""
+  Values 'none', 'true' and 'false' read as None, True and False, digits as an int
+  ('num_pairs=1'). Keys are :data:`RUN_KEYS` or fields of ``ModelConfig``."""
   out: dict[str, Any] = {}
   fields = {f.name for f in dataclasses.fields(model_lib.ModelConfig)}
   for item in text.split(","):
@@ -224,7 +224,8 @@ def parse_variant(text: str) -> dict[str, Any]:
     if key not in fields and key not in RUN_KEYS:
       raise ValueError(f"variant {text!r}: unknown key {key!r}; expected one of "
                        f"{', '.join(RUN_KEYS)} or a ModelConfig field ({', '.join(sorted(fields))})")
-    out[key] = {"none": None, "true": True, "false": False}.get(value.lower(), value)
+    out[key] = (int(value) if value.isdigit()
+                else {"none": None, "true": True, "false": False}.get(value.lower(), value))
   return out
 
 

@@ -141,7 +141,7 @@ class Task(abc.ABC):
     # .get: configs saved before these options existed ran their defaults.
     model_config = model_lib.get_preset(
         config.model, dtype=config.dtype, attention=config.attention, remat=config.remat,
-        fused_bn=_fused_bn(config),
+        fused_bn=_fused_bn(config), num_pairs=int(config.get("num_pairs", 3)),
         input_channels=_option(config, "input", "channels", "xyz"),
         input_scale=float(_option(config, "input", "scale", 1.0)),
         **self.model_overrides(config, meta or {}))
@@ -444,6 +444,9 @@ class PointLoc(Localize):
       if config.get(field) is not None:
         raise ValueError(f"{field}={config[field]!r}: PointLoc has no {field} option; leave it "
                          "unset")
+    if config.get("num_pairs", 3) != 3:
+      raise ValueError(f"num_pairs={config.num_pairs!r}: PointLoc has no local feature block; "
+                       "leave it at 3")
     if (_option(config, "input", "channels", "xyz"), _option(config, "input", "scale", 1.0)) != (
         "xyz", 1.0):
       raise ValueError("input.channels / input.scale: PointLoc reads the raw points in meters; "

@@ -17,6 +17,7 @@ def test_parse_variant():
   assert train_step.parse_variant("base") == {}
   assert train_step.parse_variant("remat=blocks, fused_bn=false,attention=none") == {
       "remat": "blocks", "fused_bn": False, "attention": None}
+  assert train_step.parse_variant("num_pairs=1") == {"num_pairs": 1}
   with pytest.raises(ValueError, match="unknown key 'colour'"):
     train_step.parse_variant("colour=red")
   with pytest.raises(ValueError, match="key=value"):

@@ -33,6 +33,7 @@ def env(tfds_dir, tmp_path_factory):
   for name, extra in task_meta.items():
     config = recipe.load(f"{name}:tiny", CONFIGS)
     config.data_dir = str(tfds_dir)
+    config.num_pairs = 1  # what is scored does not depend on the depth; it compiles faster
     make_checkpoint(runs / name, config, step=7, **extra)
     configs[name] = config
   # A training log, for the curves.
@@ -184,7 +185,7 @@ def test_eval_on_a_workdir_alone_uses_the_saved_config_and_an_override_wins(env,
   saved = inference.saved_config(env["runs"] / "pretext")
   assert saved.task == "pretext" and saved.data_dir == str(env["data_dir"])
   config = recipe.load("pretext:tiny", CONFIGS)
-  config.data_dir = str(env["data_dir"])
+  config.data_dir, config.num_pairs = str(env["data_dir"]), 1  # the run's network
   config.eval_split = "test_far"
   scores = runner.evaluate(config, env["runs"] / "pretext", out_dir=tmp_path, show_progress=False)
   assert list(scores) == ["test_far"] and (tmp_path / "test_far" / "metrics.json").exists()

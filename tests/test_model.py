@@ -16,8 +16,12 @@ from slicetr_jax.slicing import SliceConfig, slice_frame
 from scenes import pad, street_frame
 
 TINY = model.get_preset("tiny")
-TASKS = {"pretext": TINY, "classify": TINY.replace(head="classification", num_classes=40),
-         "localize": TINY.replace(head="pose")}
+# The tests of the API and the wiring run one (transformer, MLP) pair: every block of the
+# network, in programs that compile in about half the time. The preset's own 3 pairs are the
+# learning test's, and the quickstart's (tests/test_train.py).
+SHALLOW = TINY.replace(num_pairs=1)
+TASKS = {"pretext": SHALLOW, "classify": SHALLOW.replace(head="classification", num_classes=40),
+         "localize": SHALLOW.replace(head="pose")}
 
 
 @functools.partial(jax.jit, static_argnames=("model_config", "train"))
@@ -181,15 +185,16 @@ def test_determinism_for_a_key():
 
 def test_quadrant_shuffle_changes_the_logits(variables):
   x = batch(3, b=1)
-  logits = run(variables["pretext"], x, TINY)["logits"]
+  logits = run(variables["pretext"], x, SHALLOW)["logits"]
   for label in (1, 6, 23):
     shuffled = pretext.shuffle_quadrants(x, jnp.array([label]))
-    assert not np.allclose(run(variables["pretext"], shuffled, TINY)["logits"], logits, atol=1e-4)
+    assert not np.allclose(run(variables["pretext"], shuffled, SHALLOW)["logits"], logits,
+                           atol=1e-4)
 
 
 def test_wrong_input_shape_raises(variables):
   with pytest.raises(ValueError, match=r"\(B, 36, 64, 3\)"):
-    model.apply(variables["pretext"], jnp.zeros((2, 36, 128, 3)), model_config=TINY)
+    model.apply(variables["pretext"], jnp.zeros((2, 36, 128, 3)), model_config=SHALLOW)
 
 
 def test_jit_vmap_grad(variables):
@@ -216,7 +221,7 @@ def test_jit_vmap_grad(variables):
 
 
 def test_bfloat16_compute_keeps_float32_params():
-  c = TINY.replace(dtype="bfloat16")
+  c = SHALLOW.replace(dtype="bfloat16")
   v = model.init(c, jax.random.key(0))
   assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(v["params"]))
   out = jax.jit(lambda v, x: model.apply(v, x, model_config=c))(v, batch())
@@ -333,7 +338,7 @@ def test_local_feature_block_and_backbone_residuals(variables):
   zeroed = dict(v["params"])
   zeroed["backbone"] = _zero(v["params"]["backbone"], lambda p: "'out'" in p or (
       "'local_features'" in p and "transformer" not in p and "'conv5'" in p))
-  features = model.Backbone(TINY.num_heads).apply(
+  features = model.Backbone(TINY.num_heads, num_pairs=SHALLOW.num_pairs).apply(
       {"params": zeroed["backbone"], "batch_stats": v["batch_stats"]["backbone"]}, x, train=False)
   embedded = model.InputEmbedding().apply(
       {"params": v["params"]["backbone"]["input_embedding"],
@@ -359,11 +364,12 @@ def test_head_structure_and_xavier_init(variables):
 
 def test_one_frame_and_batch_of_one_rules(variables):
   x = batch(7, b=2)
-  one = run(variables["pretext"], x[0], TINY)["logits"]
+  one = run(variables["pretext"], x[0], SHALLOW)["logits"]
   assert one.shape == (24,)
-  np.testing.assert_allclose(one, run(variables["pretext"], x, TINY)["logits"][0], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(one, run(variables["pretext"], x, SHALLOW)["logits"][0], rtol=1e-5,
+                             atol=1e-5)
   with pytest.raises(ValueError, match="batch of 2 or more"):
-    model.apply(variables["pretext"], x[:1], model_config=TINY, train=True,
+    model.apply(variables["pretext"], x[:1], model_config=SHALLOW, train=True,
                 rngs={"dropout": jax.random.key(0)})
   with pytest.raises(ValueError, match="ModelConfig.attention"):
     TINY.replace(attention="cudnn")  # needs fp16/bf16

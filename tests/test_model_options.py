@@ -13,6 +13,9 @@ from slicetr_jax import losses, model
 from slicetr_jax.model import layers
 
 TINY = model.get_preset("tiny")
+# The options act block by block: one (transformer, MLP) pair has every block of the network,
+# in programs that compile in about half the time of the preset's three pairs.
+SHALLOW = TINY.replace(num_pairs=1)
 
 
 def _reference_bn_relu(x, scale, bias, eps=1e-5):
@@ -72,7 +75,7 @@ X = jax.random.normal(jax.random.key(7), (4, 36, 64, 3)) * 10.0
 
 @functools.lru_cache(maxsize=None)
 def _variables():
-  return model.init(TINY, jax.random.key(0))
+  return model.init(SHALLOW, jax.random.key(0))
 
 
 @functools.lru_cache(maxsize=None)
@@ -96,13 +99,14 @@ def _loss_and_grads(model_config):
                                      dict(remat="blocks")])
 def test_options_keep_variables_loss_and_gradients(changes):
   """The same variable tree (checkpoints load either way), the same loss, and the same
-  gradients up to float32 rounding. (At initialization the 24 residual blocks amplify
-  rounding: perturbing the parameters by 1e-6 moves the gradient as much, a cosine of 0.998.)"""
-  other = TINY.replace(**changes)
+  gradients up to float32 rounding. (At initialization the residual blocks amplify
+  rounding: on the 3-pair preset, perturbing the parameters by 1e-6 moves the gradient as much,
+  a cosine of 0.998.)"""
+  other = SHALLOW.replace(**changes)
   tree = lambda c: jax.tree_util.tree_structure(
       jax.eval_shape(functools.partial(model.init, c), jax.random.key(0)))
-  assert tree(other) == tree(TINY)
-  loss, grads = _loss_and_grads(TINY)
+  assert tree(other) == tree(SHALLOW)
+  loss, grads = _loss_and_grads(SHALLOW)
   loss_other, grads_other = _loss_and_grads(other)
   np.testing.assert_allclose(loss_other, loss, rtol=1e-3)
   cosine = float(grads @ grads_other / (jnp.linalg.norm(grads) * jnp.linalg.norm(grads_other)))
@@ -111,20 +115,54 @@ def test_options_keep_variables_loss_and_gradients(changes):
 
 def test_remat_saves_fewer_residuals():
   """The backward pass keeps fewer bytes of activations with remat: the residuals that
-  ``jax.vjp`` holds (the leaves of its backward function), counted abstractly."""
-  v = _variables()
+  ``jax.vjp`` holds (the leaves of its backward function), counted abstractly, on the preset's
+  3 pairs (one pair's would be outweighed by the input embedding and the head)."""
+  v = model.abstract_variables(TINY)
 
   def residual_bytes(model_config):
-    def backward(params):
+    def backward(params, stats):
       return jax.vjp(lambda p: model.apply(
-          {"params": p, "batch_stats": v["batch_stats"]}, X, model_config=model_config,
+          {"params": p, "batch_stats": stats}, X, model_config=model_config,
           train=True, rngs={"dropout": jax.random.key(0)})[0]["logits"], params)[1]
-    leaves = jax.tree_util.tree_leaves(jax.eval_shape(backward, v["params"]))
+    leaves = jax.tree_util.tree_leaves(jax.eval_shape(backward, v["params"], v["batch_stats"]))
     return sum(np.prod(leaf.shape) * leaf.dtype.itemsize for leaf in leaves)
 
   plain = residual_bytes(TINY)
   assert residual_bytes(TINY.replace(remat="blocks")) < 0.6 * plain
   assert residual_bytes(TINY.replace(remat="dots")) < 0.9 * plain
+
+
+# --- the depth of the local feature block ------------------------------------------------------
+
+def test_num_pairs_sets_the_depth_and_reaches_the_network_from_the_config():
+  """--config.num_pairs=N: N (transformer, MLP) pairs, every other variable as with 3; a config
+  saved before the field ran 3; PointLoc, which has no pairs, refuses another value."""
+  import pathlib
+  from slicetr_jax import tasks
+  from slicetr_jax.training import recipe
+
+  def paths(config):
+    return {jax.tree_util.keystr(p): leaf.shape for p, leaf in
+            jax.tree_util.tree_flatten_with_path(model.abstract_variables(config))[0]}
+  one, three = paths(SHALLOW), paths(TINY)
+  later = {p for p in three if any(f"['local_features']['{n}{i}']" in p
+                                   for n in ("transformer", "mlp") for i in (2, 3))}
+  assert later and one == {p: s for p, s in three.items() if p not in later}
+
+  configs = pathlib.Path(__file__).resolve().parents[1] / "configs"
+  c = recipe.load("pretext:tiny", configs)
+  assert tasks.get("pretext").model_config(c).num_pairs == 3
+  c.num_pairs = 2
+  assert tasks.get("pretext").model_config(c).num_pairs == 2
+  del c["num_pairs"]
+  assert tasks.get("pretext").model_config(c).num_pairs == 3
+  with pytest.raises(ValueError, match="ModelConfig.num_pairs: expected a positive integer"):
+    TINY.replace(num_pairs=0)
+  p = recipe.load("pointloc:tiny", configs)
+  tasks.get("pointloc").model_config(p)
+  p.num_pairs = 1
+  with pytest.raises(ValueError, match="num_pairs=1: PointLoc has no local feature block"):
+    tasks.get("pointloc").model_config(p)
 
 
 # --- the interpretations (docs/results.md): options of the recipe, reaching the network --------
@@ -145,7 +183,7 @@ def test_interpretation_options_reach_the_network_and_the_loss():
   old = tasks.get("localize").model_config(c)
   assert (old.input_channels, old.input_scale, old.rotation_norm) == ("xyz", 1.0, "layernorm")
 
-  pose = TINY.replace(head="pose", rotation_loss="vector_cosine")
+  pose = SHALLOW.replace(head="pose", rotation_loss="vector_cosine")
   x = jax.random.normal(jax.random.key(0), (2, 36, 64, 3)) * 10
   v = model.init(pose, jax.random.key(1))
   unit = model.apply(v, x, model_config=pose.replace(rotation_norm="l2"))["pose"][:, 3:]

@@ -14,7 +14,7 @@ from slicetr_jax import losses, model, tasks
 from slicetr_jax.evaluation import runner
 from slicetr_jax.model import pointloc, summary
 from slicetr_jax.training import checkpoint
-from train_runs import metrics, train
+from train_runs import FAST, metrics, train
 
 TINY = pointloc.get_preset("tiny")
 # Compiled once each: op by op, every shape of the loops and gathers would compile on its own.
@@ -171,7 +171,7 @@ def test_invalid_configs_name_the_field(changes, field):
 def test_pointloc_trains_and_evaluates_with_the_localize_reports(tfds_dir, tmp_path):
   task = tasks.get("pointloc")
   assert task.predicts_poses and isinstance(task, tasks.Localize)
-  summary_ = train("pointloc:tiny", tfds_dir, tmp_path, num_steps=10)
+  summary_ = train("pointloc:tiny", tfds_dir, tmp_path, FAST, num_steps=10)  # FAST: no pairs
   last = metrics(tmp_path)[-1]
   assert last["step"] == 10 and np.isfinite(last["loss"]) and np.isfinite(last["grad_norm"])
   assert last["eval_translation_error_m"] > 0 and 0 <= last["eval_rotation_error_deg"] <= 180

@@ -314,12 +314,12 @@ def test_train_resumes_from_the_newest_good_step_and_drops_the_later_log_rows(tf
   keeps the log rows up to 5. Its budget is 5 steps, so it trains none (nothing to compile),
   and the state is zeros of the model's shapes (no initializer to run)."""
   from train_runs import config, metrics
-  from slicetr_jax import model
+  from slicetr_jax import tasks
   from slicetr_jax.data import datasets
   from slicetr_jax.training import loop, mesh as mesh_lib, optim, recipe, state as state_lib
 
   c = config("pretext:tiny", tfds_dir, num_steps=5, tensorboard=False)
-  abstract, _ = state_lib.state_shardings(model.get_preset("tiny", head="classification"),
+  abstract, _ = state_lib.state_shardings(tasks.get("pretext").model_config(c),
                                           optim.make_optimizer(c.optimizer, 1),
                                           mesh_lib.make_mesh())
   zeros = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), abstract)
@@ -504,6 +504,7 @@ def localize_run(tfds_dir, tmp_path_factory):
   root = tmp_path_factory.mktemp("localize")
   c = recipe.load("localize:tiny", ROOT / "configs")
   c.data_dir = str(tfds_dir)
+  c.num_pairs = 1  # one (transformer, MLP) pair: eval.py's programs compile faster
   random_checkpoint(root / "run", c, step=7, translation_mean=stats.mean,
                     translation_std=stats.std)
   test = datasets.open_split(town, "test")

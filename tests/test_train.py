@@ -27,8 +27,9 @@ from slicetr_jax.training import (checkpoint, interrupts, loop, mesh as mesh_lib
 CONFIGS_DIR = ROOT / "configs"
 
 
-def restore_params(workdir, task="pretext"):
-  config_ = model.get_preset("tiny", head="pose" if task == "localize" else "classification")
+def restore_params(workdir, task="pretext", num_pairs=3):
+  config_ = model.get_preset("tiny", head="pose" if task == "localize" else "classification",
+                             num_pairs=num_pairs)
   tx = optim.make_optimizer(recipe.base(task, "tiny").optimizer, steps_per_epoch=1)
   abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
   mngr = checkpoint.manager(workdir)
@@ -275,17 +276,18 @@ def test_a_run_of_another_task_in_the_workdir_is_refused(tfds_dir, straight, tmp
     loop.build(config("localize:tiny", tfds_dir), tmp_path)
 
 
-def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, straight, tmp_path):
-  """Resume the 20-step run with an absurd learning rate: the parameters overflow, the loss
-  turns non-finite, and the run stops naming the step, without saving over step 20."""
+def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, tmp_path):
+  """An absurd learning rate, a checkpoint every step: step 1's loss is finite and its update
+  overflows the parameters, step 2's loss is non-finite, and the run stops naming step 2,
+  without saving it over step 1. (A SHALLOW run: the learning rate is a constant of the step,
+  which compiles for it alone.)"""
   workdir = tmp_path / "run"
-  shutil.copytree(straight[0], workdir)
-  with pytest.raises(interrupts.Diverged, match="non-finite.*at step 2") as e:
-    train("pretext:tiny", tfds_dir, workdir, QUICKSTART_RUN, num_steps=40,
+  with pytest.raises(interrupts.Diverged, match=r"non-finite.*at step 2\b") as e:
+    train("pretext:tiny", tfds_dir, workdir, num_steps=10, checkpoint_every=1,
           **{"optimizer.learning_rate": 1e38})
-  assert "last good checkpoint is step 20" in str(e.value)
-  assert steps_saved(workdir) == [10, 20]
-  restored = restore_params(workdir)
+  assert "last good checkpoint is step 1" in str(e.value)
+  assert steps_saved(workdir) == [1]
+  restored = restore_params(workdir, num_pairs=1)
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(restored.params))
 
 
@@ -303,9 +305,10 @@ def _wait_for(predicate, proc, timeout=300):
 def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds_dir,
                                                                             compilation_cache,
                                                                             tmp_path):
-  # The recipe's own settings, as the `straight` run's: its compiled train step is in the cache.
+  # The recipe's own settings on one (transformer, MLP) pair (train_runs.SHALLOW): the first
+  # process compiles its steps, the second loads them from the persistent cache.
   flags = ["--config.num_steps=400", "--config.checkpoint_every=5", "--config.eval_every=1000",
-           "--config.fused_bn=false"]
+           "--config.num_pairs=1"]
   env = process_env(compilation_cache)
   proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -6,15 +6,16 @@ import pytest
 
 from checkpoints import make_checkpoint
 from slicetr_jax.data import datasets, pipeline
-from slicetr_jax.training import checkpoint, loop, monitor, recipe
-from train_runs import ROOT, config, metrics, train
+from slicetr_jax.training import checkpoint, loop, monitor
+from train_runs import config, metrics, train
 
 
 @pytest.fixture(scope="module")
-def pretext_run(tmp_path_factory):
-  """An (untrained) pretext checkpoint to fine-tune from: init_from only needs its layout."""
+def pretext_run(tfds_dir, tmp_path_factory):
+  """An (untrained) pretext checkpoint to fine-tune from: init_from only needs its layout, the
+  SHALLOW runs' one pair."""
   workdir = tmp_path_factory.mktemp("pretext")
-  make_checkpoint(workdir, recipe.load("pretext:tiny", ROOT / "configs"))
+  make_checkpoint(workdir, config("pretext:tiny", tfds_dir))
   return workdir
 
 

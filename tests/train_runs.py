@@ -13,10 +13,14 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # sort=xla: a step without host callbacks, so the compilation cache can keep it.
 FAST = {"slicing.sort": "xla", "max_points": 2048, "batch_size": 16, "eval_batch_size": 16,
         "eval_batches": 1, "log_every": 5, "eval_every": 10, "checkpoint_every": 10}
+# FAST on a Slice Transformer of one (transformer, MLP) pair instead of three: every block of
+# the network, in a program that traces and compiles in about half the time. The tests of the
+# loop's mechanics run it; the quickstart's tests and the learning test keep the recipe's 3.
+SHALLOW = {**FAST, "num_pairs": 1}
 
 
-def config(name: str, data_dir, settings=FAST, **overrides):
-  """The recipe ``name`` with ``settings`` (the FAST ones unless given), ``data_dir`` and
+def config(name: str, data_dir, settings=SHALLOW, **overrides):
+  """The recipe ``name`` with ``settings`` (the SHALLOW ones unless given), ``data_dir`` and
   ``overrides`` (dotted keys as ``a__b`` or in a dict passed as ``**{"a.b": v}``)."""
   c = recipe.load(name, ROOT / "configs")
   for key, value in {**settings, "data_dir": str(data_dir), **overrides}.items():
@@ -28,12 +32,12 @@ def config(name: str, data_dir, settings=FAST, **overrides):
   return c
 
 
-def train(name: str, data_dir, workdir, settings=FAST, **overrides) -> dict:
-  """``train_and_evaluate`` of the recipe ``name`` (FAST settings unless given) in ``workdir``."""
+def train(name: str, data_dir, workdir, settings=SHALLOW, **overrides) -> dict:
+  """``train_and_evaluate`` of the recipe ``name`` (SHALLOW settings unless given) in ``workdir``."""
   return loop.train_and_evaluate(config(name, data_dir, settings, **overrides), workdir)
 
 
-def command(data_dir, name, workdir, *flags, settings=FAST):
+def command(data_dir, name, workdir, *flags, settings=SHALLOW):
   fast = [f"--config.{k}={v}" for k, v in settings.items()]
   return [sys.executable, str(ROOT / "train.py"), f"--config={name}", f"--workdir={workdir}",
           f"--config.data_dir={data_dir}", *fast, *flags]

@@ -83,7 +83,8 @@ def rematerialized(module: type[nn.Module], remat: str | None) -> type[nn.Module
 
 
 class LocalFeatureBlock(nn.Module):
-  """Three (Slice Transformer, MLP) pairs with skips: h = h + MLP_p(ST_p(h)). (B, S, D) -> (B, S, D)."""
+  """``num_pairs`` (Slice Transformer, MLP) pairs with skips: h = h + MLP_p(ST_p(h)).
+  (B, S, D) -> (B, S, D)."""
 
   num_heads: int
   num_pairs: int = 3
@@ -104,7 +105,8 @@ class LocalFeatureBlock(nn.Module):
 
 
 class Backbone(nn.Module):
-  """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB.
+  """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB of
+  ``num_pairs`` pairs.
 
   The residual stream stays float32 whatever the compute dtype: 24 residual additions in
   bfloat16 would round away most of each block's contribution.
@@ -115,11 +117,12 @@ class Backbone(nn.Module):
   attention: str | None = None
   remat: str | None = None
   fused_bn: bool = True
+  num_pairs: int = 3
 
   @nn.compact
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
     x = InputEmbedding(self.dtype, self.fused_bn, name="input_embedding")(slices, train)
     x = SlicePositionalEmbedding(name="positional_embedding")(x.astype(jnp.float32))
-    return LocalFeatureBlock(self.num_heads, dtype=self.dtype, attention=self.attention,
+    return LocalFeatureBlock(self.num_heads, self.num_pairs, dtype=self.dtype, attention=self.attention,
                              remat=self.remat, fused_bn=self.fused_bn,
                              name="local_features")(x, train)

@@ -30,6 +30,8 @@ class ModelConfig:
     num_slices: S, tokens per frame. Divisible by 4 (the pretext quadrants).
     points_per_slice: D, the token width (also the points per slice).
     num_heads: attention heads; D must be divisible by it.
+    num_pairs: (Slice Transformer, MLP) pairs of the local feature block; the paper's 3
+      ("empirically selected"). Fewer make a shallower network of the same blocks.
     head: 'classification' (num_classes logits: the pretext task's 24 permutations, or object
       classes) or 'pose' (the 6DoF pose and the pose loss's learnable weights). Which task uses
       which head is the task's choice (``slicetr_jax.tasks``).
@@ -61,6 +63,7 @@ class ModelConfig:
   num_slices: int = 36
   points_per_slice: int = 2048
   num_heads: int = 16
+  num_pairs: int = 3
   head: str = "classification"
   num_classes: int = NUM_PRETEXT_CLASSES
   dropout_rate: float = 0.5
@@ -79,7 +82,7 @@ class ModelConfig:
     def fail(field, expected):
       raise ValueError(f"ModelConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
 
-    for field in ("num_slices", "points_per_slice", "num_heads", "num_classes"):
+    for field in ("num_slices", "points_per_slice", "num_heads", "num_pairs", "num_classes"):
       value = getattr(self, field)
       if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
         fail(field, "a positive integer")

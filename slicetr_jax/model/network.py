@@ -48,7 +48,7 @@ class SliceTransformerNet(nn.Module):
     if (c.input_channels, c.input_scale) != ("xyz", 1.0):
       slices = input_channels(slices, c.input_channels, c.input_scale)
     features = Backbone(c.num_heads, c.compute_dtype, c.attention, c.remat, c.fused_bn,
-                        name="backbone")(slices, train)
+                        c.num_pairs, name="backbone")(slices, train)
     if c.head == "pose":
       pose = LocalizationHead(c.compute_dtype, c.rotation_norm,
                               name="localization_head")(features)
