@@ -43,9 +43,15 @@ def command(data_dir, name, workdir, *flags, settings=SHALLOW):
           f"--config.data_dir={data_dir}", *fast, *flags]
 
 
+def cache_env(cache_dir) -> dict[str, str]:
+  """The environment variables that give a subprocess the session's persistent cache
+  (tests/conftest.py: every program, however quick to compile)."""
+  return {"JAX_COMPILATION_CACHE_DIR": str(cache_dir),
+          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+
+
 def process_env(cache_dir):
-  return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+  return dict(os.environ, PYTHONPATH=str(ROOT), **cache_env(cache_dir))
 
 
 def metrics(workdir):
