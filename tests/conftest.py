@@ -1,8 +1,8 @@
 """Shared fixtures. Real data comes from ``$SLICETR_DATA_DIR`` (default ``<checkout>/../shared/data``).
 
 The built-in datasets are built once per test session into a folder every xdist worker shares
-(under a file lock), and every compilation goes to a persistent cache there, so the training
-runs of several files and processes compile each program once.
+(under a file lock), and large compilations go to a persistent cache there, so the training
+runs of several files compile each step once.
 """
 
 import contextlib
@@ -45,12 +45,9 @@ def shared_dir(tmp_path_factory, worker_id) -> pathlib.Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def compilation_cache(shared_dir):
-  """Every compiled program is kept on disk for the whole session (``CACHE_ENV`` gives the
-  subprocesses the same cache). Small programs too: a process that loads the tiny pose
-  model's ~30 initializer draws instead of compiling them initializes in 2.0 s, not 7.9 s
-  (docs/performance.md)."""
+  """Programs that take over a second to compile are kept on disk for the whole session."""
   jax.config.update("jax_compilation_cache_dir", str(shared_dir / "jax_cache"))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
   from jax.experimental.compilation_cache import compilation_cache as cc
   cc.reset_cache()  # in case something compiled before the cache was set
   return shared_dir / "jax_cache"

@@ -11,7 +11,6 @@ import pytest
 import data_paths  # tests/ helper: where the KITTI fixtures live
 from checkpoints import make_checkpoint  # tests/ helper: an untrained train.py checkpoint
 from slicetr_jax.training import recipe
-from train_runs import cache_env  # tests/ helper: the session's persistent cache
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "notebooks" / "quickstart.ipynb"
@@ -25,7 +24,7 @@ def _text(output) -> str:
   return output.get("data", {}).get("text/plain", "")
 
 
-def test_quickstart_notebook_runs(tmp_path, monkeypatch, compilation_cache):
+def test_quickstart_notebook_runs(tmp_path, monkeypatch):
   if not data_paths.kitti_fixture_scans():
     pytest.skip(f"KITTI fixture scans not found under {data_paths.data_dir()} "
                 f"(set {data_paths.ENV_VAR})")
@@ -34,8 +33,6 @@ def test_quickstart_notebook_runs(tmp_path, monkeypatch, compilation_cache):
   make_checkpoint(workdir, recipe.load("pretext:tiny", ROOT / "configs"))
   monkeypatch.setenv("SLICETR_WORKDIR", str(workdir))
   monkeypatch.setenv("SLICETR_RECIPE", "pretext:tiny")
-  for name, value in cache_env(compilation_cache).items():  # the kernel's programs
-    monkeypatch.setenv(name, value)
   monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
       [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
 

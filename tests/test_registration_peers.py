@@ -11,8 +11,6 @@ import sys
 import numpy as np
 import pytest
 
-from train_runs import cache_env
-
 pytest.importorskip("small_gicp")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -108,7 +106,8 @@ def test_kitti_every_start_agrees_with_small_gicp(kitti_case):
 
 
 def test_bench_quick_prints_the_table(tfds_dir, compilation_cache):
-  env = dict(os.environ, **cache_env(compilation_cache))
+  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
   run = subprocess.run([sys.executable, str(BENCH), "--quick", "--data-dir", str(tfds_dir)],
                        capture_output=True, text=True, timeout=180, cwd=ROOT, env=env)
   assert run.returncode == 0, run.stderr[-3000:]

@@ -33,7 +33,8 @@ def config(name: str, data_dir, settings=SHALLOW, **overrides):
 
 
 def train(name: str, data_dir, workdir, settings=SHALLOW, **overrides) -> dict:
-  """``train_and_evaluate`` of the recipe ``name`` (SHALLOW settings unless given) in ``workdir``."""
+  """``train_and_evaluate`` of the recipe ``name`` (SHALLOW settings unless given) in
+  ``workdir``."""
   return loop.train_and_evaluate(config(name, data_dir, settings, **overrides), workdir)
 
 
@@ -43,15 +44,9 @@ def command(data_dir, name, workdir, *flags, settings=SHALLOW):
           f"--config.data_dir={data_dir}", *fast, *flags]
 
 
-def cache_env(cache_dir) -> dict[str, str]:
-  """The environment variables that give a subprocess the session's persistent cache
-  (tests/conftest.py: every program, however quick to compile)."""
-  return {"JAX_COMPILATION_CACHE_DIR": str(cache_dir),
-          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
-
-
 def process_env(cache_dir):
-  return dict(os.environ, PYTHONPATH=str(ROOT), **cache_env(cache_dir))
+  return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
 
 
 def metrics(workdir):

@@ -108,8 +108,8 @@ class Backbone(nn.Module):
   """Slices (B, S, D, 3) to features (B, S, D): embedding, positional embedding, LFB of
   ``num_pairs`` pairs.
 
-  The residual stream stays float32 whatever the compute dtype: 24 residual additions in
-  bfloat16 would round away most of each block's contribution.
+  The residual stream stays float32 whatever the compute dtype: 24 residual additions (3 pairs)
+  in bfloat16 would round away most of each block's contribution.
   """
 
   num_heads: int
@@ -123,6 +123,6 @@ class Backbone(nn.Module):
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
     x = InputEmbedding(self.dtype, self.fused_bn, name="input_embedding")(slices, train)
     x = SlicePositionalEmbedding(name="positional_embedding")(x.astype(jnp.float32))
-    return LocalFeatureBlock(self.num_heads, self.num_pairs, dtype=self.dtype, attention=self.attention,
-                             remat=self.remat, fused_bn=self.fused_bn,
+    return LocalFeatureBlock(self.num_heads, self.num_pairs, dtype=self.dtype,
+                             attention=self.attention, remat=self.remat, fused_bn=self.fused_bn,
                              name="local_features")(x, train)

@@ -62,8 +62,8 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   # compute for activation memory (docs/performance.md); fused_bn False runs flax's BatchNorm
   # then ReLU, the same math in more ops (it rounds as the code before the fused op did).
   c.model = "tiny" if tiny else "paper"
-  # (Slice Transformer, MLP) pairs of the local feature block: the paper's 3. The loop's own
-  # tests run 1, which compiles in about half the time.
+  # (Slice Transformer, MLP) pairs of the local feature block: the paper's 3. One pair is a
+  # shallower network of the same blocks that compiles in about half the time (docs/training.md).
   c.num_pairs = 3
   c.dtype = "float32"
   c.attention = placeholder(str)
