@@ -82,6 +82,11 @@ def _fused_bn(config: ml_collections.ConfigDict) -> bool:
   return bool(config.get("fused_bn", True))
 
 
+def _num_pairs(config: ml_collections.ConfigDict) -> int:
+  """``config.num_pairs``; the paper's depth where a saved config predates the field."""
+  return int(config.get("num_pairs", model_lib.ModelConfig.num_pairs))
+
+
 def _mean_eval(sums: Mapping[str, np.ndarray], batches: int) -> dict[str, float]:
   return {f"eval_{k}": float(v) / batches for k, v in sums.items() if np.ndim(v) == 0}
 
@@ -141,7 +146,7 @@ class Task(abc.ABC):
     # .get: configs saved before these options existed ran their defaults.
     model_config = model_lib.get_preset(
         config.model, dtype=config.dtype, attention=config.attention, remat=config.remat,
-        fused_bn=_fused_bn(config), num_pairs=int(config.get("num_pairs", 3)),
+        fused_bn=_fused_bn(config), num_pairs=_num_pairs(config),
         input_channels=_option(config, "input", "channels", "xyz"),
         input_scale=float(_option(config, "input", "scale", 1.0)),
         **self.model_overrides(config, meta or {}))
@@ -444,9 +449,9 @@ class PointLoc(Localize):
       if config.get(field) is not None:
         raise ValueError(f"{field}={config[field]!r}: PointLoc has no {field} option; leave it "
                          "unset")
-    if config.get("num_pairs", 3) != 3:
+    if _num_pairs(config) != model_lib.ModelConfig.num_pairs:
       raise ValueError(f"num_pairs={config.num_pairs!r}: PointLoc has no local feature block; "
-                       "leave it at 3")
+                       f"leave it at {model_lib.ModelConfig.num_pairs}")
     if (_option(config, "input", "channels", "xyz"), _option(config, "input", "scale", 1.0)) != (
         "xyz", 1.0):
       raise ValueError("input.channels / input.scale: PointLoc reads the raw points in meters; "

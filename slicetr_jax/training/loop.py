@@ -94,9 +94,13 @@ _STEPS_KEPT = 8
 
 def _hashable(tree: Any) -> tuple:
   """A hashable key of a pytree whose leaves are hashable or NumPy values (by their bytes)."""
+  def key(x):
+    if not isinstance(x, (np.ndarray, np.generic)):
+      return x
+    x = np.asarray(x)
+    return x.dtype.str, x.shape, x.tobytes()
   leaves, treedef = jax.tree_util.tree_flatten(tree)
-  return treedef, tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes())
-                        if isinstance(x, (np.ndarray, np.generic)) else x for x in leaves)
+  return treedef, tuple(map(key, leaves))
 
 
 def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig,
