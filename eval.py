@@ -26,11 +26,17 @@ import pathlib
 import sys
 import time
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from slicetr_jax.training import host_memory
 
-from slicetr_jax.evaluation import runner
-from slicetr_jax.training import monitor, recipe
+if __name__ == "__main__":
+  # First, before JAX: glibc reads its tunables only when a process starts.
+  host_memory.reexec_with_huge_pages()
+
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from slicetr_jax.evaluation import runner  # noqa: E402
+from slicetr_jax.training import monitor, recipe  # noqa: E402
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS

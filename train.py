@@ -17,11 +17,17 @@ from __future__ import annotations
 import pathlib
 import sys
 
-from absl import app, flags, logging
-import jax
-from ml_collections import config_flags
+from slicetr_jax.training import host_memory
 
-from slicetr_jax.training import distributed, interrupts, loop, monitor, recipe
+if __name__ == "__main__":
+  # First, before JAX: glibc reads its tunables only when a process starts.
+  host_memory.reexec_with_huge_pages()
+
+from absl import app, flags, logging  # noqa: E402
+import jax  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from slicetr_jax.training import distributed, interrupts, loop, monitor, recipe  # noqa: E402
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS

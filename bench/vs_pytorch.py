@@ -24,7 +24,12 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
   by default (this machine's cores). It starts from the JAX side's initial weights (:func:`load_jax_params`), so both
   train the same network from the same point.
 
-The parameter counts of both sides are printed and must agree. Timing: per round, ``--steps``
+The parameter counts of both sides are printed and must agree. The table also gives each step's
+**floor**: XLA's FLOP count of the JAX step over this machine's float32 matmul peak, the best
+of a jitted ``jnp.dot`` and ``torch.mm`` of (n, n) matrices (n = 2048), measured in the same
+run. No implementation of the same FLOPs on the same cores runs faster than the floor (the
+peak is the one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
+that any faster JAX step could reach without fewer FLOPs. Timing: per round, ``--steps``
 steps of one side and then of the other, the side that goes first alternating between rounds,
 so that a drift of the machine's speed hits both alike; each step is synchronized (JAX's
 ``block_until_ready``, torch's ``.item()``). The table gives the median and the range of the
@@ -324,6 +329,43 @@ def torch_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.nda
 
 # --- the run ---------------------------------------------------------------------------------
 
+PEAK_SIZE = 2048  # the (n, n) matmul of the peak: n = 2048 and 4096 agree within 1% on CPUs
+
+
+def torch_matmul_rate(n: int, reps: int = 5) -> float:
+  """Best FLOP/s of torch.mm of two (n, n) float32 matrices, 2n³ FLOPs each (as
+  ``_measure.matmul_rate`` times XLA's): each timing runs products back to back for ~0.2 s."""
+  g = torch.Generator().manual_seed(n)
+  a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+  torch.mm(a, b)  # warm up the library's kernels and threads
+  start = time.perf_counter()
+  torch.mm(a, b)
+  count = max(1, int(0.2 / max(time.perf_counter() - start, 1e-6)))
+  best = float("inf")
+  for _ in range(reps):
+    start = time.perf_counter()
+    for _ in range(count):
+      torch.mm(a, b)
+    best = min(best, (time.perf_counter() - start) / count)
+  return 2 * n**3 / best
+
+
+def matmul_peaks() -> dict[str, float]:
+  """This machine's float32 matmul FLOP/s in each library, and the better of the two."""
+  rates = {"slicetr_jax": m.matmul_rate(PEAK_SIZE, "float32"), "torch": torch_matmul_rate(PEAK_SIZE)}
+  return {**rates, "peak": max(rates.values())}
+
+
+def with_floor(result: dict[str, Any], peak: float) -> dict[str, Any]:
+  """``result`` plus its floor (XLA's FLOPs at ``peak`` FLOP/s) and the ratio the floor bounds."""
+  flops = result["xla_flops_per_step"]
+  if not flops:
+    return result
+  floor = flops / peak
+  return {**result, "floor_s": floor, "ratio_bound": result["torch"]["median_s"] / floor,
+          "mfu": {k: flops / result[k]["median_s"] / peak for k in ("slicetr_jax", "torch")}}
+
+
 def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   config = model_lib.get_preset(name)
   slices, labels = inputs(config, args.batch)
@@ -363,8 +405,8 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
           "ratio": summary["torch"]["median_s"] / summary["slicetr_jax"]["median_s"]}
 
 
-def table(results: dict[str, dict[str, Any]], args: argparse.Namespace, load_before: float
-          ) -> str:
+def table(results: dict[str, dict[str, Any]], args: argparse.Namespace, load_before: float,
+          peaks: dict[str, float]) -> str:
   load_after, cores = os.getloadavg()[0], os.cpu_count() or 1
   # This run's own threads add about `cores` to the load after it, none to the load before.
   busy = load_before > 0.5 * cores or load_after > 1.5 * cores
@@ -381,13 +423,21 @@ def table(results: dict[str, dict[str, Any]], args: argparse.Namespace, load_bef
       *([f"# BUSY MACHINE (load {load_before:.1f} before, {load_after:.1f} after, on {cores} "
          "cores): torch's OpenMP threads suffer more from contention than XLA's, so the ratio "
          "is inflated"] if busy else []),
+      f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}, best of 5): slicetr_jax (XLA) "
+      f"{peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} GFLOP/s. Floor: XLA's "
+      "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
+      "of these FLOPs could reach; MFU: each side's FLOP/s over that peak",
       "",
-      "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) |",
-      "| --- | ---: | ---: | ---: | ---: |",
+      "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
+      "MFU jax / torch | floor ms | ratio bound |",
+      "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   for name, r in results.items():
+    floor = ((f"{r['xla_flops_per_step'] / 1e9:.2f} | {r['mfu']['slicetr_jax']:.0%} / "
+              f"{r['mfu']['torch']:.0%} | {r['floor_s'] * 1e3:.1f} | {r['ratio_bound']:.2f}×")
+             if "floor_s" in r else "n/a | n/a | n/a | n/a")
     lines.append(f"| {name} | {r['params']:,} | {cell(r['slicetr_jax'])} | {cell(r['torch'])} | "
-                 f"{r['ratio']:.2f}× |")
+                 f"{r['ratio']:.2f}× | {floor} |")
   return "\n".join(lines)
 
 
@@ -421,13 +471,15 @@ def main(argv: list[str] | None = None) -> int:
   POINTWISE["matmul"] = args.torch_pointwise == "matmul"
   load_before = os.getloadavg()[0]
   results = {name: measure(name, args) for name in presets}
-  text = table(results, args, load_before)
+  peaks = matmul_peaks()  # after the steps, so that the load line before them is the machine's
+  results = {name: with_floor(r, peaks["peak"]) for name, r in results.items()}
+  text = table(results, args, load_before, peaks)
   print(text)
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps(
         {"args": vars(args), "cpu": m.cpu_name(), "cores": os.cpu_count(),
          "versions": {"jax": jax.__version__, "torch": torch.__version__},
-         "presets": results, "table": text}, indent=2))
+         "matmul_peaks": peaks, "presets": results, "table": text}, indent=2))
   return 0
 
 

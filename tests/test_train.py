@@ -21,8 +21,8 @@ import pytest
 from train_runs import ROOT, command, config, metrics, process_env, steps_saved, train
 
 from slicetr_jax import model, tasks
-from slicetr_jax.training import (checkpoint, interrupts, loop, mesh as mesh_lib, monitor, optim,
-                                  recipe, state as state_lib)
+from slicetr_jax.training import (checkpoint, host_memory, interrupts, loop, mesh as mesh_lib,
+                                  monitor, optim, recipe, state as state_lib)
 
 CONFIGS_DIR = ROOT / "configs"
 
@@ -314,6 +314,10 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds
                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   ckpts = tmp_path / "checkpoints"
   _wait_for(lambda: ckpts.is_dir() and any(s >= 10 for s in steps_saved(tmp_path)), proc)
+  # train.py re-executed itself with glibc's huge-page tunable, in the same process (PID).
+  if host_memory.huge_page_environment(env, host_memory.glibc_version(), host_memory.thp_mode()):
+    environ = pathlib.Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0")
+    assert b"GLIBC_TUNABLES=glibc.malloc.hugetlb=1" in environ
   proc.send_signal(signal.SIGKILL)
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
