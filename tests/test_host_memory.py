@@ -78,3 +78,16 @@ def test_reexec_replaces_the_process_with_the_same_argv_and_the_tunable(monkeypa
   monkeypatch.delenv("GLIBC_TUNABLES")
   hm.reexec_with_huge_pages()
   assert len(calls) == 1
+
+
+def test_a_failed_exec_runs_on_without_huge_pages(monkeypatch):
+  def execve(path, argv, env):
+    raise PermissionError(13, "Permission denied")
+
+  monkeypatch.setattr(os, "execve", execve)
+  monkeypatch.setattr(sys, "platform", "linux")
+  monkeypatch.setattr(hm, "glibc_version", lambda: GLIBC)
+  monkeypatch.setattr(hm, "thp_mode", lambda: "madvise")
+  monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+  hm.reexec_with_huge_pages()  # returns: the entry point goes on as it is
+  assert "GLIBC_TUNABLES" not in os.environ

@@ -69,7 +69,7 @@ def reexec_with_huge_pages() -> None:
   """Re-executes this process with :data:`TUNABLE` set, where :func:`huge_page_environment`
   says it helps; returns without doing anything otherwise. Call it first in an entry point's
   ``__main__``, before JAX is imported: the process image is replaced, same PID, same argv."""
-  if not sys.platform.startswith("linux"):
+  if not sys.platform.startswith("linux") or not sys.executable:
     return
   env = huge_page_environment(os.environ, glibc_version(), thp_mode())
   if env is None:
@@ -77,4 +77,7 @@ def reexec_with_huge_pages() -> None:
   argv = list(getattr(sys, "orig_argv", [])) or [sys.executable, *sys.argv]
   sys.stdout.flush()
   sys.stderr.flush()
-  os.execve(sys.executable, [sys.executable, *argv[1:]], env)
+  try:
+    os.execve(sys.executable, [sys.executable, *argv[1:]], env)
+  except OSError:  # an interpreter that cannot be re-executed: run on without huge pages
+    return
