@@ -7,28 +7,14 @@ runs of several files compile each step once.
 
 import contextlib
 import fcntl
-import os
 import pathlib
 
 import jax
 import pytest
 
 from data_paths import ENV_VAR, data_dir
-from slicetr_jax.training import host_memory
 
 KITTI_SCANS = ("000000", "000001", "000005", "000015")
-
-
-def pytest_configure(config):
-  """The xdist workers (and every subprocess) start with glibc's huge-page tunable, as train.py
-  re-executes itself with it (slicetr_jax.training.host_memory): glibc reads it at start-up, so
-  it is set here, in the controller, before the workers are spawned. The tests' own training
-  steps then fault in 2 MB pages, not 4 KB ones: two heavy files ran 1.2x faster
-  (docs/performance.md). A run without xdist keeps its own process as it started."""
-  env = host_memory.huge_page_environment(os.environ, host_memory.glibc_version(),
-                                          host_memory.thp_mode())
-  if env is not None:
-    os.environ["GLIBC_TUNABLES"] = env["GLIBC_TUNABLES"]
 
 
 @pytest.fixture(scope="session")

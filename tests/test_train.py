@@ -310,7 +310,6 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds
   flags = ["--config.num_steps=400", "--config.checkpoint_every=5", "--config.eval_every=1000",
            "--config.num_pairs=1"]
   env = process_env(compilation_cache)
-  env.pop("GLIBC_TUNABLES", None)  # set by conftest for the workers: here train.py sets it
   proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   ckpts = tmp_path / "checkpoints"
