@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slicetr_jax import geometry
+from slicetr_jax import geometry, sort_kernel
 from slicetr_jax.data.real import kitti
 from slicetr_jax.slicing import SliceConfig, slice_frames, sort_keys
 
@@ -76,7 +76,11 @@ def main() -> int:
     rows.append(("NumPy loop (per slice)", mode, 1, seconds))
 
   device_points, device_valid = jax.device_put(points), jax.device_put(valid)
-  for sort in ("auto", "xla"):
+  labels = {"native": "JAX jit, sort=native (the FFI kernel, auto's choice on CPU)",
+            "host": "JAX jit, sort=host (NumPy sort via pure_callback)",
+            "xla": "JAX jit, sort=xla"}
+  sorts = ("native", "host", "xla") if sort_kernel.available() else ("host", "xla")
+  for sort in sorts:
     cfg = dataclasses.replace(config, sort=sort)
     fn = jax.jit(slice_frames, static_argnames="config")
     for mode in ("eval", "train"):
@@ -85,8 +89,7 @@ def main() -> int:
         k = key if mode == "train" else None
         seconds = median_seconds(lambda: jax.block_until_ready(fn(p, v, config=cfg, key=k)),
                                  args.repeats) / batch
-        label = {"auto": "JAX jit, sort=auto (host sort on CPU)", "xla": "JAX jit, sort=xla"}[sort]
-        rows.append((label, mode, batch, seconds))
+        rows.append((labels[sort], mode, batch, seconds))
 
   print(f"# Slicing: {len(frames)} KITTI scans ({', '.join(p.stem for p in scans)}), "
         f"padded to Nmax={args.nmax}, S={config.num_slices}, D={config.points_per_slice}")
@@ -112,6 +115,8 @@ def main() -> int:
       ("sort: packed uint32 (cell, row) keys, lax.sort", jax.jit(lambda k: sort_keys(k, "xla")), (cell_key,)),
       ("sort: packed uint32 keys, NumPy sort via pure_callback", jax.jit(lambda k: sort_keys(k, "host")),
        (cell_key,)),
+      *([("sort: packed uint32 keys, the FFI kernel (sort=native)",
+          jax.jit(lambda k: sort_keys(k, "native")), (cell_key,))] if sort_kernel.available() else []),
       ("azimuth: jnp.arctan2", jax.jit(lambda x, y: jnp.arctan2(y, x)), (x, y)),
       ("azimuth: geometry.azimuth (polynomial)", jax.jit(geometry.azimuth), (x, y)),
   ]

@@ -453,7 +453,7 @@ def main() -> int:
       child_preset(args, args._child)
     return 0
 
-  if args.sort not in ("xla", "auto", "host"):
+  if args.sort not in ("xla", "auto", "host", "native"):
     parser.error(f"--sort: expected xla, auto or host; got {args.sort!r}")
   presets = [p.strip() for p in args.presets.split(",") if p.strip()]
   unknown = sorted(set(presets) - set(PRESET_NAMES))

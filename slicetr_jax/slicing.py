@@ -33,11 +33,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slicetr_jax import geometry
+from slicetr_jax import geometry, sort_kernel
 from slicetr_jax._arrays import check_shape
 
 _KEY_BITS = 32
-_SORTS = ("auto", "xla", "host")
+_SORTS = ("auto", "xla", "host", "native")
 
 
 def _xla_sort(keys: jax.Array) -> jax.Array:
@@ -56,7 +56,36 @@ def sort_keys(keys: jax.Array, how: str = "auto") -> jax.Array:
     return _xla_sort(keys)
   if how == "host":
     return _host_sort(keys)
-  return jax.lax.platform_dependent(keys, cpu=_host_sort, default=_xla_sort)
+  return sort_and_search(keys, jnp.zeros((0,), jnp.uint32), how)[0]
+
+
+def _search(order: jax.Array, bounds: jax.Array) -> jax.Array:
+  return jnp.searchsorted(order, bounds, side="left", method="scan").astype(jnp.int32)
+
+
+def sort_and_search(keys: jax.Array, bounds: jax.Array, how: str = "auto"
+                    ) -> tuple[jax.Array, jax.Array]:
+  """Sorts keys and finds where bounds fall in them; ``how`` as in :attr:`SliceConfig.sort`.
+
+  Args:
+    keys: (N,) uint32.
+    bounds: (M,) uint32, ascending.
+
+  Returns:
+    The (N,) sorted keys and (M,) int32 ``searchsorted(sorted, bounds, side="left")``.
+  """
+  def sort_then_search(sort):
+    def run(keys, bounds):
+      order = sort(keys)
+      return order, _search(order, bounds)
+    return run
+
+  if how == "native":
+    return sort_kernel.sort_and_search(keys, bounds)
+  if how in ("xla", "host"):
+    return sort_then_search(_xla_sort if how == "xla" else _host_sort)(keys, bounds)
+  cpu = sort_kernel.sort_and_search if sort_kernel.available() else sort_then_search(_host_sort)
+  return jax.lax.platform_dependent(keys, bounds, cpu=cpu, default=sort_then_search(_xla_sort))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,9 +104,12 @@ class SliceConfig:
       ``2**(32 - bit_length(S · bins))`` rows (262,144 by default).
     sort: how the one sort runs. ``"xla"``: ``lax.sort`` on the device.
       ``"host"``: NumPy's vectorized sort through ``jax.pure_callback``.
-      ``"auto"`` (default): host on the CPU backend, where XLA's comparator sort
-      is about 10x slower than NumPy's, and XLA elsewhere. The keys are
-      unique, so every choice gives bit-identical slices.
+      ``"native"``: the package's CPU kernel (:mod:`slicetr_jax.sort_kernel`), a
+      counting sort inside the compiled program; CPU only.
+      ``"auto"`` (default): on the CPU backend, where XLA's comparator sort is
+      about 10x slower than NumPy's, native where it was built and host
+      otherwise; XLA elsewhere. The keys are unique, so every choice gives
+      bit-identical slices.
   """
 
   num_slices: int = 36
@@ -219,12 +251,11 @@ def slice_frame(
   packed = (cell.astype(jnp.uint32) << idx_bits) | row
   packed = jnp.where(keep, packed, jnp.uint32(2**_KEY_BITS - 1))
 
-  # 3. One sort; the row index is the low bits of the sorted key.
-  order = sort_keys(packed, config.sort)
-  perm = (order & jnp.uint32((1 << idx_bits) - 1)).astype(jnp.int32)
-  # Start of every stride bin in the sorted order; entry S is the number kept.
+  # 3. One sort; the row index is the low bits of the sorted key. The start of every stride
+  # bin in the sorted order comes with it; entry S is the number kept.
   bounds = jnp.arange(S + 1, dtype=jnp.uint32) * jnp.uint32(bins) << idx_bits
-  starts = jnp.searchsorted(order, bounds, side="left", method="scan").astype(jnp.int32)
+  order, starts = sort_and_search(packed, bounds, config.sort)
+  perm = (order & jnp.uint32((1 << idx_bits) - 1)).astype(jnp.int32)
   n_kept = starts[S]
   per_bin = jnp.diff(starts)
   w = config.slices_per_window

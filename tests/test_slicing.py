@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from slicetr_jax import slicing
+from slicetr_jax import slicing, sort_kernel
 from slicetr_jax.data.real import kitti
 from slicetr_jax.slicing import SliceConfig, input_channels, slice_frame, slice_frames
 
@@ -303,9 +303,10 @@ def test_real_scans(kitti_frames):
 def test_sort_backends_are_bit_identical(kitti_frames):
   frame = kitti_frames[0]
   points, valid = pad(frame, 131072)
+  hows = ("auto", "xla", "host") + (("native",) if sort_kernel.available() else ())
   results = {how: slice_jit(points, valid, config=SliceConfig(sort=how), key=jax.random.key(0))
-             for how in ("auto", "xla", "host")}
-  for how in ("xla", "host"):
+             for how in hows}
+  for how in hows[1:]:
     np.testing.assert_array_equal(results[how][0], results["auto"][0])
     np.testing.assert_array_equal(results[how][1], results["auto"][1])
   with pytest.raises(ValueError, match="SliceConfig.sort"):

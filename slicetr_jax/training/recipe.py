@@ -49,10 +49,10 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.prefetch = 2
 
   # Slicing geometry (slicetr_jax.slicing.SliceConfig); D must equal the model preset's.
-  # sort 'auto' sorts on the host on CPU, with lax.sort elsewhere; 'xla' always lax.sort (a
-  # step without host callbacks, which the persistent compilation cache can keep). Measured
-  # inside the train step on the CPU (docs/performance.md): the host sort pays off for
-  # 131,072-point frames, but costs tiny's 16,384-point step 16%, so tiny uses 'xla'.
+  # sort 'auto' sorts with the package's kernel on CPU (NumPy on the host where it was not
+  # built), with lax.sort elsewhere; 'xla' always lax.sort. Measured inside the train step on
+  # the CPU (docs/performance.md): the kernel pays off for 131,072-point frames; for tiny's
+  # 16,384-point frames it is within noise of 'xla' (+5%), so tiny keeps 'xla'.
   c.slicing = ml_collections.ConfigDict(dict(
       num_slices=36, width=30.0, stride=10.0, max_radius=70.0, min_radius=0.0,
       points_per_slice=64 if tiny else 2048, sort="xla" if tiny else "auto"))
