@@ -11,8 +11,13 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <system_error>
 #include <thread>
 #include <vector>
+
+#ifdef __linux__
+#include <sched.h>
+#endif
 
 #include "xla/ffi/api/ffi.h"
 
@@ -21,6 +26,16 @@ namespace ffi = xla::ffi;
 namespace {
 
 int BitLength(uint64_t x) { return x ? 64 - __builtin_clzll(x) : 0; }
+
+// The cores this process may run on: its affinity mask (taskset, a cluster's cpuset) where
+// the OS has one, not every core of the machine.
+int64_t Cores() {
+#ifdef __linux__
+  cpu_set_t set;
+  if (sched_getaffinity(0, sizeof(set), &set) == 0) return std::max(1, CPU_COUNT(&set));
+#endif
+  return std::max(1u, std::thread::hardware_concurrency());
+}
 
 // One stable counting-sort pass of in[0, n) by bits [shift, shift + bits) into out; bits <= 16.
 void CountingPass(const uint32_t* in, uint32_t* out, int64_t n, int shift, int bits,
@@ -99,19 +114,22 @@ ffi::Error SortAndSearchImpl(ffi::Buffer<ffi::U32> keys, ffi::Buffer<ffi::U32> b
   };
   // Frames are independent: a batch is split over the cores (XLA runs a custom call on one
   // thread, and nothing else of the slicer can run before the sort is done).
-  const int64_t workers =
-      std::min<int64_t>(rows, std::max(1u, std::thread::hardware_concurrency()));
-  if (workers <= 1 || rows * n < (int64_t{1} << 16)) {
-    for (int64_t r = 0; r < rows; ++r) row(r);
-    return ffi::Error::Success();
-  }
+  const int64_t workers = rows * n < (int64_t{1} << 16) ? 1 : std::min<int64_t>(rows, Cores());
   std::vector<std::thread> threads;
   for (int64_t w = 1; w < workers; ++w) {
-    threads.emplace_back([=] {
-      for (int64_t r = w; r < rows; r += workers) row(r);
-    });
+    try {
+      threads.emplace_back([=] {
+        for (int64_t r = w; r < rows; r += workers) row(r);
+      });
+    } catch (const std::system_error&) {  // no thread to be had: the rest on this one
+      break;
+    }
   }
-  for (int64_t r = 0; r < rows; r += workers) row(r);
+  // Rows r with r % workers in [1, started] are the threads'; this thread takes the others.
+  const int64_t started = static_cast<int64_t>(threads.size());
+  for (int64_t r = 0; r < rows; ++r) {
+    if (r % workers == 0 || r % workers > started) row(r);
+  }
   for (std::thread& t : threads) t.join();
   return ffi::Error::Success();
 }
