@@ -105,29 +105,36 @@ def peak_memory(device) -> tuple[int, str]:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "process peak RSS"
 
 
-def matmul_rate(n: int, dtype: str, reps: int = 5) -> float:
-  """Best FLOP/s of a jitted (n, n) @ (n, n) product in ``dtype``, 2n³ FLOPs each.
+def best_seconds_per_call(call: Callable[[], Any], sync: Callable[[Any], Any],
+                          reps: int = 5) -> float:
+  """Best seconds per ``call()`` over ``reps`` timings, after one untimed call.
 
-  Each timing runs enough products back to back to last ~0.2 s, so that dispatch overhead
-  does not hide a fast accelerator's rate.
+  Each timing runs enough calls back to back to last ~0.2 s and synchronizes (``sync``) once
+  after the last, so that dispatch overhead does not hide a fast accelerator's rate.
   """
-  ka, kb = jax.random.split(jax.random.key(n))
-  a = jax.random.normal(ka, (n, n), dtype)
-  b = jax.random.normal(kb, (n, n), dtype)
-  dot = jax.jit(jnp.dot)
-  jax.block_until_ready(dot(a, b))  # compile
+  sync(call())  # compile / warm up
   start = time.perf_counter()
-  jax.block_until_ready(dot(a, b))
+  sync(call())
   repeat = max(1, min(200, int(0.2 / max(time.perf_counter() - start, 1e-6))))
   best = float("inf")
   for _ in range(reps):
     start = time.perf_counter()
     out = None
     for _ in range(repeat):
-      out = dot(a, b)
-    jax.block_until_ready(out)
+      out = call()
+    sync(out)
     best = min(best, (time.perf_counter() - start) / repeat)
-  return 2.0 * n**3 / best
+  return best
+
+
+def matmul_rate(n: int, dtype: str, reps: int = 5) -> float:
+  """Best FLOP/s of a jitted (n, n) @ (n, n) product in ``dtype``, 2n³ FLOPs each
+  (:func:`best_seconds_per_call`)."""
+  ka, kb = jax.random.split(jax.random.key(n))
+  a = jax.random.normal(ka, (n, n), dtype)
+  b = jax.random.normal(kb, (n, n), dtype)
+  dot = jax.jit(jnp.dot)
+  return 2.0 * n**3 / best_seconds_per_call(lambda: dot(a, b), jax.block_until_ready, reps)
 
 
 def is_oom(text: str) -> bool:

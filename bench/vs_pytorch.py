@@ -333,21 +333,11 @@ PEAK_SIZE = 2048  # the (n, n) matmul of the peak: n = 2048 and 4096 agree withi
 
 
 def torch_matmul_rate(n: int, reps: int = 5) -> float:
-  """Best FLOP/s of torch.mm of two (n, n) float32 matrices, 2n³ FLOPs each (as
-  ``_measure.matmul_rate`` times XLA's): each timing runs products back to back for ~0.2 s."""
+  """Best FLOP/s of torch.mm of two (n, n) float32 matrices, 2n³ FLOPs each, timed as
+  ``_measure.matmul_rate`` times XLA's (torch's CPU products return when done)."""
   g = torch.Generator().manual_seed(n)
   a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
-  torch.mm(a, b)  # warm up the library's kernels and threads
-  start = time.perf_counter()
-  torch.mm(a, b)
-  count = max(1, int(0.2 / max(time.perf_counter() - start, 1e-6)))
-  best = float("inf")
-  for _ in range(reps):
-    start = time.perf_counter()
-    for _ in range(count):
-      torch.mm(a, b)
-    best = min(best, (time.perf_counter() - start) / count)
-  return 2 * n**3 / best
+  return 2 * n**3 / m.best_seconds_per_call(lambda: torch.mm(a, b), lambda out: out, reps)
 
 
 def matmul_peaks() -> dict[str, float]:

@@ -52,15 +52,13 @@ def _host_sort(keys: jax.Array) -> jax.Array:
 
 def sort_keys(keys: jax.Array, how: str = "auto") -> jax.Array:
   """Sorts a (N,) uint32 array ascending; ``how`` as in :attr:`SliceConfig.sort`."""
-  if how == "xla":
-    return _xla_sort(keys)
-  if how == "host":
-    return _host_sort(keys)
+  # No bounds: the search is empty, and jit drops it with the unused output.
   return sort_and_search(keys, jnp.zeros((0,), jnp.uint32), how)[0]
 
 
-def _search(order: jax.Array, bounds: jax.Array) -> jax.Array:
-  return jnp.searchsorted(order, bounds, side="left", method="scan").astype(jnp.int32)
+def _sort_then_search(sort, keys: jax.Array, bounds: jax.Array) -> tuple[jax.Array, jax.Array]:
+  order = sort(keys)
+  return order, jnp.searchsorted(order, bounds, side="left", method="scan").astype(jnp.int32)
 
 
 def sort_and_search(keys: jax.Array, bounds: jax.Array, how: str = "auto"
@@ -74,18 +72,13 @@ def sort_and_search(keys: jax.Array, bounds: jax.Array, how: str = "auto"
   Returns:
     The (N,) sorted keys and (M,) int32 ``searchsorted(sorted, bounds, side="left")``.
   """
-  def sort_then_search(sort):
-    def run(keys, bounds):
-      order = sort(keys)
-      return order, _search(order, bounds)
-    return run
-
-  if how == "native":
-    return sort_kernel.sort_and_search(keys, bounds)
-  if how in ("xla", "host"):
-    return sort_then_search(_xla_sort if how == "xla" else _host_sort)(keys, bounds)
-  cpu = sort_kernel.sort_and_search if sort_kernel.available() else sort_then_search(_host_sort)
-  return jax.lax.platform_dependent(keys, bounds, cpu=cpu, default=sort_then_search(_xla_sort))
+  xla = functools.partial(_sort_then_search, _xla_sort)
+  host = functools.partial(_sort_then_search, _host_sort)
+  native = sort_kernel.sort_and_search
+  if how == "auto":
+    cpu = native if sort_kernel.available() else host
+    return jax.lax.platform_dependent(keys, bounds, cpu=cpu, default=xla)
+  return {"xla": xla, "host": host, "native": native}[how](keys, bounds)
 
 
 @dataclasses.dataclass(frozen=True)
