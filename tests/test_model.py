@@ -93,6 +93,32 @@ def test_paper_preset_parameter_count():
   assert 12 * (4 * (2048**2 + 2048) + 2 * 2048) / count > 0.98
 
 
+def test_abstract_variables_trace_once_per_config_and_give_a_new_tree_each_call():
+  config = SHALLOW.replace(num_classes=7)  # a config no other test asks for
+  traced = []
+
+  def listen(event, duration, **kwargs):
+    if event.endswith("jaxpr_trace_duration"):
+      traced.append(kwargs)
+
+  jax.monitoring.register_event_duration_secs_listener(listen)
+  try:
+    first = model.abstract_variables(config)
+    n = len(traced)
+    assert n > 0  # the first call traces the flax init
+    first["params"].clear()  # the caller's tree: the cache must not see this
+    again, boxed = model.abstract_variables(config), model.abstract_variables(config, boxed=True)
+    axes = model.logical_axes(config)
+    assert len(traced) == n  # nothing traced again
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listen)
+  kernel = again["params"]["classification_head"]["fc2"]["kernel"]
+  assert kernel.shape == (512, 7)
+  assert isinstance(boxed["params"]["classification_head"]["fc2"]["kernel"], nn.LogicallyPartitioned)
+  assert nn.unbox(boxed)["params"]["classification_head"]["fc2"]["kernel"] == kernel
+  assert axes["params"]["classification_head"]["fc2"]["kernel"] == jax.sharding.PartitionSpec("hidden", "classes")
+
+
 @pytest.mark.parametrize("name", sorted(model.PRESETS))
 @pytest.mark.parametrize("head", ["classification", "pose"])
 def test_summary_parameters_add_up(name, head):

@@ -16,6 +16,7 @@ shape) (``model/batched_init.py``): flax's own values, compiled in a fraction of
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
 
 import flax.linen as nn
@@ -91,15 +92,25 @@ def sample_input(model_config: NetworkConfig, batch: int = 1) -> jax.ShapeDtypeS
   return network_of(model_config).sample_input(model_config, batch)
 
 
-def abstract_variables(model_config: NetworkConfig) -> Variables:
-  """Shapes and dtypes of the (unboxed) variables, via ``jax.eval_shape``: allocates nothing."""
-  return jax.eval_shape(lambda k: init(model_config, k), jax.random.key(0))
+@functools.lru_cache(maxsize=32)
+def _abstract_boxed(model_config: NetworkConfig) -> Variables:
+  # Tracing a flax init takes about a second (tiny preset); the state's shardings, every
+  # checkpoint read and the summary's counts ask for the same shapes again.
+  return jax.eval_shape(lambda k: init_boxed(model_config, k), jax.random.key(0))
+
+
+def abstract_variables(model_config: NetworkConfig, *, boxed: bool = False) -> Variables:
+  """Shapes and dtypes of the variables (``jax.ShapeDtypeStruct`` leaves), via
+  ``jax.eval_shape``: allocates nothing. Traced once per config and process; each call returns a
+  new tree. ``boxed``: kernels stay in their ``nn.LogicallyPartitioned`` boxes, as
+  :func:`init_boxed` gives them."""
+  tree = _abstract_boxed(model_config)
+  return jax.tree_util.tree_map(lambda x: x, tree) if boxed else nn.unbox(tree)
 
 
 def logical_axes(model_config: NetworkConfig) -> Variables:
   """The variables tree with a ``PartitionSpec`` of logical axis names at every leaf."""
-  boxed = jax.eval_shape(lambda k: init_boxed(model_config, k), jax.random.key(0))
-  return nn.get_partition_spec(boxed)
+  return nn.get_partition_spec(_abstract_boxed(model_config))
 
 
 def param_count(model_config: NetworkConfig, collection: str = "params") -> int:

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from slicetr_jax.model import pointloc
-from slicetr_jax.model.api import NetworkConfig, abstract_variables
+from slicetr_jax.model.api import NetworkConfig, init
 from slicetr_jax.model.backbone import LocalFeatureBlock, SliceTransformer
 from slicetr_jax.model.config import PRESETS, ModelConfig
 from slicetr_jax.model.heads import PoseLossWeights
@@ -89,7 +89,8 @@ def _trace(config: NetworkConfig) -> tuple[list[_Call], Any]:
     return out
 
   with nn.intercept_methods(record):
-    variables = abstract_variables(config)  # traces init afresh (a new function every call)
+    # A trace of its own: model.abstract_variables' cached shapes would record no calls.
+    variables = jax.eval_shape(lambda k: init(config, k), jax.random.key(0))
   return calls, variables["params"]
 
 

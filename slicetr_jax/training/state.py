@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import flax.linen as nn
 import flax.struct
@@ -40,21 +40,18 @@ def _state(variables: Any, opt_state: Any, state_key: jax.Array) -> TrainState:
                     rng=jax.random.key_data(state_key))
 
 
-def _init_fn(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformation
-             ) -> Callable[[jax.Array], TrainState]:
-  def init(key: jax.Array) -> TrainState:
-    init_key, state_key = jax.random.split(key)
-    variables = model_lib.init_boxed(model_config, init_key)
-    return _state(variables, tx.init(variables["params"]), state_key)
-  return init
-
-
 def state_shardings(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformation,
                     mesh: Mesh, rules: mesh_lib.Rules = mesh_lib.DEFAULT_RULES
                     ) -> tuple[TrainState, TrainState]:
   """(abstract state, shardings): shapes from ``jax.eval_shape``, shardings from ``rules``
   (``config.mesh.rules``). The optimizer moments follow their parameters."""
-  boxed = jax.eval_shape(_init_fn(model_config, tx), jax.random.key(0))
+  # The variables' shapes are cached per config (model.abstract_variables); only the
+  # optimizer's state is traced here, on them.
+  def state(variables: Any, key: jax.Array) -> TrainState:
+    return _state(variables, tx.init(variables["params"]), jax.random.split(key)[1])
+
+  boxed = jax.eval_shape(state, model_lib.abstract_variables(model_config, boxed=True),
+                         jax.random.key(0))
   shardings = mesh_lib.tree_shardings(mesh, nn.get_partition_spec(boxed), rules)
   return nn.unbox(boxed), shardings
 
@@ -62,7 +59,7 @@ def state_shardings(model_config: model_lib.NetworkConfig, tx: optax.GradientTra
 def create(model_config: model_lib.NetworkConfig, tx: optax.GradientTransformation,
            shardings: TrainState, key: jax.Array) -> TrainState:
   """A fresh state, created directly in ``shardings`` (from :func:`state_shardings`), with no
-  full copy on one device first: the state of ``_init_fn``, value for value, each variable
+  full copy on one device first: flax's init and ``tx.init`` value for value, each variable
   drawn by a small cached program (``model/batched_init.py``) rather than one large one."""
   init_key, state_key = jax.random.split(key)
   variable_shardings = {"params": shardings.params, "batch_stats": shardings.batch_stats}
