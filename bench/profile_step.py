@@ -129,7 +129,7 @@ def main() -> int:
   parser.add_argument("--task", default="pretext", choices=("pretext", "localize"))
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--steps", type=int, default=5)
-  parser.add_argument("--sort", default="xla", choices=("xla", "auto", "host", "native"))
+  parser.add_argument("--sort", default="xla", choices=ts.SORTS)
   parser.add_argument("--variant", default="base",
                       help="as one entry of bench/train_step.py --variants, e.g. 'remat=block'")
   parser.add_argument("--top", type=int, default=15, help="slowest operations to list")

@@ -75,7 +75,7 @@ import optax  # noqa: E402
 import _measure as m  # noqa: E402
 from slicetr_jax import model as model_lib, tasks  # noqa: E402
 from slicetr_jax.model import summary  # noqa: E402
-from slicetr_jax.slicing import SliceConfig, slice_frames  # noqa: E402
+from slicetr_jax.slicing import SORTS, SliceConfig, slice_frames  # noqa: E402
 from slicetr_jax.training import loop, mesh as mesh_lib, recipe, state as state_lib  # noqa: E402
 
 CONFIGS_DIR = ROOT / "configs"
@@ -430,7 +430,7 @@ def main() -> int:
   parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                       help="the model's compute dtype and the matmul peak's dtype")
   parser.add_argument("--sort", default="xla",
-                      help="slicing sort, xla|auto|host ('auto' is a host callback on the CPU)")
+                      help="slicing sort, one of SliceConfig.sort's: " + "|".join(SORTS))
   parser.add_argument("--variants", default="base",
                       help="';'-separated variants, one row each per preset, in one run: 'base' "
                            "or comma-separated key=value of sort, dtype, donate or any ModelConfig "
@@ -453,8 +453,8 @@ def main() -> int:
       child_preset(args, args._child)
     return 0
 
-  if args.sort not in ("xla", "auto", "host", "native"):
-    parser.error(f"--sort: expected xla, auto or host; got {args.sort!r}")
+  if args.sort not in SORTS:
+    parser.error(f"--sort: expected one of {', '.join(SORTS)}; got {args.sort!r}")
   presets = [p.strip() for p in args.presets.split(",") if p.strip()]
   unknown = sorted(set(presets) - set(PRESET_NAMES))
   if unknown:

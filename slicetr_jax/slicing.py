@@ -37,7 +37,8 @@ from slicetr_jax import geometry, sort_kernel
 from slicetr_jax._arrays import check_shape
 
 _KEY_BITS = 32
-_SORTS = ("auto", "xla", "host", "native")
+# SliceConfig.sort's choices.
+SORTS = ("auto", "xla", "host", "native")
 
 
 def _xla_sort(keys: jax.Array) -> jax.Array:
@@ -139,8 +140,8 @@ class SliceConfig:
       fail("min_radius", ">= 0", self.min_radius)
     if self.max_radius <= self.min_radius:
       fail("max_radius", f"> min_radius = {self.min_radius:g}", self.max_radius)
-    if self.sort not in _SORTS:
-      fail("sort", f"one of {_SORTS}", self.sort)
+    if self.sort not in SORTS:
+      fail("sort", f"one of {SORTS}", self.sort)
     if self.num_azimuth_cells >= 2**_KEY_BITS - 1:
       fail("azimuth_bins_per_stride", "fewer cells in all than fit a 32-bit key",
            self.azimuth_bins_per_stride)

@@ -65,8 +65,3 @@ def sort_and_search(keys: jax.Array, bounds: jax.Array) -> tuple[jax.Array, jax.
       TARGET, (jax.ShapeDtypeStruct(keys.shape, jnp.uint32),
                jax.ShapeDtypeStruct(bounds.shape, jnp.int32)),
       vmap_method="broadcast_all")(keys.astype(jnp.uint32), bounds.astype(jnp.uint32))
-
-
-def sort_u32(keys: jax.Array) -> jax.Array:
-  """Sorts (..., N) uint32 keys ascending along the last axis: :func:`sort_and_search`'s keys."""
-  return sort_and_search(keys, jnp.zeros(keys.shape[:-1] + (0,), jnp.uint32))[0]

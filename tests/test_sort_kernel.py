@@ -76,7 +76,8 @@ class SortAndSearchTest(chex.TestCase):
     want_order, want_positions = expected(keys, np.broadcast_to(bounds, (8, 37)))
     np.testing.assert_array_equal(order, want_order)
     np.testing.assert_array_equal(positions, want_positions)
-    np.testing.assert_array_equal(sort_kernel.sort_u32(jnp.asarray(keys)), want_order)
+    np.testing.assert_array_equal(
+        jax.vmap(lambda k: slicing.sort_keys(k, "native"))(jnp.asarray(keys)), want_order)
 
 
 def test_bounds_must_share_the_keys_leading_axes():
@@ -108,4 +109,4 @@ def test_auto_sorts_on_the_host_where_the_kernel_is_missing(monkeypatch):
   np.testing.assert_array_equal(order, want_order)
   np.testing.assert_array_equal(positions, want_positions)
   with pytest.raises(RuntimeError, match="was not built"):
-    sort_kernel.sort_u32(jnp.asarray(keys))
+    slicing.sort_keys(jnp.asarray(keys), "native")
