@@ -40,10 +40,14 @@ from slicetr_jax.training import monitor, recipe  # noqa: E402
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS
-config_flags.DEFINE_config_file("config", None, "The recipe the run trained with: NAME[:VARIANT] "
-                                "or path/to/file.py[:VARIANT], and its --config.key=value "
-                                "overrides (default: the config saved in the checkpoint).",
-                                lock_config=True)
+config_flags.DEFINE_config_file(
+  "config",
+  None,
+  "The recipe the run trained with: NAME[:VARIANT] "
+  "or path/to/file.py[:VARIANT], and its --config.key=value "
+  "overrides (default: the config saved in the checkpoint).",
+  lock_config=True,
+)
 flags.DEFINE_string("workdir", None, "The run's --workdir.")
 flags.DEFINE_list("split", None, "Splits to evaluate (default: the config's eval_split).")
 flags.DEFINE_integer("step", None, "The checkpoint step (default: the latest).")
@@ -51,13 +55,25 @@ flags.DEFINE_integer("batch_size", None, "Frames per call (default: the config's
 flags.DEFINE_string("out_dir", None, "Where reports go (default: <workdir>/eval).")
 flags.DEFINE_string("scans", None, "Localize the *.bin scans of this folder instead.")
 flags.DEFINE_string("out", None, "With --scans: the CSV to write (default: <scans>/poses.csv).")
-flags.DEFINE_bool("refine", False, "Register the regressed poses against the map and report "
-                  "both (localization runs).")
-flags.DEFINE_enum("bad_input", None, ["strict", "skip"], "With --scans: a truncated or "
-                  "unreadable scan stops the run, naming it ('strict'), or gets a row with its "
-                  "status and no pose ('skip'); default: the config's bad_input.")
-flags.DEFINE_string("map", None, "The map for --refine or --scans (a build_map .npz; default for "
-                    "--refine: built from the dataset's refine.map_split).")
+flags.DEFINE_bool(
+  "refine",
+  False,
+  "Register the regressed poses against the map and report both (localization runs).",
+)
+flags.DEFINE_enum(
+  "bad_input",
+  None,
+  ["strict", "skip"],
+  "With --scans: a truncated or "
+  "unreadable scan stops the run, naming it ('strict'), or gets a row with its "
+  "status and no pose ('skip'); default: the config's bad_input.",
+)
+flags.DEFINE_string(
+  "map",
+  None,
+  "The map for --refine or --scans (a build_map .npz; default for "
+  "--refine: built from the dataset's refine.map_split).",
+)
 flags.mark_flags_as_required(["workdir"])
 
 
@@ -71,13 +87,27 @@ def main(argv: list[str]) -> None:
     raise SystemExit("eval.py: --out and --bad_input go with --scans")
   try:
     if FLAGS.scans:
-      runner.localize_scans(FLAGS.config, FLAGS.workdir, FLAGS.scans, FLAGS.out, step=FLAGS.step,
-                            batch_size=FLAGS.batch_size, map_path=FLAGS.map,
-                            bad_input=FLAGS.bad_input)
+      runner.localize_scans(
+        FLAGS.config,
+        FLAGS.workdir,
+        FLAGS.scans,
+        FLAGS.out,
+        step=FLAGS.step,
+        batch_size=FLAGS.batch_size,
+        map_path=FLAGS.map,
+        bad_input=FLAGS.bad_input,
+      )
     else:
-      runner.evaluate(FLAGS.config, FLAGS.workdir, FLAGS.split, step=FLAGS.step,
-                      batch_size=FLAGS.batch_size, out_dir=FLAGS.out_dir, refine=FLAGS.refine,
-                      map_path=FLAGS.map)
+      runner.evaluate(
+        FLAGS.config,
+        FLAGS.workdir,
+        FLAGS.split,
+        step=FLAGS.step,
+        batch_size=FLAGS.batch_size,
+        out_dir=FLAGS.out_dir,
+        refine=FLAGS.refine,
+        map_path=FLAGS.map,
+      )
   except (ValueError, OSError) as e:  # a mistake in the flags or the files: one line, no traceback
     raise SystemExit(f"eval.py: {e}") from None
   print(f"eval.py: {monitor.duration(time.perf_counter() - started)}", file=sys.stderr)

@@ -13,7 +13,6 @@ from setuptools.command.build_ext import build_ext
 
 
 class BuildWithFfiHeaders(build_ext):
-
   def build_extensions(self):
     import jaxlib  # the build environment's (pyproject.toml's build-system requires)
 
@@ -24,9 +23,15 @@ class BuildWithFfiHeaders(build_ext):
 
 
 setuptools.setup(
-    ext_modules=[setuptools.Extension(
-        "slicetr_jax._sort_kernel", ["slicetr_jax/sort_kernel.cc"], language="c++",
-        extra_compile_args=["-std=c++17", "-O3"],
-        extra_link_args=["-pthread"], optional=True)],
-    cmdclass={"build_ext": BuildWithFfiHeaders},
+  ext_modules=[
+    setuptools.Extension(
+      "slicetr_jax._sort_kernel",
+      ["slicetr_jax/sort_kernel.cc"],
+      language="c++",
+      extra_compile_args=["-std=c++17", "-O3"],
+      extra_link_args=["-pthread"],
+      optional=True,
+    )
+  ],
+  cmdclass={"build_ext": BuildWithFfiHeaders},
 )

@@ -31,8 +31,9 @@ from slicetr_jax.training import distributed, interrupts, loop, monitor, recipe 
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS
-config_flags.DEFINE_config_file("config", None, "Recipe: NAME, NAME:VARIANT or path/to/file.py[:VARIANT].",
-                                lock_config=True)
+config_flags.DEFINE_config_file(
+  "config", None, "Recipe: NAME, NAME:VARIANT or path/to/file.py[:VARIANT].", lock_config=True
+)
 flags.DEFINE_string("workdir", None, "Checkpoints and metrics go here; a run resumes from it.")
 flags.DEFINE_string("coordinator_address", None, "Multi-host: host:port of process 0.")
 flags.DEFINE_integer("num_processes", None, "Multi-host: number of processes.")

@@ -18,9 +18,17 @@ GIB = 2**30
 # Substrings by which an out-of-memory failure shows, whichever layer reports it: XLA's
 # status, Python's MemoryError, C++'s std::bad_alloc (the child then dies of SIGABRT), the
 # CUDA allocator, or mmap/malloc/thread stacks under RLIMIT_AS.
-OOM_MARKERS = ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory", "MemoryError",
-               "bad_alloc", "Cannot allocate memory", "failed to allocate", "Failed to allocate",
-               "pthread_create failed")
+OOM_MARKERS = (
+  "RESOURCE_EXHAUSTED",
+  "Out of memory",
+  "out of memory",
+  "MemoryError",
+  "bad_alloc",
+  "Cannot allocate memory",
+  "failed to allocate",
+  "Failed to allocate",
+  "pthread_create failed",
+)
 
 
 def cpu_name() -> str:
@@ -87,8 +95,12 @@ def planned_bytes(compiled) -> int | None:
     return None
   if m is None:
     return None
-  total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-           - getattr(m, "alias_size_in_bytes", 0))
+  total = (
+    m.argument_size_in_bytes
+    + m.output_size_in_bytes
+    + m.temp_size_in_bytes
+    - getattr(m, "alias_size_in_bytes", 0)
+  )
   return int(total)
 
 
@@ -105,8 +117,9 @@ def peak_memory(device) -> tuple[int, str]:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, "process peak RSS"
 
 
-def best_seconds_per_call(call: Callable[[], Any], sync: Callable[[Any], Any],
-                          reps: int = 5) -> float:
+def best_seconds_per_call(
+  call: Callable[[], Any], sync: Callable[[Any], Any], reps: int = 5
+) -> float:
   """Best seconds per ``call()`` over ``reps`` timings, after one untimed call.
 
   Each timing runs enough calls back to back to last ~0.2 s and synchronizes (``sync``) once
@@ -143,7 +156,7 @@ def is_oom(text: str) -> bool:
 
 def first_line(text: str, limit: int = 160) -> str:
   line = next((l.strip() for l in text.splitlines() if l.strip()), "")
-  return line if len(line) <= limit else line[:limit - 1] + "…"
+  return line if len(line) <= limit else line[: limit - 1] + "…"
 
 
 def last_line(text: str, limit: int = 160) -> str:

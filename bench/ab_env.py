@@ -34,6 +34,7 @@ def child(args: argparse.Namespace) -> None:
   import jax
 
   import train_step as ts
+
   run = ts.build_run(args.preset, batch_size=args.batch)
   step = run.train_step.lower(run.state, run.batch).compile()
   state = run.state
@@ -49,12 +50,19 @@ def child(args: argparse.Namespace) -> None:
     times.append(time.perf_counter() - start)
   after = resource.getrusage(resource.RUSAGE_SELF)
   n = args.steps
-  print("RESULT " + json.dumps({
-      "ms": statistics.median(times) * 1e3,
-      "faults": (after.ru_minflt - before.ru_minflt) / n,
-      "sys_ms": (after.ru_stime - before.ru_stime) / n * 1e3,
-      "user_ms": (after.ru_utime - before.ru_utime) / n * 1e3,
-      "rss_mb": after.ru_maxrss / 1024}), flush=True)
+  print(
+    "RESULT "
+    + json.dumps(
+      {
+        "ms": statistics.median(times) * 1e3,
+        "faults": (after.ru_minflt - before.ru_minflt) / n,
+        "sys_ms": (after.ru_stime - before.ru_stime) / n * 1e3,
+        "user_ms": (after.ru_utime - before.ru_utime) / n * 1e3,
+        "rss_mb": after.ru_maxrss / 1024,
+      }
+    ),
+    flush=True,
+  )
 
 
 def parse_env(variant: str) -> dict[str, str]:
@@ -73,8 +81,11 @@ def parse_env(variant: str) -> dict[str, str]:
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--preset", default="tiny", choices=("tiny", "small", "paper"))
-  parser.add_argument("--env", default="base;GLIBC_TUNABLES=glibc.malloc.hugetlb=1",
-                      help="';'-separated variants, the baseline first")
+  parser.add_argument(
+    "--env",
+    default="base;GLIBC_TUNABLES=glibc.malloc.hugetlb=1",
+    help="';'-separated variants, the baseline first",
+  )
   parser.add_argument("--rounds", type=int, default=4)
   parser.add_argument("--steps", type=int, default=20)
   parser.add_argument("--batch", type=int, default=8)
@@ -88,8 +99,14 @@ def main() -> int:
     parser.error("--env: give a baseline and at least one change")
   envs = [parse_env(v) for v in variants]
   results: list[list[dict]] = [[] for _ in variants]
-  command = [sys.executable, __file__, "--child", f"--preset={args.preset}",
-             f"--steps={args.steps}", f"--batch={args.batch}"]
+  command = [
+    sys.executable,
+    __file__,
+    "--child",
+    f"--preset={args.preset}",
+    f"--steps={args.steps}",
+    f"--batch={args.batch}",
+  ]
   for r in range(args.rounds):
     for i, env in enumerate(envs):
       proc = subprocess.run(command, env={**os.environ, **env}, capture_output=True, text=True)
@@ -97,22 +114,31 @@ def main() -> int:
       if proc.returncode or line is None:
         print(f"variant {variants[i]!r} failed:\n{proc.stderr[-3000:]}", file=sys.stderr)
         return 1
-      results[i].append(json.loads(line[len("RESULT "):]))
-      print(f"[round {r + 1}/{args.rounds}] {variants[i]}: {results[i][-1]['ms']:.1f} ms/step",
-            file=sys.stderr, flush=True)
+      results[i].append(json.loads(line[len("RESULT ") :]))
+      print(
+        f"[round {r + 1}/{args.rounds}] {variants[i]}: {results[i][-1]['ms']:.1f} ms/step",
+        file=sys.stderr,
+        flush=True,
+      )
   median = lambda rows, key: statistics.median(row[key] for row in rows)
   base = median(results[0], "ms")
-  print(f"# {args.preset} train step, batch {args.batch}: {args.rounds} alternated rounds, one "
-        f"fresh process per variant per round, {args.steps} timed steps each; medians over rounds")
+  print(
+    f"# {args.preset} train step, batch {args.batch}: {args.rounds} alternated rounds, one "
+    f"fresh process per variant per round, {args.steps} timed steps each; medians over rounds"
+  )
   print(f"# {time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC; {os.cpu_count()} cores\n")
-  print("| variant | ms/step | per round | speed-up | minor faults/step | sys ms/step | "
-        "user ms/step | peak RSS MB |")
+  print(
+    "| variant | ms/step | per round | speed-up | minor faults/step | sys ms/step | "
+    "user ms/step | peak RSS MB |"
+  )
   print("| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |")
   for variant, rows in zip(variants, results):
     ms, per_round = median(rows, "ms"), ", ".join(f"{row['ms']:.0f}" for row in rows)
-    print(f"| `{variant}` | {ms:.1f} | {per_round} | "
-          f"{base / ms:.2f}× | {median(rows, 'faults'):,.0f} | {median(rows, 'sys_ms'):.1f} | "
-          f"{median(rows, 'user_ms'):.1f} | {median(rows, 'rss_mb'):,.0f} |")
+    print(
+      f"| `{variant}` | {ms:.1f} | {per_round} | "
+      f"{base / ms:.2f}× | {median(rows, 'faults'):,.0f} | {median(rows, 'sys_ms'):.1f} | "
+      f"{median(rows, 'user_ms'):.1f} | {median(rows, 'rss_mb'):,.0f} |"
+    )
   return 0
 
 

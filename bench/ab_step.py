@@ -41,8 +41,9 @@ def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--preset", default="tiny", choices=ts.PRESET_NAMES)
   parser.add_argument("--task", default="pretext", choices=("pretext", "localize"))
-  parser.add_argument("--variants", default="fused_bn=false;base",
-                      help="';'-separated variants, the baseline first")
+  parser.add_argument(
+    "--variants", default="fused_bn=false;base", help="';'-separated variants, the baseline first"
+  )
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--rounds", type=int, default=5)
   parser.add_argument("--steps", type=int, default=4, help="timed steps per variant per round")
@@ -58,13 +59,15 @@ def main() -> int:
   built = []
   for variant in variants:
     settings, overrides = ts.variant_settings(args, variant)
-    run = ts.build_run(args.preset, task=args.task, batch_size=args.batch, overrides=overrides,
-                       **settings)
+    run = ts.build_run(
+      args.preset, task=args.task, batch_size=args.batch, overrides=overrides, **settings
+    )
     start = time.perf_counter()
     compiled = run.train_step.lower(run.state, run.batch).compile()
     compile_s = time.perf_counter() - start
-    flops = ts.model_train_flops(run, run.state) if run.model_config.remat else \
-        m.xla_flops(compiled)
+    flops = (
+      ts.model_train_flops(run, run.state) if run.model_config.remat else m.xla_flops(compiled)
+    )
     box = {"state": run.state}
 
     def one_step(box=box, compiled=compiled, batch=run.batch):
@@ -72,8 +75,17 @@ def main() -> int:
       jax.block_until_ready(metrics)
 
     one_step()  # warm-up
-    built.append(dict(variant=variant, step=one_step, times=[], compile_s=compile_s, flops=flops,
-                      planned=m.planned_bytes(compiled), dtype=settings["dtype"]))
+    built.append(
+      dict(
+        variant=variant,
+        step=one_step,
+        times=[],
+        compile_s=compile_s,
+        flops=flops,
+        planned=m.planned_bytes(compiled),
+        dtype=settings["dtype"],
+      )
+    )
     print(f"[{variant}] compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
 
   for r in range(args.rounds):
@@ -82,26 +94,35 @@ def main() -> int:
         start = time.perf_counter()
         b["step"]()
         b["times"].append(time.perf_counter() - start)
-    print(f"round {r + 1}/{args.rounds}: " + ", ".join(
-        f"{b['variant']} {statistics.median(b['times']) * 1e3:.1f} ms" for b in built),
-        file=sys.stderr, flush=True)
+    print(
+      f"round {r + 1}/{args.rounds}: "
+      + ", ".join(f"{b['variant']} {statistics.median(b['times']) * 1e3:.1f} ms" for b in built),
+      file=sys.stderr,
+      flush=True,
+    )
 
   base = statistics.median(built[0]["times"])
-  print(f"# {args.preset} {args.task} train step, batch {args.batch}, sort={args.sort}: "
-        f"{args.rounds} interleaved rounds × {args.steps} steps per variant; {m.cpu_name()}, "
-        f"{os.cpu_count()} cores (load {os.getloadavg()[0]:.1f} at the end); jax {jax.__version__}")
+  print(
+    f"# {args.preset} {args.task} train step, batch {args.batch}, sort={args.sort}: "
+    f"{args.rounds} interleaved rounds × {args.steps} steps per variant; {m.cpu_name()}, "
+    f"{os.cpu_count()} cores (load {os.getloadavg()[0]:.1f} at the end); jax {jax.__version__}"
+  )
   print("# matmul peak: " + ", ".join(f"{d} {p / 1e9:.1f} GFLOP/s" for d, p in peaks.items()))
-  print("| variant | ms/step (median) | IQR ms | frames/s | speed-up vs first | train MFU | "
-        "XLA plan GiB | compile s |")
+  print(
+    "| variant | ms/step (median) | IQR ms | frames/s | speed-up vs first | train MFU | "
+    "XLA plan GiB | compile s |"
+  )
   print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
   for b in built:
     med = statistics.median(b["times"])
     q1, q3 = np.percentile(b["times"], [25, 75])
     mfu = b["flops"] / med / peaks[b["dtype"]] if b["flops"] else None
     speed = "—" if b is built[0] else f"{base / med - 1:+.1%}"
-    print(f"| {b['variant']} | {med * 1e3:.1f} | {q1 * 1e3:.1f}-{q3 * 1e3:.1f} | "
-          f"{args.batch / med:.1f} | {speed} | {m.fmt(mfu * 100 if mfu else None, '.1f')} % | "
-          f"{m.fmt(b['planned'] / m.GIB if b['planned'] else None, '.2f')} | {b['compile_s']:.1f} |")
+    print(
+      f"| {b['variant']} | {med * 1e3:.1f} | {q1 * 1e3:.1f}-{q3 * 1e3:.1f} | "
+      f"{args.batch / med:.1f} | {speed} | {m.fmt(mfu * 100 if mfu else None, '.1f')} % | "
+      f"{m.fmt(b['planned'] / m.GIB if b['planned'] else None, '.2f')} | {b['compile_s']:.1f} |"
+    )
   return 0
 
 

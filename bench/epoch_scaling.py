@@ -33,13 +33,23 @@ from _measure import cpu_name  # noqa: E402
 
 def epoch(recipe: str, split: str, workdir: pathlib.Path) -> dict[str, float]:
   """Steps and frames/s of one train.py epoch over ``split`` (compilation left out)."""
-  never = 10 ** 9
-  command = [sys.executable, str(ROOT / "train.py"), f"--config={recipe}", f"--workdir={workdir}",
-             f"--config.train_split={split}", "--config.num_epochs=1", "--config.num_steps=0",
-             f"--config.eval_every={never}", f"--config.checkpoint_every={never}",
-             f"--config.log_every={never}", "--config.tensorboard=False"]
-  done = subprocess.run(command, capture_output=True, text=True,
-                        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+  never = 10**9
+  command = [
+    sys.executable,
+    str(ROOT / "train.py"),
+    f"--config={recipe}",
+    f"--workdir={workdir}",
+    f"--config.train_split={split}",
+    "--config.num_epochs=1",
+    "--config.num_steps=0",
+    f"--config.eval_every={never}",
+    f"--config.checkpoint_every={never}",
+    f"--config.log_every={never}",
+    "--config.tensorboard=False",
+  ]
+  done = subprocess.run(
+    command, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT))
+  )
   if done.returncode:
     raise SystemExit(f"epoch_scaling.py: train.py failed on {split}:\n{done.stderr[-2000:]}")
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
@@ -50,12 +60,20 @@ def epoch(recipe: str, split: str, workdir: pathlib.Path) -> dict[str, float]:
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--recipe", default="pretext:tiny")
-  parser.add_argument("--splits", default="train[:25%],train,train+unlabeled+test+test_far",
-                      help="comma-separated splits, TFDS slicing allowed, smallest first")
-  parser.add_argument("--repeats", type=int, default=3,
-                      help="runs per split, interleaved over the splits; the median counts")
+  parser.add_argument(
+    "--splits",
+    default="train[:25%],train,train+unlabeled+test+test_far",
+    help="comma-separated splits, TFDS slicing allowed, smallest first",
+  )
+  parser.add_argument(
+    "--repeats",
+    type=int,
+    default=3,
+    help="runs per split, interleaved over the splits; the median counts",
+  )
   args = parser.parse_args()
   from slicetr_jax.training import recipe as recipe_lib  # after the path
+
   config = recipe_lib.load(args.recipe, ROOT / "configs")
   batch = config.batch_size
 
@@ -69,25 +87,41 @@ def main() -> int:
       steps[split] = result["steps"]
       timed = (result["steps"] - 1) * batch  # the first step compiles and is not timed
       seconds[split].append(timed / result["frames_per_s"])
-      print(f"[{split}] run {r + 1}: {result['steps']} steps, {seconds[split][-1]:.1f} s",
-            file=sys.stderr, flush=True)
+      print(
+        f"[{split}] run {r + 1}: {result['steps']} steps, {seconds[split][-1]:.1f} s",
+        file=sys.stderr,
+        flush=True,
+      )
   rows = []
   for split in splits:
     median = statistics.median(seconds[split])
     timed = (steps[split] - 1) * batch
-    rows.append((split, steps[split], steps[split] * batch, median, median / timed * 1e3,
-                 min(seconds[split]), max(seconds[split])))
+    rows.append(
+      (
+        split,
+        steps[split],
+        steps[split] * batch,
+        median,
+        median / timed * 1e3,
+        min(seconds[split]),
+        max(seconds[split]),
+      )
+    )
 
   per_frame_ref = rows[-1][4]
-  print(f"# {args.recipe} ({config.dataset}): one epoch per split, batch {batch}, Nmax "
-        f"{config.max_points}, slicing sort={config.slicing.sort}; {cpu_name()}, "
-        f"{os.cpu_count()} cores")
+  print(
+    f"# {args.recipe} ({config.dataset}): one epoch per split, batch {batch}, Nmax "
+    f"{config.max_points}, slicing sort={config.slicing.sort}; {cpu_name()}, "
+    f"{os.cpu_count()} cores"
+  )
   print(f"# median of {args.repeats} runs per split, interleaved")
   print("| split | steps | frames | epoch s (after step 1) | range s | ms/frame | vs the largest |")
   print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
   for split, n, frames, median, per_frame, low, high in rows:
-    print(f"| {split} | {n} | {frames} | {median:.1f} | {low:.1f}-{high:.1f} | {per_frame:.2f} | "
-          f"{per_frame / per_frame_ref - 1:+.1%} |")
+    print(
+      f"| {split} | {n} | {frames} | {median:.1f} | {low:.1f}-{high:.1f} | {per_frame:.2f} | "
+      f"{per_frame / per_frame_ref - 1:+.1%} |"
+    )
   return 0
 
 

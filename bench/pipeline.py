@@ -21,12 +21,12 @@ from slicetr_jax.data import datasets, pipeline
 from slicetr_jax.training import mesh as mesh_lib
 
 
-def time_loader(source, batch: int, max_points: int, batches: int, to_device: bool
-                ) -> float:
+def time_loader(source, batch: int, max_points: int, batches: int, to_device: bool) -> float:
   """Mean seconds per batch over ``batches``, after one warm-up batch."""
   sharding = mesh_lib.batch_sharding(mesh_lib.make_mesh())
-  it = iter(pipeline.make_loader(source, pipeline.PipelineConfig(batch_size=batch,
-                                                                 max_points=max_points)))
+  it = iter(
+    pipeline.make_loader(source, pipeline.PipelineConfig(batch_size=batch, max_points=max_points))
+  )
   next(it)
   start = time.perf_counter()
   for _ in range(batches):
@@ -44,15 +44,19 @@ def main() -> None:
   parser.add_argument("--batches", type=int, default=40)
   args = parser.parse_args()
   source = datasets.open_split(datasets.prepare(args.dataset), args.split)
-  print(f"# {args.dataset}:{args.split}, {len(source)} frames, batch {args.batch}; "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-        f"jax {jax.__version__}")
+  print(
+    f"# {args.dataset}:{args.split}, {len(source)} frames, batch {args.batch}; "
+    f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+    f"jax {jax.__version__}"
+  )
   print("| Nmax | to device | ms/batch | frames/s |\n| ---: | --- | ---: | ---: |")
   for max_points in (16384, 131072):
     for to_device in (False, True):
       s = time_loader(source, args.batch, max_points, args.batches, to_device)
-      print(f"| {max_points:,} | {'yes' if to_device else 'no'} | {1e3 * s:.1f} | "
-            f"{args.batch / s:.0f} |")
+      print(
+        f"| {max_points:,} | {'yes' if to_device else 'no'} | {1e3 * s:.1f} | "
+        f"{args.batch / s:.0f} |"
+      )
 
 
 if __name__ == "__main__":

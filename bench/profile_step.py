@@ -54,8 +54,11 @@ def hlo_instructions(hlo_text: str) -> dict[str, tuple[str, str, str]]:
     rest = match.group(3)
     kind = re.search(r"kind=(k\w+)", rest)
     op_name = re.search(r'op_name="([^"]*)"', rest)
-    out[match.group(1)] = (match.group(2), kind.group(1) if kind else "",
-                           op_name.group(1) if op_name else "")
+    out[match.group(1)] = (
+      match.group(2),
+      kind.group(1) if kind else "",
+      op_name.group(1) if op_name else "",
+    )
   return out
 
 
@@ -81,8 +84,9 @@ def kind_of(name: str, opcode: str, fusion_kind: str, op_name: str) -> str:
     return "matmul"
   if opcode == "sort" or "sort" in last:
     return "sort"
-  if opcode in ("copy", "transpose") or name.startswith(("copy", "transpose")) \
-      or last == "transpose":
+  if (
+    opcode in ("copy", "transpose") or name.startswith(("copy", "transpose")) or last == "transpose"
+  ):
     return "copy/transpose"
   if opcode == "reduce" or fusion_kind == "kInput" or "reduce" in last:
     return "reduce"
@@ -130,45 +134,63 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--steps", type=int, default=5)
   parser.add_argument("--sort", default="xla", choices=ts.SORTS)
-  parser.add_argument("--variant", default="base",
-                      help="as one entry of bench/train_step.py --variants, e.g. 'remat=block'")
+  parser.add_argument(
+    "--variant",
+    default="base",
+    help="as one entry of bench/train_step.py --variants, e.g. 'remat=block'",
+  )
   parser.add_argument("--top", type=int, default=15, help="slowest operations to list")
-  parser.add_argument("--phase", default=None, choices=PHASES,
-                      help="list the slowest operations of this phase only")
+  parser.add_argument(
+    "--phase", default=None, choices=PHASES, help="list the slowest operations of this phase only"
+  )
   args = parser.parse_args()
   args.dtype = "float32"
   settings, overrides = ts.variant_settings(args, args.variant)
-  run = ts.build_run(args.preset, task=args.task, batch_size=args.batch, overrides=overrides,
-                     **settings)
+  run = ts.build_run(
+    args.preset, task=args.task, batch_size=args.batch, overrides=overrides, **settings
+  )
   per_op, wall, groups, info = profile(run, args.steps)
   total = sum(per_op.values())
 
-  print(f"# {args.preset}, {args.variant}, sort={args.sort}: {args.task} train step, "
-        f"batch {args.batch}, "
-        f"{args.steps} profiled steps; {m.cpu_name()}; jax {jax.__version__}")
-  print(f"# wall {wall * 1e3:.1f} ms/step; operations {total / 1e6:.1f} ms/step summed over "
-        f"threads ({len(per_op)} distinct operations)\n")
+  print(
+    f"# {args.preset}, {args.variant}, sort={args.sort}: {args.task} train step, "
+    f"batch {args.batch}, "
+    f"{args.steps} profiled steps; {m.cpu_name()}; jax {jax.__version__}"
+  )
+  print(
+    f"# wall {wall * 1e3:.1f} ms/step; operations {total / 1e6:.1f} ms/step summed over "
+    f"threads ({len(per_op)} distinct operations)\n"
+  )
   print("| phase | " + " | ".join(KINDS) + " | total | share |")
   print("| --- |" + " ---: |" * (len(KINDS) + 2))
   for phase in PHASES:
     cells = [groups.get((phase, k), 0.0) for k in KINDS]
-    print(f"| {phase} | " + " | ".join(f"{c / 1e6:.1f}" for c in cells)
-          + f" | {sum(cells) / 1e6:.1f} | {sum(cells) / total:.1%} |")
+    print(
+      f"| {phase} | "
+      + " | ".join(f"{c / 1e6:.1f}" for c in cells)
+      + f" | {sum(cells) / 1e6:.1f} | {sum(cells) / total:.1%} |"
+    )
   cols = [sum(groups.get((p, k), 0.0) for p in PHASES) for k in KINDS]
-  print("| **all** | " + " | ".join(f"{c / 1e6:.1f}" for c in cols)
-        + f" | {total / 1e6:.1f} | 100% |")
+  print(
+    "| **all** | " + " | ".join(f"{c / 1e6:.1f}" for c in cols) + f" | {total / 1e6:.1f} | 100% |"
+  )
   print("| share | " + " | ".join(f"{c / total:.1%}" for c in cols) + " | | |")
   ops = sorted(per_op.items(), key=lambda kv: -kv[1])
   if args.phase:
     ops = [(op, ns) for op, ns in ops if phase_of(info.get(op, ("", "", ""))[2]) == args.phase]
-  print(f"\nms per step, summed over threads.\n\n## The {args.top} slowest operations"
-        + (f" of {args.phase}" if args.phase else "") + "\n")
+  print(
+    f"\nms per step, summed over threads.\n\n## The {args.top} slowest operations"
+    + (f" of {args.phase}" if args.phase else "")
+    + "\n"
+  )
   print("| ms/step | share | operation | kind | JAX op |\n| ---: | ---: | --- | --- | --- |")
-  for op, ns in ops[:args.top]:
+  for op, ns in ops[: args.top]:
     opcode, fusion_kind, op_name = info.get(op, ("", "", ""))
     where = op_name.replace("jit(pretext_train_step)/", "").replace("jit(localize_train_step)/", "")
-    print(f"| {ns / 1e6:.2f} | {ns / total:.1%} | {op} | {kind_of(op, opcode, fusion_kind, op_name)}"
-          f" | {where[-110:]} |")
+    print(
+      f"| {ns / 1e6:.2f} | {ns / total:.1%} | {op} | {kind_of(op, opcode, fusion_kind, op_name)}"
+      f" | {where[-110:]} |"
+    )
   return 0
 
 

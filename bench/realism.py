@@ -41,8 +41,12 @@ def stats(points: np.ndarray, mount_height: float) -> dict:
   counts = np.asarray(slice_frame(points, None, SliceConfig())[1])
   r = np.linalg.norm(points[:, :3], axis=1)
   hist = np.histogram(r, RANGE_BINS)[0] / len(r)
-  return {"points": len(points), "slice": (counts.min(), int(np.median(counts)), counts.max()),
-          "ranges": hist, "ground": ground_share(points, mount_height)}
+  return {
+    "points": len(points),
+    "slice": (counts.min(), int(np.median(counts)), counts.max()),
+    "ranges": hist,
+    "ground": ground_share(points, mount_height),
+  }
 
 
 def main() -> int:
@@ -57,8 +61,9 @@ def main() -> int:
   poses = synthetic.drive(town, seed=1000, num_frames=50, mount_height=synthetic.HDL64.mount_height)
   pose = poses[20]
   clutter = synthetic.sample_dynamic(town, t=2.0, seed=1000, avoid=pose[:2])
-  sim, labels = synthetic.scan(town, pose, synthetic.HDL64, rng=0, dynamic=clutter,
-                               return_labels=True)
+  sim, labels = synthetic.scan(
+    town, pose, synthetic.HDL64, rng=0, dynamic=clutter, return_labels=True
+  )
   columns = {"simulated HDL64": stats(sim, synthetic.HDL64.mount_height)}
   scans = data_paths.kitti_fixture_scans()
   real = kitti.read_velodyne_bin(scans[0]) if scans else None
@@ -69,16 +74,27 @@ def main() -> int:
   print("| quantity | " + " | ".join(names) + " |")
   print("| --- |" + " ---: |" * len(names))
   print("| points per scan | " + " | ".join(f"{c['points']:,}" for c in columns.values()) + " |")
-  print("| points per slice (min / median / max) | "
-        + " | ".join("{} / {} / {}".format(*c["slice"]) for c in columns.values()) + " |")
+  print(
+    "| points per slice (min / median / max) | "
+    + " | ".join("{} / {} / {}".format(*c["slice"]) for c in columns.values())
+    + " |"
+  )
   for i in range(len(RANGE_BINS) - 1):
-    print(f"| range {RANGE_BINS[i]}-{RANGE_BINS[i + 1]} m | "
-          + " | ".join(f"{100 * c['ranges'][i]:.1f} %" for c in columns.values()) + " |")
-  print("| ground returns (z within 0.3 m of the ground under the sensor) | "
-        + " | ".join(f"{100 * c['ground']:.1f} %" for c in columns.values()) + " |")
+    print(
+      f"| range {RANGE_BINS[i]}-{RANGE_BINS[i + 1]} m | "
+      + " | ".join(f"{100 * c['ranges'][i]:.1f} %" for c in columns.values())
+      + " |"
+    )
+  print(
+    "| ground returns (z within 0.3 m of the ground under the sensor) | "
+    + " | ".join(f"{100 * c['ground']:.1f} %" for c in columns.values())
+    + " |"
+  )
   ground_label = np.isin(labels.material, [int(m) for m in synthetic.GROUND_MATERIALS]).mean()
-  print(f"\nsimulated scan, ground by label: {100 * ground_label:.1f} %; dynamic clutter points: "
-        f"{100 * labels.dynamic.mean():.1f} %")
+  print(
+    f"\nsimulated scan, ground by label: {100 * ground_label:.1f} %; dynamic clutter points: "
+    f"{100 * labels.dynamic.mean():.1f} %"
+  )
 
   # Speed of the simulator, on this machine.
   print("\n| sensor | frames/s | points/frame |")
@@ -103,12 +119,22 @@ def main() -> int:
   x_min, y_min, x_max, y_max = town.bounds
   split_x = x_max - spec.far_fraction * (x_max - x_min)
   for s in range(spec.train_sessions):
-    d = synthetic.drive(town, seed=1000 + s, num_frames=spec.frames_per_session,
-                        mount_height=1.73, region=(x_min, y_min, split_x, y_max))
+    d = synthetic.drive(
+      town,
+      seed=1000 + s,
+      num_frames=spec.frames_per_session,
+      mount_height=1.73,
+      region=(x_min, y_min, split_x, y_max),
+    )
     ax.plot(d[:, 0], d[:, 1], c="tab:blue", lw=1.2, label="train / test drives" if s == 0 else None)
   for s in range(spec.far_sessions):
-    d = synthetic.drive(town, seed=2000 + s, num_frames=spec.far_frames, mount_height=1.73,
-                        region=(split_x, y_min, x_max, y_max))
+    d = synthetic.drive(
+      town,
+      seed=2000 + s,
+      num_frames=spec.far_frames,
+      mount_height=1.73,
+      region=(split_x, y_min, x_max, y_max),
+    )
     ax.plot(d[:, 0], d[:, 1], c="tab:red", lw=1.2, label="test_far drives" if s == 0 else None)
   ax.axvline(split_x, c="tab:red", ls="--", lw=0.8)
   ax.set_aspect("equal")
@@ -119,8 +145,9 @@ def main() -> int:
   fig, axes = plt.subplots(1, 2 if real is not None else 1, figsize=(14, 7), squeeze=False)
   for ax, (name, points) in zip(axes[0], [("simulated HDL64", sim), ("KITTI 000000", real)]):
     keep = np.linalg.norm(points[:, :2], axis=1) < 50
-    ax.scatter(points[keep, 0], points[keep, 1], s=0.05, c=points[keep, 2], cmap="viridis",
-               vmin=-2.5, vmax=3)
+    ax.scatter(
+      points[keep, 0], points[keep, 1], s=0.05, c=points[keep, 2], cmap="viridis", vmin=-2.5, vmax=3
+    )
     ax.set_aspect("equal")
     ax.set_title(f"{name}: {len(points):,} points (bird's-eye view, 50 m, colour = z)")
   fig.savefig(out / "scans.png", dpi=110, bbox_inches="tight")

@@ -80,8 +80,10 @@ KITTI_QUERY = 5
 
 # ---- geometry ----
 
-def perturb(pose: np.ndarray, rng: np.random.Generator, max_translation: float,
-            max_yaw: float) -> np.ndarray:
+
+def perturb(
+  pose: np.ndarray, rng: np.random.Generator, max_translation: float, max_yaw: float
+) -> np.ndarray:
   """``pose`` (4, 4) turned about the world's z at the sensor by a yaw uniform in +-max_yaw
   (radians) and moved horizontally by up to max_translation (meters), uniform over the disk."""
   radius = max_translation * math.sqrt(rng.uniform())
@@ -107,11 +109,12 @@ def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 def spread(poses) -> tuple[float, float]:
   """The largest pairwise (cm, deg) difference among poses."""
-  pairs = [pose_error(a, b) for i, a in enumerate(poses) for b in poses[i + 1:]] or [(0.0, 0.0)]
+  pairs = [pose_error(a, b) for i, a in enumerate(poses) for b in poses[i + 1 :]] or [(0.0, 0.0)]
   return max(p[0] for p in pairs), max(p[1] for p in pairs)
 
 
 # ---- Open3D (its wheel links libusb-1.0, which this machine may lack) ----
+
 
 def import_open3d():
   """(open3d module or None, a note). Where ``libusb-1.0.so.0`` is missing, loads the copy the
@@ -123,11 +126,14 @@ def import_open3d():
       return None, f"open3d not importable: {first}"
     try:
       import libusb_package
+
       ctypes.CDLL(str(libusb_package.get_library_path()), mode=ctypes.RTLD_GLOBAL)
       import open3d
     except (ImportError, OSError) as second:
-      return None, (f"open3d not importable: {first}; the libusb-package fallback failed too "
-                    f"({second}); pip install libusb-package")
+      return None, (
+        f"open3d not importable: {first}; the libusb-package fallback failed too "
+        f"({second}); pip install libusb-package"
+      )
     note = "libusb from the libusb-package wheel"
   else:
     note = "system libusb"
@@ -137,6 +143,7 @@ def import_open3d():
 
 # ---- the peers: one object per method, built once from the map ----
 
+
 class SmallGicp:
   """small_gicp GICP, coarse to fine against one KD-tree of the map."""
 
@@ -144,18 +151,28 @@ class SmallGicp:
 
   def __init__(self, map_xyz: np.ndarray, threads: int):
     import small_gicp
+
     self.sg, self.threads = small_gicp, threads
     self.target, self.tree = small_gicp.preprocess_points(
-        np.asarray(map_xyz, np.float64), PEER_VOXEL, num_neighbors=10, num_threads=threads)
+      np.asarray(map_xyz, np.float64), PEER_VOXEL, num_neighbors=10, num_threads=threads
+    )
 
   def register(self, points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, bool]:
-    source, _ = self.sg.preprocess_points(np.asarray(points[:, :3], np.float64), PEER_VOXEL,
-                                          num_neighbors=10, num_threads=self.threads)
+    source, _ = self.sg.preprocess_points(
+      np.asarray(points[:, :3], np.float64), PEER_VOXEL, num_neighbors=10, num_threads=self.threads
+    )
     pose, result = np.asarray(prior, np.float64), None
     for distance in GICP_SCHEDULE:
-      result = self.sg.align(self.target, source, self.tree, init_T_target_source=pose,
-                             registration_type="GICP", max_correspondence_distance=distance,
-                             num_threads=self.threads, max_iterations=STAGE_ITERATIONS)
+      result = self.sg.align(
+        self.target,
+        source,
+        self.tree,
+        init_T_target_source=pose,
+        registration_type="GICP",
+        max_correspondence_distance=distance,
+        num_threads=self.threads,
+        max_iterations=STAGE_ITERATIONS,
+      )
       pose = result.T_target_source
     return np.asarray(pose), bool(result.converged)
 
@@ -174,13 +191,19 @@ class SmallVgicp(SmallGicp):
       self.levels.append((resolution, level))
 
   def register(self, points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, bool]:
-    source, _ = self.sg.preprocess_points(np.asarray(points[:, :3], np.float64), PEER_VOXEL,
-                                          num_neighbors=10, num_threads=self.threads)
+    source, _ = self.sg.preprocess_points(
+      np.asarray(points[:, :3], np.float64), PEER_VOXEL, num_neighbors=10, num_threads=self.threads
+    )
     pose, result = np.asarray(prior, np.float64), None
     for resolution, level in self.levels:
-      result = self.sg.align(level, source, init_T_target_source=pose,
-                             max_correspondence_distance=resolution, num_threads=self.threads,
-                             max_iterations=STAGE_ITERATIONS)
+      result = self.sg.align(
+        level,
+        source,
+        init_T_target_source=pose,
+        max_correspondence_distance=resolution,
+        num_threads=self.threads,
+        max_iterations=STAGE_ITERATIONS,
+      )
       pose = result.T_target_source
     return np.asarray(pose), bool(result.converged)
 
@@ -204,17 +227,20 @@ class Open3dIcp:
       self.targets[voxel] = target
     self.estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     self.criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
-        max_iteration=STAGE_ITERATIONS)
+      max_iteration=STAGE_ITERATIONS
+    )
 
   def register(self, points: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, bool]:
     o3d = self.o3d
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
-        np.asarray(points[:, :3], np.float64)))
+    cloud = o3d.geometry.PointCloud(
+      o3d.utility.Vector3dVector(np.asarray(points[:, :3], np.float64))
+    )
     sources = {voxel: cloud.voxel_down_sample(voxel) for voxel in self.targets}
     pose, result = np.asarray(prior, np.float64), None
     for voxel, distance in O3D_SCHEDULE:
       result = o3d.pipelines.registration.registration_icp(
-          sources[voxel], self.targets[voxel], distance, pose, self.estimation, self.criteria)
+        sources[voxel], self.targets[voxel], distance, pose, self.estimation, self.criteria
+      )
       pose = np.asarray(result.transformation)
     return pose, bool(result.fitness >= 0.3)
 
@@ -240,6 +266,7 @@ class Ours:
   def __init__(self, name, map_points, resolutions, config_kwargs, max_points):
     from slicetr_jax import registration as reg
     from slicetr_jax.evaluation.inference import fit_frames
+
     self.name, self.reg, self.fit_frames = name, reg, fit_frames
     self.vmap = reg.build(map_points, resolutions=resolutions)
     self.config = reg.RegistrationConfig(**config_kwargs)
@@ -247,18 +274,22 @@ class Ours:
 
   def register_batch(self, frames, priors) -> tuple[np.ndarray, np.ndarray, dict]:
     import jax
+
     batch = self.fit_frames(frames, self.max_points)
-    out = self.reg.prepare_and_register(self.vmap, batch["points"], batch["valid"],
-                                        np.asarray(priors, np.float32), self.config)
+    out = self.reg.prepare_and_register(
+      self.vmap, batch["points"], batch["valid"], np.asarray(priors, np.float32), self.config
+    )
     out = jax.device_get(out)
     return np.asarray(out["matrix"], np.float64), np.asarray(out["converged"]), out
 
 
 # ---- synthetic ----
 
+
 def load_synthetic(data_dir, trials, max_translation, max_yaw_deg, seed=0):
   from slicetr_jax.data import datasets
   from slicetr_jax.data.synthetic import synthetic_town
+
   builder = datasets.prepare("synthetic_town/tiny", data_dir)
   source = datasets.open_split(builder, "test")
   world = np.load(pathlib.Path(builder.data_dir) / synthetic_town.MAP_FILE)
@@ -274,18 +305,29 @@ def load_synthetic(data_dir, trials, max_translation, max_yaw_deg, seed=0):
 
 
 def run_synthetic(args, open3d_ok) -> dict:
-  world, frames, truths, priors = load_synthetic(args.data_dir, args.trials,
-                                                 args.max_translation, args.max_yaw_deg)
+  world, frames, truths, priors = load_synthetic(
+    args.data_dir, args.trials, args.max_translation, args.max_yaw_deg
+  )
   max_points = 1 << int(math.ceil(math.log2(max(len(f) for f in frames))))
   ours = [Ours("slicetr_jax (this project)", world, OURS_RESOLUTIONS, OURS_CONFIG, max_points)]
   if not args.quick:
-    ours.append(Ours("slicetr_jax, KITTI settings (0.25 m level, voxel 0.25, N=4096)", world,
-                     KITTI_RESOLUTIONS, KITTI_CONFIG, max_points))
+    ours.append(
+      Ours(
+        "slicetr_jax, KITTI settings (0.25 m level, voxel 0.25, N=4096)",
+        world,
+        KITTI_RESOLUTIONS,
+        KITTI_CONFIG,
+        max_points,
+      )
+    )
   peer_names = ["gicp", "vgicp"] + (["open3d"] if open3d_ok else [])
   peers = {name: PEERS[name](world[:, :3], threads=2) for name in peer_names}
   pool = concurrent.futures.ProcessPoolExecutor(
-      max_workers=2, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-      initargs=(peer_names, world[:, :3]))
+    max_workers=2,
+    mp_context=multiprocessing.get_context("spawn"),
+    initializer=_worker_init,
+    initargs=(peer_names, world[:, :3]),
+  )
 
   methods = [m.name for m in ours] + [peers[n].name for n in peer_names]
   record = {name: {"b1": [], "b8": [], "poses": [None] * len(frames)} for name in methods}
@@ -319,12 +361,19 @@ def run_synthetic(args, open3d_ok) -> dict:
       rec["b1"].append(time.perf_counter() - start)
     if len(chunk) == CHUNK:
       start = time.perf_counter()
-      list(pool.map(_worker_register, [name] * len(chunk), [frames[i] for i in chunk],
-                    [priors[i] for i in chunk]))
+      list(
+        pool.map(
+          _worker_register,
+          [name] * len(chunk),
+          [frames[i] for i in chunk],
+          [priors[i] for i in chunk],
+        )
+      )
       rec["b8"].append(time.perf_counter() - start)
 
   runners = [(lambda c, m=m: run_ours(m, c)) for m in ours] + [
-      (lambda c, n=n: run_peer(n, c)) for n in peer_names]
+    (lambda c, n=n: run_peer(n, c)) for n in peer_names
+  ]
   for k, chunk in enumerate(chunks):
     for j in range(len(runners)):
       runners[(j + k) % len(runners)](chunk)
@@ -335,7 +384,8 @@ def run_synthetic(args, open3d_ok) -> dict:
     rec = record[name]
     errors = np.array([pose_error(p, t) for p, t in zip(rec["poses"], truths)])
     success = (errors[:, 0] < SUCCESS_M * 100) & (errors[:, 1] < SUCCESS_DEG)
-    rows.append({
+    rows.append(
+      {
         "method": name,
         "fps_b1": len(rec["b1"]) / sum(rec["b1"]),
         "fps_b8": CHUNK * len(rec["b8"]) / sum(rec["b8"]) if rec["b8"] else None,
@@ -345,15 +395,18 @@ def run_synthetic(args, open3d_ok) -> dict:
         "r_median_deg": float(np.median(errors[:, 1])),
         "r_p90_deg": float(np.percentile(errors[:, 1], 90)),
         "success": float(success.mean()),
-    })
+      }
+    )
   return {"trials": len(frames), "max_points": max_points, "rows": rows}
 
 
 # ---- KITTI ----
 
+
 def kitti_inputs():
   """(scans by frame, velodyne ground-truth poses by frame), or None without the fixtures."""
   from slicetr_jax.data.real import kitti
+
   paths = {int(p.stem): p for p in data_paths.kitti_fixture_scans()}
   root = data_paths.data_dir() / "kitti"
   if not all(i in paths for i in KITTI_MAP_FRAMES + (KITTI_QUERY,)):
@@ -371,21 +424,34 @@ def kitti_map(scans, poses, refine: bool) -> tuple[np.ndarray, dict]:
   used = {i: poses[i] for i in KITTI_MAP_FRAMES}
   if refine:
     import small_gicp
+
     anchor = KITTI_MAP_FRAMES[0]
-    target, tree = small_gicp.preprocess_points(scans[anchor][:, :3].astype(np.float64),
-                                                PEER_VOXEL, num_threads=2)
+    target, tree = small_gicp.preprocess_points(
+      scans[anchor][:, :3].astype(np.float64), PEER_VOXEL, num_threads=2
+    )
     for i in KITTI_MAP_FRAMES[1:]:
-      source, _ = small_gicp.preprocess_points(scans[i][:, :3].astype(np.float64), PEER_VOXEL,
-                                               num_threads=2)
+      source, _ = small_gicp.preprocess_points(
+        scans[i][:, :3].astype(np.float64), PEER_VOXEL, num_threads=2
+      )
       relative = np.linalg.inv(poses[anchor]) @ poses[i]
       for distance in (2.0, 1.0, 0.5):
-        relative = small_gicp.align(target, source, tree, init_T_target_source=relative,
-                                    registration_type="GICP",
-                                    max_correspondence_distance=distance, num_threads=2,
-                                    max_iterations=30).T_target_source
+        relative = small_gicp.align(
+          target,
+          source,
+          tree,
+          init_T_target_source=relative,
+          registration_type="GICP",
+          max_correspondence_distance=distance,
+          num_threads=2,
+          max_iterations=30,
+        ).T_target_source
       used[i] = poses[anchor] @ relative
-  world = np.concatenate([scans[i][:, :3].astype(np.float64) @ used[i][:3, :3].T
-                          + used[i][:3, 3] for i in KITTI_MAP_FRAMES])
+  world = np.concatenate(
+    [
+      scans[i][:, :3].astype(np.float64) @ used[i][:3, :3].T + used[i][:3, 3]
+      for i in KITTI_MAP_FRAMES
+    ]
+  )
   return world, used
 
 
@@ -408,16 +474,24 @@ def run_kitti(args, open3d_ok) -> dict | None:
   scans, truths = inputs
   truth, query = truths[KITTI_QUERY], scans[KITTI_QUERY]
   starts = kitti_starts(truth)
-  ours_variants = [("slicetr_jax, defaults", OURS_RESOLUTIONS, OURS_CONFIG),
-                   ("slicetr_jax, KITTI settings", KITTI_RESOLUTIONS, KITTI_CONFIG)]
+  ours_variants = [
+    ("slicetr_jax, defaults", OURS_RESOLUTIONS, OURS_CONFIG),
+    ("slicetr_jax, KITTI settings", KITTI_RESOLUTIONS, KITTI_CONFIG),
+  ]
   if not args.quick:
     ours_variants += [
-        ("slicetr_jax, + source_covariances", OURS_RESOLUTIONS,
-         dict(OURS_CONFIG, source_covariances=True)),
-        ("slicetr_jax, + kernel_width=1", OURS_RESOLUTIONS, dict(OURS_CONFIG, kernel_width=1.0)),
-        ("slicetr_jax, + voxel 0.25, N=8192", OURS_RESOLUTIONS,
-         dict(OURS_CONFIG, voxel=0.25, num_points=8192)),
-        ("slicetr_jax, + 0.25 m level", KITTI_RESOLUTIONS, OURS_CONFIG),
+      (
+        "slicetr_jax, + source_covariances",
+        OURS_RESOLUTIONS,
+        dict(OURS_CONFIG, source_covariances=True),
+      ),
+      ("slicetr_jax, + kernel_width=1", OURS_RESOLUTIONS, dict(OURS_CONFIG, kernel_width=1.0)),
+      (
+        "slicetr_jax, + voxel 0.25, N=8192",
+        OURS_RESOLUTIONS,
+        dict(OURS_CONFIG, voxel=0.25, num_points=8192),
+      ),
+      ("slicetr_jax, + 0.25 m level", KITTI_RESOLUTIONS, OURS_CONFIG),
     ]
   rows = []
   for refine in (False, True):
@@ -433,68 +507,94 @@ def run_kitti(args, open3d_ok) -> dict | None:
     for name in peer_names:
       peer = gicp if name == "gicp" else PEERS[name](world, threads=2)
       out = [peer.register(query, s) for s in starts]
-      results.append((peer.name, [p for p, _ in out],
-                      None if name == "open3d" else sum(c for _, c in out)))
+      results.append(
+        (peer.name, [p for p, _ in out], None if name == "open3d" else sum(c for _, c in out))
+      )
     for name, poses, converged in results:
       s_cm, s_deg = spread(poses)
       to_ref = np.array([pose_error(p, reference) for p in poses])
       to_gt = np.array([pose_error(p, truth) for p in poses])
-      rows.append({
-          "map": map_name, "method": name, "starts": len(poses), "converged": converged,
-          "spread_cm": s_cm, "spread_deg": s_deg,
+      rows.append(
+        {
+          "map": map_name,
+          "method": name,
+          "starts": len(poses),
+          "converged": converged,
+          "spread_cm": s_cm,
+          "spread_deg": s_deg,
           "vs_small_gicp_cm": float(to_ref[:, 0].max()),
           "vs_small_gicp_deg": float(to_ref[:, 1].max()),
-          "vs_gt_cm": float(np.median(to_gt[:, 0])), "vs_gt_deg": float(np.median(to_gt[:, 1])),
-          "target": bool(s_cm < 2 and s_deg < 0.05 and to_ref[:, 0].max() < 2
-                         and to_ref[:, 1].max() < 0.05),
-      })
+          "vs_gt_cm": float(np.median(to_gt[:, 0])),
+          "vs_gt_deg": float(np.median(to_gt[:, 1])),
+          "target": bool(
+            s_cm < 2 and s_deg < 0.05 and to_ref[:, 0].max() < 2 and to_ref[:, 1].max() < 0.05
+          ),
+        }
+      )
   return {"starts": len(starts), "rows": rows}
 
 
 # ---- the report ----
+
 
 def fmt(value, spec):
   return "—" if value is None else format(value, spec)
 
 
 def print_synthetic(result, args):
-  print(f"\n## Synthetic: synthetic_town/tiny test, {result['trials']} starts (up to "
-        f"{args.max_translation:g} m, yaw +-{args.max_yaw_deg:g} deg), scans padded to "
-        f"{result['max_points']}; success: within {SUCCESS_M * 100:g} cm and {SUCCESS_DEG:g} deg\n")
-  print("| method | frames/s b1 | frames/s b8 | ms/frame (median, b1) | t median cm | t p90 cm "
-        "| r median ° | r p90 ° | success |")
+  print(
+    f"\n## Synthetic: synthetic_town/tiny test, {result['trials']} starts (up to "
+    f"{args.max_translation:g} m, yaw +-{args.max_yaw_deg:g} deg), scans padded to "
+    f"{result['max_points']}; success: within {SUCCESS_M * 100:g} cm and {SUCCESS_DEG:g} deg\n"
+  )
+  print(
+    "| method | frames/s b1 | frames/s b8 | ms/frame (median, b1) | t median cm | t p90 cm "
+    "| r median ° | r p90 ° | success |"
+  )
   print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
   for r in result["rows"]:
-    print(f"| {r['method']} | {r['fps_b1']:.1f} | {fmt(r['fps_b8'], '.1f')} | "
-          f"{r['ms_median_b1']:.0f} | {r['t_median_cm']:.2f} | {r['t_p90_cm']:.2f} | "
-          f"{r['r_median_deg']:.3f} | {r['r_p90_deg']:.3f} | {100 * r['success']:.0f}% |")
+    print(
+      f"| {r['method']} | {r['fps_b1']:.1f} | {fmt(r['fps_b8'], '.1f')} | "
+      f"{r['ms_median_b1']:.0f} | {r['t_median_cm']:.2f} | {r['t_p90_cm']:.2f} | "
+      f"{r['r_median_deg']:.3f} | {r['r_p90_deg']:.3f} | {100 * r['success']:.0f}% |"
+    )
 
 
 def print_kitti(result):
-  print(f"\n## KITTI 00: query {KITTI_QUERY:06d} against frames "
-        f"{', '.join(f'{i:06d}' for i in KITTI_MAP_FRAMES)}, {result['starts']} starts (+-3 m, "
-        "+-20 deg yaw); reference: small_gicp GICP from ground truth on the same map; target: "
-        "spread and difference below 2 cm and 0.05 deg\n")
-  print("| map | method | converged | spread cm | spread ° | vs small_gicp cm (max) | ° (max) "
-        "| vs KITTI GT cm (median) | ° | target |")
+  print(
+    f"\n## KITTI 00: query {KITTI_QUERY:06d} against frames "
+    f"{', '.join(f'{i:06d}' for i in KITTI_MAP_FRAMES)}, {result['starts']} starts (+-3 m, "
+    "+-20 deg yaw); reference: small_gicp GICP from ground truth on the same map; target: "
+    "spread and difference below 2 cm and 0.05 deg\n"
+  )
+  print(
+    "| map | method | converged | spread cm | spread ° | vs small_gicp cm (max) | ° (max) "
+    "| vs KITTI GT cm (median) | ° | target |"
+  )
   print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
   for r in result["rows"]:
     converged = "—" if r["converged"] is None else f"{r['converged']}/{r['starts']}"
-    print(f"| {r['map']} | {r['method']} | {converged} | {r['spread_cm']:.2f} | "
-          f"{r['spread_deg']:.3f} | {r['vs_small_gicp_cm']:.2f} | {r['vs_small_gicp_deg']:.3f} | "
-          f"{r['vs_gt_cm']:.1f} | {r['vs_gt_deg']:.3f} | {'yes' if r['target'] else 'no'} |")
+    print(
+      f"| {r['map']} | {r['method']} | {converged} | {r['spread_cm']:.2f} | "
+      f"{r['spread_deg']:.3f} | {r['vs_small_gicp_cm']:.2f} | {r['vs_small_gicp_deg']:.3f} | "
+      f"{r['vs_gt_cm']:.1f} | {r['vs_gt_deg']:.3f} | {'yes' if r['target'] else 'no'} |"
+    )
 
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--trials", type=int, default=60)
-  parser.add_argument("--max-translation", type=float, default=3.0,
-                      help="meters, horizontal distance")
+  parser.add_argument(
+    "--max-translation", type=float, default=3.0, help="meters, horizontal distance"
+  )
   parser.add_argument("--max-yaw-deg", type=float, default=15.0)
   parser.add_argument("--kitti", action="store_true", help="also the KITTI agreement runs")
   parser.add_argument("--json", type=pathlib.Path, help="write the numbers here")
-  parser.add_argument("--quick", action="store_true",
-                      help=f"{CHUNK} trials and only the main settings (for the tests)")
+  parser.add_argument(
+    "--quick",
+    action="store_true",
+    help=f"{CHUNK} trials and only the main settings (for the tests)",
+  )
   parser.add_argument("--data-dir", help="TFDS data_dir of synthetic_town/tiny (built if absent)")
   args = parser.parse_args()
   if args.quick:
@@ -504,6 +604,7 @@ def main() -> int:
 
   import jax
   import importlib.metadata
+
   open3d, open3d_note = import_open3d()
   try:
     import small_gicp  # noqa: F401
@@ -513,21 +614,32 @@ def main() -> int:
   from _measure import cpu_name  # bench/ is on sys.path when a script of it runs
 
   print("# Registration: slicetr_jax against small_gicp and Open3D")
-  print(f"# {cpu_name()}, {os.cpu_count()} cores, load average "
-        f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start; jax {jax.__version__} "
-        f"on {jax.devices()[0].platform}; small_gicp {importlib.metadata.version('small_gicp')}; "
-        f"{open3d_note}; OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}")
+  print(
+    f"# {cpu_name()}, {os.cpu_count()} cores, load average "
+    f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start; jax {jax.__version__} "
+    f"on {jax.devices()[0].platform}; small_gicp {importlib.metadata.version('small_gicp')}; "
+    f"{open3d_note}; OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}"
+  )
   if open3d is None:
     print("# Open3D rows skipped: " + open3d_note)
-  results = {"meta": {"cpu": cpu_name(), "cores": os.cpu_count(), "jax": jax.__version__,
-                      "open3d": open3d_note, "argv": sys.argv[1:]}}
+  results = {
+    "meta": {
+      "cpu": cpu_name(),
+      "cores": os.cpu_count(),
+      "jax": jax.__version__,
+      "open3d": open3d_note,
+      "argv": sys.argv[1:],
+    }
+  }
   results["synthetic"] = run_synthetic(args, open3d is not None)
   print_synthetic(results["synthetic"], args)
   if args.kitti:
     results["kitti"] = run_kitti(args, open3d is not None)
     if results["kitti"] is None:
-      print(f"\n# KITTI skipped: no fixtures under {data_paths.data_dir()}/kitti "
-            f"(set {data_paths.ENV_VAR})")
+      print(
+        f"\n# KITTI skipped: no fixtures under {data_paths.data_dir()}/kitti "
+        f"(set {data_paths.ENV_VAR})"
+      )
     else:
       print_kitti(results["kitti"])
   if args.json:

@@ -30,11 +30,18 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def train_py_fps(recipe: str, steps: int, prefetch: int, workdir: pathlib.Path) -> float:
   """Median logged frames/s of a train.py run, skipping the first log window (warm-up)."""
-  command = [sys.executable, str(ROOT / "train.py"), f"--config={recipe}",
-             f"--workdir={workdir}", f"--config.num_steps={steps}",
-             f"--config.prefetch={prefetch}", f"--config.eval_every={steps + 1}",
-             f"--config.checkpoint_every={steps + 1}", "--config.log_every=10",
-             "--config.tensorboard=False"]
+  command = [
+    sys.executable,
+    str(ROOT / "train.py"),
+    f"--config={recipe}",
+    f"--workdir={workdir}",
+    f"--config.num_steps={steps}",
+    f"--config.prefetch={prefetch}",
+    f"--config.eval_every={steps + 1}",
+    f"--config.checkpoint_every={steps + 1}",
+    "--config.log_every=10",
+    "--config.tensorboard=False",
+  ]
   env = dict(os.environ, PYTHONPATH=str(ROOT))
   subprocess.run(command, check=True, capture_output=True, text=True, env=env)
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
@@ -46,10 +53,22 @@ def bare_step_fps(preset: str, sort: str, task: str) -> float:
   """The bare train step's frames/s, from bench/train_step.py in a subprocess."""
   with tempfile.TemporaryDirectory() as tmp:
     out = pathlib.Path(tmp) / "step.json"
-    subprocess.run([sys.executable, str(ROOT / "bench" / "train_step.py"), f"--presets={preset}",
-                    f"--sort={sort}", f"--task={task}", "--steps=20", "--warmup=3",
-                    f"--out={out}"], check=True, capture_output=True, text=True,
-                   env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    subprocess.run(
+      [
+        sys.executable,
+        str(ROOT / "bench" / "train_step.py"),
+        f"--presets={preset}",
+        f"--sort={sort}",
+        f"--task={task}",
+        "--steps=20",
+        "--warmup=3",
+        f"--out={out}",
+      ],
+      check=True,
+      capture_output=True,
+      text=True,
+      env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     return json.loads(out.read_text())["presets"][preset]["derived"]["train_fps"]
 
 
@@ -61,16 +80,23 @@ def main() -> None:
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))
   from slicetr_jax.training import recipe as recipe_lib  # noqa: E402 (after the path)
+
   config = recipe_lib.load(args.recipe, ROOT / "configs")
   sort = config.slicing.sort
   bare = bare_step_fps(config.model, sort, config.task)
   rows = [("bare step (bench/train_step.py)", bare)]
   for depth in (int(d) for d in args.prefetch.split(",")):
     with tempfile.TemporaryDirectory() as tmp:
-      rows.append((f"train.py, prefetch {depth}",
-                   train_py_fps(args.recipe, args.steps, depth, pathlib.Path(tmp))))
-  print(f"# {args.recipe}: batch {config.batch_size}, Nmax {config.max_points}, slicing sort "
-        f"{sort}, {args.steps} steps; {os.cpu_count()} cores")
+      rows.append(
+        (
+          f"train.py, prefetch {depth}",
+          train_py_fps(args.recipe, args.steps, depth, pathlib.Path(tmp)),
+        )
+      )
+  print(
+    f"# {args.recipe}: batch {config.batch_size}, Nmax {config.max_points}, slicing sort "
+    f"{sort}, {args.steps} steps; {os.cpu_count()} cores"
+  )
   print("| run | frames/s | of the bare step |\n| --- | ---: | ---: |")
   for name, fps in rows:
     print(f"| {name} | {fps:.1f} | {fps / bare:.0%} |")

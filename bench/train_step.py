@@ -87,6 +87,7 @@ DISC_RADIUS = 68.0  # m; inside the slicer's 70 m (3-D) radius, so every valid p
 
 # --- child: one preset, or the matmul peak ---------------------------------------------------
 
+
 def _emit(result: dict[str, Any]) -> None:
   """The child's answer so far, one JSON line: a child that dies later still leaves it."""
   print(json.dumps(result), flush=True)
@@ -98,8 +99,11 @@ def _progress(label: str, text: str) -> None:
 
 def _device_info() -> dict[str, Any]:
   dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind,
-          "device_count": jax.device_count()}
+  return {
+    "platform": dev.platform,
+    "device_kind": dev.device_kind,
+    "device_count": jax.device_count(),
+  }
 
 
 def _maybe_limit_memory(args: argparse.Namespace) -> None:
@@ -119,8 +123,9 @@ def child_matmul(args: argparse.Namespace) -> dict[str, Any]:
   return result
 
 
-def synthetic_batch(rng: np.random.Generator, batch: int, max_points: int,
-                    keys: tuple[str, ...] = ("points", "valid")) -> dict[str, np.ndarray]:
+def synthetic_batch(
+  rng: np.random.Generator, batch: int, max_points: int, keys: tuple[str, ...] = ("points", "valid")
+) -> dict[str, np.ndarray]:
   """Padded frames of random points in a disc: 85-100 % of the rows valid, like a real scan
   padded to Nmax; range uniform in [2 m, DISC_RADIUS], so denser near the sensor. With 'pose'
   in ``keys``, poses over a town too."""
@@ -128,22 +133,34 @@ def synthetic_batch(rng: np.random.Generator, batch: int, max_points: int,
   valid = np.arange(max_points)[None, :] < n[:, None]
   r = rng.uniform(2.0, DISC_RADIUS, (batch, max_points))
   azimuth = rng.uniform(-np.pi, np.pi, (batch, max_points))
-  points = np.stack([r * np.cos(azimuth), r * np.sin(azimuth),
-                     rng.uniform(-2.0, 3.0, (batch, max_points)),
-                     rng.uniform(0.0, 1.0, (batch, max_points))], -1).astype(np.float32)
+  points = np.stack(
+    [
+      r * np.cos(azimuth),
+      r * np.sin(azimuth),
+      rng.uniform(-2.0, 3.0, (batch, max_points)),
+      rng.uniform(0.0, 1.0, (batch, max_points)),
+    ],
+    -1,
+  ).astype(np.float32)
   points[~valid] = 0.0
   out = {"points": points, "valid": valid}
   if "pose" in keys:
     # x, y over a town, z near the ground, small roll and pitch, any yaw.
     out["pose"] = np.concatenate(
-        [rng.uniform(-300, 300, (batch, 2)), rng.uniform(-2, 2, (batch, 1)),
-         rng.uniform(-0.05, 0.05, (batch, 2)), rng.uniform(-np.pi, np.pi, (batch, 1))],
-        -1).astype(np.float32)
+      [
+        rng.uniform(-300, 300, (batch, 2)),
+        rng.uniform(-2, 2, (batch, 1)),
+        rng.uniform(-0.05, 0.05, (batch, 2)),
+        rng.uniform(-np.pi, np.pi, (batch, 1)),
+      ],
+      -1,
+    ).astype(np.float32)
   return out
 
 
-def time_forward(variables, slices: jax.Array, model_config, args: argparse.Namespace
-                 ) -> dict[str, float | None]:
+def time_forward(
+  variables, slices: jax.Array, model_config, args: argparse.Namespace
+) -> dict[str, float | None]:
   """XLA FLOPs and median seconds of an eval-mode forward call, at the whole batch of
   ``slices`` ('forward_*') and at its first frame ('latency_*')."""
   forward = jax.jit(functools.partial(model_lib.apply, model_config=model_config))
@@ -152,13 +169,15 @@ def time_forward(variables, slices: jax.Array, model_config, args: argparse.Name
     fn = forward.lower(variables, x).compile()
     out[f"{label}_flops_per_call"] = m.xla_flops(fn)
     out[f"{label}_s"] = m.median_call_seconds(
-        lambda: jax.block_until_ready(fn(variables, x)), args.steps, args.warmup)
+      lambda: jax.block_until_ready(fn(variables, x)), args.steps, args.warmup
+    )
   return out
 
 
 @dataclasses.dataclass
 class Run:
   """One preset's train step, built by ``train.py``'s own ``loop.build``, and its inputs."""
+
   config: Any  # the recipe's ConfigDict
   model_config: model_lib.ModelConfig
   slice_config: SliceConfig
@@ -171,9 +190,17 @@ class Run:
   max_points: int
 
 
-def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: str = "float32",
-              sort: str = "xla", max_points: int = 0, donate: bool = True,
-              overrides: dict[str, Any] | None = None) -> Run:
+def build_run(
+  name: str,
+  *,
+  task: str = "pretext",
+  batch_size: int = 8,
+  dtype: str = "float32",
+  sort: str = "xla",
+  max_points: int = 0,
+  donate: bool = True,
+  overrides: dict[str, Any] | None = None,
+) -> Run:
   """The train step of preset ``name`` on a synthetic batch, from ``loop.build`` (what
   ``train.py`` runs). ``overrides`` are ModelConfig fields (``remat``, ``attention``, ...),
   applied after the recipe's; ``donate=False`` jits the step without donating the state (the
@@ -190,18 +217,36 @@ def build_run(name: str, *, task: str = "pretext", batch_size: int = 8, dtype: s
   host_batch = synthetic_batch(rng, batch_size, max_points, job.batch_keys)
   # train.py reads the task's statistics off the training split; here, off the batch.
   meta = job.fit_meta([dict(zip(host_batch, row)) for row in zip(*host_batch.values())], False)
-  run = loop.build(config, None, task_meta=meta, donate=donate, steps_per_epoch=STEPS_PER_EPOCH,
-                   model_overrides=overrides)
+  run = loop.build(
+    config,
+    None,
+    task_meta=meta,
+    donate=donate,
+    steps_per_epoch=STEPS_PER_EPOCH,
+    model_overrides=overrides,
+  )
   batch = mesh_lib.global_batch(host_batch, run.batch_sharding, job.batch_keys)
-  return Run(config, run.model_config, run.slice_config, run.tx, run.state, host_batch, batch,
-             run.train_step, run.train_fn, max_points)
+  return Run(
+    config,
+    run.model_config,
+    run.slice_config,
+    run.tx,
+    run.state,
+    host_batch,
+    batch,
+    run.train_step,
+    run.train_fn,
+    max_points,
+  )
 
 
 def model_train_flops(run: Run, state: state_lib.TrainState) -> float | None:
   """XLA's FLOPs of ``run``'s step without rematerialization (compiled, never run): MFU
   counts the model's FLOPs, not the recomputed ones. ``state`` gives the shapes."""
-  plain = functools.partial(run.step_fn.func, **{**run.step_fn.keywords,
-                                                 "model_config": run.model_config.replace(remat=None)})
+  plain = functools.partial(
+    run.step_fn.func,
+    **{**run.step_fn.keywords, "model_config": run.model_config.replace(remat=None)},
+  )
   return m.xla_flops(jax.jit(plain).lower(state, run.batch).compile())
 
 
@@ -222,14 +267,21 @@ def parse_variant(text: str) -> dict[str, Any]:
       raise ValueError(f"variant {text!r}: expected key=value items, got {item!r}")
     key, value = (x.strip() for x in item.split("=", 1))
     if key not in fields and key not in RUN_KEYS:
-      raise ValueError(f"variant {text!r}: unknown key {key!r}; expected one of "
-                       f"{', '.join(RUN_KEYS)} or a ModelConfig field ({', '.join(sorted(fields))})")
-    out[key] = (int(value) if value.isdigit()
-                else {"none": None, "true": True, "false": False}.get(value.lower(), value))
+      raise ValueError(
+        f"variant {text!r}: unknown key {key!r}; expected one of "
+        f"{', '.join(RUN_KEYS)} or a ModelConfig field ({', '.join(sorted(fields))})"
+      )
+    out[key] = (
+      int(value)
+      if value.isdigit()
+      else {"none": None, "true": True, "false": False}.get(value.lower(), value)
+    )
   return out
 
 
-def variant_settings(args: argparse.Namespace, variant: str) -> tuple[dict[str, Any], dict[str, Any]]:
+def variant_settings(
+  args: argparse.Namespace, variant: str
+) -> tuple[dict[str, Any], dict[str, Any]]:
   """(run settings: sort, dtype, donate; ModelConfig overrides) of ``variant`` over the flags."""
   overrides = parse_variant(variant)
   run = {"sort": args.sort, "dtype": args.dtype, "donate": True}
@@ -242,21 +294,42 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   _maybe_limit_memory(args)
   device = jax.devices()[0]
   label = name if args.variant == "base" else f"{name}, {args.variant}"
-  result: dict[str, Any] = {"preset": name, "variant": args.variant, **_device_info(),
-                            "phase": "setup"}
+  result: dict[str, Any] = {
+    "preset": name,
+    "variant": args.variant,
+    **_device_info(),
+    "phase": "setup",
+  }
 
   # --- Build the run as train.py does ------------------------------------------------------
   settings, overrides = variant_settings(args, args.variant)
-  run = build_run(name, task=args.task, batch_size=args.batch, max_points=args.max_points,
-                  overrides=overrides, **settings)
-  model_config, slice_config, state, batch = run.model_config, run.slice_config, run.state, run.batch
+  run = build_run(
+    name,
+    task=args.task,
+    batch_size=args.batch,
+    max_points=args.max_points,
+    overrides=overrides,
+    **settings,
+  )
+  model_config, slice_config, state, batch = (
+    run.model_config,
+    run.slice_config,
+    run.state,
+    run.batch,
+  )
   train_step, max_points = run.train_step, run.max_points
-  result.update(max_points=max_points, params=model_lib.param_count(model_config),
-                analytic_forward_flops_per_frame=float(summary.total_flops(model_config)))
+  result.update(
+    max_points=max_points,
+    params=model_lib.param_count(model_config),
+    analytic_forward_flops_per_frame=float(summary.total_flops(model_config)),
+  )
   result["phase"] = "compile"  # the phase under way: a child that dies in it leaves this
   _emit(result)
-  _progress(label, f"{result['params'] / 1e6:.1f} M params, Nmax={max_points}, "
-                  f"D={model_config.points_per_slice}; compiling the train step")
+  _progress(
+    label,
+    f"{result['params'] / 1e6:.1f} M params, Nmax={max_points}, "
+    f"D={model_config.points_per_slice}; compiling the train step",
+  )
 
   # --- Compile the train step --------------------------------------------------------------
   start = time.perf_counter()
@@ -270,20 +343,27 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
   result["phase"] = "forward"
   _emit(result)
   planned = result["train_planned_bytes"]
-  _progress(label, f"train step lowered in {result['lower_s']:.1f} s, compiled in "
-                  f"{result['compile_s']:.1f} s"
-                  + (f"; XLA plans {planned / m.GIB:.2f} GiB" if planned else ""))
+  _progress(
+    label,
+    f"train step lowered in {result['lower_s']:.1f} s, compiled in "
+    f"{result['compile_s']:.1f} s" + (f"; XLA plans {planned / m.GIB:.2f} GiB" if planned else ""),
+  )
 
   # --- Forward only, eval mode, on pre-sliced frames ---------------------------------------
   slices = jax.block_until_ready(
-      jax.jit(slice_frames, static_argnames="config")(batch["points"], batch["valid"],
-                                                      config=slice_config)[0])
+    jax.jit(slice_frames, static_argnames="config")(
+      batch["points"], batch["valid"], config=slice_config
+    )[0]
+  )
   # The state's own buffers: time them before the train step donates them.
   result.update(time_forward(state.variables, slices, model_config, args))
   result["phase"] = "train"
   _emit(result)
-  _progress(label, f"forward timed: {args.batch / result['forward_s']:.1f} frames/s at batch "
-                  f"{args.batch}, {result['latency_s'] * 1e3:.1f} ms at batch 1")
+  _progress(
+    label,
+    f"forward timed: {args.batch / result['forward_s']:.1f} frames/s at batch "
+    f"{args.batch}, {result['latency_s'] * 1e3:.1f} ms at batch 1",
+  )
 
   # --- Train steps -------------------------------------------------------------------------
   box = {"state": state}
@@ -301,23 +381,37 @@ def child_preset(args: argparse.Namespace, name: str) -> None:
     result["model_train_flops_per_step"] = model_train_flops(run, box["state"])
   result["phase"] = "done"
   _emit(result)
-  _progress(label, f"train timed: {result['step_s'] * 1e3:.1f} ms/step, "
-                  f"{args.batch / result['step_s']:.1f} frames/s, loss {result['final_loss']:.3g}")
+  _progress(
+    label,
+    f"train timed: {result['step_s'] * 1e3:.1f} ms/step, "
+    f"{args.batch / result['step_s']:.1f} frames/s, loss {result['final_loss']:.3g}",
+  )
 
 
 # --- parent: run the children, print the table -----------------------------------------------
 
-def run_child(args: argparse.Namespace, child: str, label: str, variant: str = "base"
-              ) -> tuple[dict[str, Any] | None, int, str]:
+
+def run_child(
+  args: argparse.Namespace, child: str, label: str, variant: str = "base"
+) -> tuple[dict[str, Any] | None, int, str]:
   """(last JSON result, return code, stderr tail) of ``--_child=child`` under ``variant``.
   Progress lines of the child pass through to stderr as they come."""
-  argv = [sys.executable, str(pathlib.Path(__file__).resolve()), f"--_child={child}",
-          f"--batch={args.batch}", f"--steps={args.steps}", f"--warmup={args.warmup}",
-          f"--task={args.task}", f"--dtype={args.dtype}", f"--sort={args.sort}",
-          f"--variant={variant}", f"--matmul_dtypes={args.matmul_dtypes}",
-          f"--max_points={args.max_points}", f"--max_rss_gb={args.max_rss_gb}"]
-  proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          cwd=ROOT)
+  argv = [
+    sys.executable,
+    str(pathlib.Path(__file__).resolve()),
+    f"--_child={child}",
+    f"--batch={args.batch}",
+    f"--steps={args.steps}",
+    f"--warmup={args.warmup}",
+    f"--task={args.task}",
+    f"--dtype={args.dtype}",
+    f"--sort={args.sort}",
+    f"--variant={variant}",
+    f"--matmul_dtypes={args.matmul_dtypes}",
+    f"--max_points={args.max_points}",
+    f"--max_rss_gb={args.max_rss_gb}",
+  ]
+  proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
   tail: collections.deque[str] = collections.deque(maxlen=60)
 
   def pump():  # a thread, so that a chatty stderr never blocks the child's stdout
@@ -342,12 +436,14 @@ def run_child(args: argparse.Namespace, child: str, label: str, variant: str = "
   return result, rc, "".join(tail)
 
 
-def failure_text(result: dict[str, Any] | None, rc: int, tail: str, args: argparse.Namespace,
-                 platform: str) -> str:
+def failure_text(
+  result: dict[str, Any] | None, rc: int, tail: str, args: argparse.Namespace, platform: str
+) -> str:
   """What a failed child's row says: OOM when it ran out of memory, else the error's line."""
   phase = (result or {}).get("phase", "setup")
   where = {"train": "", "compile": " (compiling)", "forward": " (forward)"}.get(
-      phase, f" ({phase})")
+    phase, f" ({phase})"
+  )
   if m.is_oom(tail) or rc == -9:
     planned = (result or {}).get("train_planned_bytes")
     note = f"; XLA plans {planned / m.GIB:.1f} GiB" if planned else ""
@@ -389,8 +485,9 @@ def derive(result: dict[str, Any], peak: float, batch: int) -> dict[str, Any]:
   return d
 
 
-def table_row(name: str, result: dict[str, Any] | None, d: dict[str, Any], error: str | None
-              ) -> str:
+def table_row(
+  name: str, result: dict[str, Any] | None, d: dict[str, Any], error: str | None
+) -> str:
   r = result or {}
 
   def mfu(kind: str) -> str:
@@ -405,15 +502,28 @@ def table_row(name: str, result: dict[str, Any] | None, d: dict[str, Any], error
 
   ms = lambda key: m.fmt(r[key] * 1e3 if r.get(key) else None, ".1f")
   compile_s = (r["lower_s"] + r["compile_s"]) if "compile_s" in r else None
-  train_cells = [m.fmt(d.get("train_fps"), ".1f"), ms("step_s"), gflop("train"),
-                 m.fmt(d.get("train_gflops"), ".1f"), mfu("train")]
+  train_cells = [
+    m.fmt(d.get("train_fps"), ".1f"),
+    ms("step_s"),
+    gflop("train"),
+    m.fmt(d.get("train_gflops"), ".1f"),
+    mfu("train"),
+  ]
   if error and "step_s" not in r:
     train_cells = [f"**{error}**", "—", gflop("train"), "—", "—"]
-  cells = [name, m.fmt(r["params"] / 1e6 if r.get("params") else None, ".1f"),
-           m.fmt(r.get("max_points"), ","), *train_cells, gflop("fwd"),
-           m.fmt(d.get("fwd_fps"), ".1f"), mfu("fwd"), ms("latency_s"), m.fmt(compile_s, ".1f"),
-           m.fmt(r["peak_bytes"] / m.GIB if r.get("peak_bytes") else None, ".2f"),
-           m.fmt(r["train_planned_bytes"] / m.GIB if r.get("train_planned_bytes") else None, ".2f")]
+  cells = [
+    name,
+    m.fmt(r["params"] / 1e6 if r.get("params") else None, ".1f"),
+    m.fmt(r.get("max_points"), ","),
+    *train_cells,
+    gflop("fwd"),
+    m.fmt(d.get("fwd_fps"), ".1f"),
+    mfu("fwd"),
+    ms("latency_s"),
+    m.fmt(compile_s, ".1f"),
+    m.fmt(r["peak_bytes"] / m.GIB if r.get("peak_bytes") else None, ".2f"),
+    m.fmt(r["train_planned_bytes"] / m.GIB if r.get("train_planned_bytes") else None, ".2f"),
+  ]
   if error and "step_s" in r:  # failed after the timing: say so, keep the numbers
     cells[0] += f" ({error})"
   return "| " + " | ".join(cells) + " |"
@@ -421,27 +531,45 @@ def table_row(name: str, result: dict[str, Any] | None, d: dict[str, Any], error
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--presets", default=",".join(PRESET_NAMES),
-                      help="comma-separated presets of slicetr_jax.model.PRESETS")
+  parser.add_argument(
+    "--presets",
+    default=",".join(PRESET_NAMES),
+    help="comma-separated presets of slicetr_jax.model.PRESETS",
+  )
   parser.add_argument("--batch", type=int, default=8, help="frames per train step / forward call")
   parser.add_argument("--steps", type=int, default=10, help="timed calls (median)")
   parser.add_argument("--warmup", type=int, default=2, help="untimed calls before the timed ones")
   parser.add_argument("--task", choices=("pretext", "localize"), default="pretext")
-  parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
-                      help="the model's compute dtype and the matmul peak's dtype")
-  parser.add_argument("--sort", default="xla",
-                      help="slicing sort, one of SliceConfig.sort's: " + "|".join(SORTS))
-  parser.add_argument("--variants", default="base",
-                      help="';'-separated variants, one row each per preset, in one run: 'base' "
-                           "or comma-separated key=value of sort, dtype, donate or any ModelConfig "
-                           "field, e.g. 'base;sort=auto;remat=block;donate=false'")
+  parser.add_argument(
+    "--dtype",
+    choices=("float32", "bfloat16"),
+    default="float32",
+    help="the model's compute dtype and the matmul peak's dtype",
+  )
+  parser.add_argument(
+    "--sort", default="xla", help="slicing sort, one of SliceConfig.sort's: " + "|".join(SORTS)
+  )
+  parser.add_argument(
+    "--variants",
+    default="base",
+    help="';'-separated variants, one row each per preset, in one run: 'base' "
+    "or comma-separated key=value of sort, dtype, donate or any ModelConfig "
+    "field, e.g. 'base;sort=auto;remat=block;donate=false'",
+  )
   parser.add_argument("--variant", default="base", help=argparse.SUPPRESS)
   parser.add_argument("--matmul_dtypes", default="float32", help=argparse.SUPPRESS)
-  parser.add_argument("--max_points", type=int, default=0,
-                      help="Nmax; 0 takes the recipe's (16384 tiny, 131072 otherwise)")
-  parser.add_argument("--max_rss_gb", type=float,
-                      default=round(0.8 * m.physical_memory_bytes() / m.GIB, 1),
-                      help="CPU: address-space cap of each child, GiB (0: none)")
+  parser.add_argument(
+    "--max_points",
+    type=int,
+    default=0,
+    help="Nmax; 0 takes the recipe's (16384 tiny, 131072 otherwise)",
+  )
+  parser.add_argument(
+    "--max_rss_gb",
+    type=float,
+    default=round(0.8 * m.physical_memory_bytes() / m.GIB, 1),
+    help="CPU: address-space cap of each child, GiB (0: none)",
+  )
   parser.add_argument("--out", default=None, help="also write the table and raw numbers (JSON)")
   parser.add_argument("--_child", default=None, help=argparse.SUPPRESS)
   args = parser.parse_args()
@@ -470,8 +598,7 @@ def main() -> int:
 
   machine, rc, tail = run_child(args, "matmul", "matmul")
   if not machine or rc:
-    print(f"train_step.py: measuring the matmul peak failed: {m.last_line(tail)}",
-          file=sys.stderr)
+    print(f"train_step.py: measuring the matmul peak failed: {m.last_line(tail)}", file=sys.stderr)
     return 1
   # Each row's MFU is against the matmul peak of its own compute dtype; the step and the
   # forward pass run data-parallel over every device of the mesh.
@@ -482,54 +609,86 @@ def main() -> int:
     for variant in variants:
       label = name if variant == "base" else f"{name}, {variant}"
       result, rc, tail = run_child(args, name, label, variant)
-      error = None if rc == 0 and result and result.get("phase") == "done" else \
-          failure_text(result, rc, tail, args, machine["platform"])
+      error = (
+        None
+        if rc == 0 and result and result.get("phase") == "done"
+        else failure_text(result, rc, tail, args, machine["platform"])
+      )
       if error:
         print(f"[{label}] failed: {error}", file=sys.stderr)
       dtype = settings[variant]["dtype"]
       d = derive(result or {}, peaks[dtype] * machine["device_count"], args.batch)
-      raw[label] = {"result": result, "derived": d, "error": error, "variant": variant,
-                    "settings": settings[variant]}
+      raw[label] = {
+        "result": result,
+        "derived": d,
+        "error": error,
+        "variant": variant,
+        "settings": settings[variant],
+      }
       rows.append(table_row(label, result, d, error))
 
   load = os.getloadavg()
-  sizes = "; ".join(f"{dtype} " + ", ".join(f"{n}: {v / 1e9:,.1f}" for n, v in rates.items())
-                    + f" → {peaks[dtype] / 1e9:,.1f}" for dtype, rates in machine["matmul"].items())
+  sizes = "; ".join(
+    f"{dtype} "
+    + ", ".join(f"{n}: {v / 1e9:,.1f}" for n, v in rates.items())
+    + f" → {peaks[dtype] / 1e9:,.1f}"
+    for dtype, rates in machine["matmul"].items()
+  )
   header = [
-      f"# Train step ({args.task}), forward and latency per preset: batch {args.batch}, "
-      f"{args.dtype}, slicing sort={args.sort} unless a row says otherwise; median of "
-      f"{args.steps} after {args.warmup} warm-up",
-      f"# {started:%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, {os.cpu_count()} cores (load "
-      f"{load[0]:.1f} at the end); {machine['device_count']} × {machine['platform']} "
-      f"({machine['device_kind']}); jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
-      f"flax {flax.__version__}, optax {optax.__version__}",
-      f"# matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes}; each row's MFU "
-      "denominator is the peak of its compute dtype"
-      + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),
-      "# GFLOP/frame: XLA's count of the compiled executable (analytic matmul count of "
-      "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic); with remat, "
-      "the model's FLOPs (the step without remat), so recomputation does not count",
-      "",
-      "| preset | params (M) | Nmax | train frames/s | step ms | train GFLOP/frame | "
-      "train GFLOP/s | train MFU | fwd GFLOP/frame | fwd frames/s | fwd MFU | "
-      "batch-1 latency ms | compile s | peak mem GiB | XLA plan GiB |",
-      "| --- |" + " ---: |" * 14,
+    f"# Train step ({args.task}), forward and latency per preset: batch {args.batch}, "
+    f"{args.dtype}, slicing sort={args.sort} unless a row says otherwise; median of "
+    f"{args.steps} after {args.warmup} warm-up",
+    f"# {started:%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, {os.cpu_count()} cores (load "
+    f"{load[0]:.1f} at the end); {machine['device_count']} × {machine['platform']} "
+    f"({machine['device_kind']}); jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
+    f"flax {flax.__version__}, optax {optax.__version__}",
+    f"# matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes}; each row's MFU "
+    "denominator is the peak of its compute dtype"
+    + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),
+    "# GFLOP/frame: XLA's count of the compiled executable (analytic matmul count of "
+    "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic); with remat, "
+    "the model's FLOPs (the step without remat), so recomputation does not count",
+    "",
+    "| preset | params (M) | Nmax | train frames/s | step ms | train GFLOP/frame | "
+    "train GFLOP/s | train MFU | fwd GFLOP/frame | fwd frames/s | fwd MFU | "
+    "batch-1 latency ms | compile s | peak mem GiB | XLA plan GiB |",
+    "| --- |" + " ---: |" * 14,
   ]
   mem_kinds = {r["result"].get("peak_what") for r in raw.values() if r["result"]} - {None}
-  footer = [f"\nPeak memory: {', '.join(sorted(mem_kinds)) or '—'}"
-            + (f"; children capped at {args.max_rss_gb:g} GiB of address space"
-               if machine["platform"] == "cpu" and args.max_rss_gb > 0 else "")
-            + ". XLA plan: arguments + outputs + temporaries of one train step (donated buffers "
-            "once), exact per variant."]
+  footer = [
+    f"\nPeak memory: {', '.join(sorted(mem_kinds)) or '—'}"
+    + (
+      f"; children capped at {args.max_rss_gb:g} GiB of address space"
+      if machine["platform"] == "cpu" and args.max_rss_gb > 0
+      else ""
+    )
+    + ". XLA plan: arguments + outputs + temporaries of one train step (donated buffers "
+    "once), exact per variant."
+  ]
   text = "\n".join(header + rows + footer)
   print(text)
   if args.out:
-    pathlib.Path(args.out).write_text(json.dumps(
-        {"args": vars(args), "started": started.isoformat(), "machine": machine,
-         "cpu": m.cpu_name(), "cores": os.cpu_count(), "matmul_peak_flops": peaks,
-         "versions": {"jax": jax.__version__, "jaxlib": jaxlib.__version__,
-                      "flax": flax.__version__, "optax": optax.__version__},
-         "presets": raw, "table": text}, indent=2))
+    pathlib.Path(args.out).write_text(
+      json.dumps(
+        {
+          "args": vars(args),
+          "started": started.isoformat(),
+          "machine": machine,
+          "cpu": m.cpu_name(),
+          "cores": os.cpu_count(),
+          "matmul_peak_flops": peaks,
+          "versions": {
+            "jax": jax.__version__,
+            "jaxlib": jaxlib.__version__,
+            "flax": flax.__version__,
+            "optax": optax.__version__,
+          },
+          "presets": raw,
+          "table": text,
+        },
+        indent=2,
+      )
+    )
   return 0 if all(r["error"] is None for r in raw.values()) else 1
 
 

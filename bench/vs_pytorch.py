@@ -74,8 +74,10 @@ except ImportError:  # the module still imports, so that --help and the missing-
 
 PRESET_NAMES = ("tiny", "small", "paper")
 LEARNING_RATE = 1e-4
-TORCH_MISSING = ("vs_pytorch.py needs PyTorch, which is in the optional [bench] extra: "
-                 "pip install -e '.[bench]' (or pip install torch)")
+TORCH_MISSING = (
+  "vs_pytorch.py needs PyTorch, which is in the optional [bench] extra: "
+  "pip install -e '.[bench]' (or pip install torch)"
+)
 
 
 # --- the PyTorch network ---------------------------------------------------------------------
@@ -242,8 +244,10 @@ def load_jax_params(net: "nn.Module", params: Any) -> None:
   """Copies the flax ``params`` into ``net`` in place, by path: a Dense kernel (in, out) is a
   Linear / 1×1 conv weight (out, in[, 1, 1]); the 1×3 conv's kernel (3·128, out), flattened
   (xyz, channel), is the Conv2d weight (out, channel, 1, xyz); scales are weights."""
-  flat = {"/".join(str(k.key) for k in path): np.asarray(leaf)
-          for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]}
+  flat = {
+    "/".join(str(k.key) for k in path): np.asarray(leaf)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]
+  }
   named = dict(net.named_parameters())
   if len(flat) != len(named):
     raise ValueError(f"{len(flat)} flax parameters against {len(named)} torch ones")
@@ -263,13 +267,17 @@ def load_jax_params(net: "nn.Module", params: Any) -> None:
 
 # --- the two steps ---------------------------------------------------------------------------
 
-def inputs(config: model_lib.ModelConfig, batch: int, seed: int = 0
-           ) -> tuple[np.ndarray, np.ndarray]:
+
+def inputs(
+  config: model_lib.ModelConfig, batch: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
   """Pre-sliced frames (B, S, D, 3) and pretext labels (B,), the same for both sides."""
   rng = np.random.default_rng(seed)
   shape = (batch, config.num_slices, config.points_per_slice, 3)
-  return (rng.normal(size=shape).astype(np.float32),
-          rng.integers(0, config.num_classes, size=batch).astype(np.int32))
+  return (
+    rng.normal(size=shape).astype(np.float32),
+    rng.integers(0, config.num_classes, size=batch).astype(np.int32),
+  )
 
 
 def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarray):
@@ -279,9 +287,13 @@ def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarr
   init_key, state_key = jax.random.split(jax.random.key(0))
   variables = model_lib.init(config, init_key)
   params = variables["params"]
-  state = state_lib.TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                               batch_stats=variables["batch_stats"], opt_state=tx.init(params),
-                               rng=jax.random.key_data(state_key))
+  state = state_lib.TrainState(
+    step=jnp.zeros((), jnp.int32),
+    params=params,
+    batch_stats=variables["batch_stats"],
+    opt_state=tx.init(params),
+    rng=jax.random.key_data(state_key),
+  )
   host_params = jax.tree_util.tree_map(np.asarray, params)  # before the step donates them
 
   def train_step(state, slices, labels):
@@ -300,8 +312,9 @@ def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarr
   return step, host_params, compiled
 
 
-def torch_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarray,
-               params: Any, adam: str):
+def torch_side(
+  config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarray, params: Any, adam: str
+):
   """(step(), net): the PyTorch network from the JAX side's initial ``params``, one train step
   per ``step()``, returning the loss (``.item()`` synchronizes)."""
   net = TorchSliceTransformer(config)
@@ -342,7 +355,10 @@ def torch_matmul_rate(n: int, reps: int = 5) -> float:
 
 def matmul_peaks() -> dict[str, float]:
   """This machine's float32 matmul FLOP/s in each library, and the better of the two."""
-  rates = {"slicetr_jax": m.matmul_rate(PEAK_SIZE, "float32"), "torch": torch_matmul_rate(PEAK_SIZE)}
+  rates = {
+    "slicetr_jax": m.matmul_rate(PEAK_SIZE, "float32"),
+    "torch": torch_matmul_rate(PEAK_SIZE),
+  }
   return {**rates, "peak": max(rates.values())}
 
 
@@ -352,19 +368,28 @@ def with_floor(result: dict[str, Any], peak: float) -> dict[str, Any]:
   if not flops:
     return result
   floor = flops / peak
-  return {**result, "floor_s": floor, "ratio_bound": result["torch"]["median_s"] / floor,
-          "mfu": {k: flops / result[k]["median_s"] / peak for k in ("slicetr_jax", "torch")}}
+  return {
+    **result,
+    "floor_s": floor,
+    "ratio_bound": result["torch"]["median_s"] / floor,
+    "mfu": {k: flops / result[k]["median_s"] / peak for k in ("slicetr_jax", "torch")},
+  }
 
 
 def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   config = model_lib.get_preset(name)
   slices, labels = inputs(config, args.batch)
   jax_params, torch_params = model_lib.param_count(config), torch_param_count(config)
-  print(f"[{name}] parameters: slicetr_jax {jax_params:,}, PyTorch {torch_params:,}",
-        file=sys.stderr, flush=True)
+  print(
+    f"[{name}] parameters: slicetr_jax {jax_params:,}, PyTorch {torch_params:,}",
+    file=sys.stderr,
+    flush=True,
+  )
   if jax_params != torch_params:
-    raise RuntimeError(f"{name}: parameter counts differ ({jax_params:,} against "
-                       f"{torch_params:,}): the two networks are not the same architecture")
+    raise RuntimeError(
+      f"{name}: parameter counts differ ({jax_params:,} against "
+      f"{torch_params:,}): the two networks are not the same architecture"
+    )
   start = time.perf_counter()
   jax_step, host_params, compiled = jax_side(config, slices, labels)
   compile_s = time.perf_counter() - start
@@ -376,76 +401,121 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   for k, step in sides.items():
     for _ in range(args.warmup):
       losses[k].append(step())
-  print(f"[{name}] compiled in {compile_s:.1f} s; first losses: jax {losses['slicetr_jax'][0]:.4f}"
-        f", torch {losses['torch'][0]:.4f}", file=sys.stderr, flush=True)
+  print(
+    f"[{name}] compiled in {compile_s:.1f} s; first losses: jax {losses['slicetr_jax'][0]:.4f}"
+    f", torch {losses['torch'][0]:.4f}",
+    file=sys.stderr,
+    flush=True,
+  )
   order = list(sides)
   for r in range(args.rounds):
-    for k in (order if r % 2 == 0 else order[::-1]):
+    for k in order if r % 2 == 0 else order[::-1]:
       for _ in range(args.steps):
         t0 = time.perf_counter()
         losses[k].append(sides[k]())
         times[k].append(time.perf_counter() - t0)
-    print(f"[{name}] round {r + 1}/{args.rounds}: " + ", ".join(
-        f"{k} {statistics.median(v) * 1e3:.1f} ms" for k, v in times.items()),
-        file=sys.stderr, flush=True)
-  summary = {k: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "times_s": v}
-             for k, v in times.items()}
-  return {"params": jax_params, "torch_params": torch_params, "compile_s": compile_s,
-          "xla_flops_per_step": m.xla_flops(compiled), "losses": losses, **summary,
-          "ratio": summary["torch"]["median_s"] / summary["slicetr_jax"]["median_s"]}
+    print(
+      f"[{name}] round {r + 1}/{args.rounds}: "
+      + ", ".join(f"{k} {statistics.median(v) * 1e3:.1f} ms" for k, v in times.items()),
+      file=sys.stderr,
+      flush=True,
+    )
+  summary = {
+    k: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "times_s": v}
+    for k, v in times.items()
+  }
+  return {
+    "params": jax_params,
+    "torch_params": torch_params,
+    "compile_s": compile_s,
+    "xla_flops_per_step": m.xla_flops(compiled),
+    "losses": losses,
+    **summary,
+    "ratio": summary["torch"]["median_s"] / summary["slicetr_jax"]["median_s"],
+  }
 
 
-def table(results: dict[str, dict[str, Any]], args: argparse.Namespace, load_before: float,
-          peaks: dict[str, float]) -> str:
+def table(
+  results: dict[str, dict[str, Any]],
+  args: argparse.Namespace,
+  load_before: float,
+  peaks: dict[str, float],
+) -> str:
   load_after, cores = os.getloadavg()[0], os.cpu_count() or 1
   # This run's own threads add about `cores` to the load after it, none to the load before.
   busy = load_before > 0.5 * cores or load_after > 1.5 * cores
-  cell = lambda r: (f"{r['median_s'] * 1e3:.1f} ({r['min_s'] * 1e3:.1f}–"
-                    f"{r['max_s'] * 1e3:.1f})")
+  cell = lambda r: f"{r['median_s'] * 1e3:.1f} ({r['min_s'] * 1e3:.1f}–{r['max_s'] * 1e3:.1f})"
   lines = [
-      f"# Pretext train step (forward + backward + Adam), batch {args.batch}, pre-sliced input: "
-      f"{args.rounds} interleaved rounds × {args.steps} steps per side after {args.warmup} "
-      "warm-up; ms per step, median (min–max)",
-      f"# {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, "
-      f"{os.cpu_count()} cores (load {load_before:.1f} before, {load_after:.1f} after); jax "
-      f"{jax.__version__}, torch {torch.__version__} ({args.threads} threads, Adam {args.torch_adam}, 1×1 convs "
-      f"as {args.torch_pointwise})",
-      *([f"# BUSY MACHINE (load {load_before:.1f} before, {load_after:.1f} after, on {cores} "
-         "cores): torch's OpenMP threads suffer more from contention than XLA's, so the ratio "
-         "is inflated"] if busy else []),
-      f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}, best of 5): slicetr_jax (XLA) "
-      f"{peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} GFLOP/s. Floor: XLA's "
-      "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
-      "of these FLOPs could reach; MFU: each side's FLOP/s over that peak",
-      "",
-      "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
-      "MFU jax / torch | floor ms | ratio bound |",
-      "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    f"# Pretext train step (forward + backward + Adam), batch {args.batch}, pre-sliced input: "
+    f"{args.rounds} interleaved rounds × {args.steps} steps per side after {args.warmup} "
+    "warm-up; ms per step, median (min–max)",
+    f"# {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, "
+    f"{os.cpu_count()} cores (load {load_before:.1f} before, {load_after:.1f} after); jax "
+    f"{jax.__version__}, torch {torch.__version__} ({args.threads} threads, Adam {args.torch_adam}, 1×1 convs "
+    f"as {args.torch_pointwise})",
+    *(
+      [
+        f"# BUSY MACHINE (load {load_before:.1f} before, {load_after:.1f} after, on {cores} "
+        "cores): torch's OpenMP threads suffer more from contention than XLA's, so the ratio "
+        "is inflated"
+      ]
+      if busy
+      else []
+    ),
+    f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}, best of 5): slicetr_jax (XLA) "
+    f"{peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} GFLOP/s. Floor: XLA's "
+    "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
+    "of these FLOPs could reach; MFU: each side's FLOP/s over that peak",
+    "",
+    "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
+    "MFU jax / torch | floor ms | ratio bound |",
+    "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   for name, r in results.items():
-    floor = ((f"{r['xla_flops_per_step'] / 1e9:.2f} | {r['mfu']['slicetr_jax']:.0%} / "
-              f"{r['mfu']['torch']:.0%} | {r['floor_s'] * 1e3:.1f} | {r['ratio_bound']:.2f}×")
-             if "floor_s" in r else "n/a | n/a | n/a | n/a")
-    lines.append(f"| {name} | {r['params']:,} | {cell(r['slicetr_jax'])} | {cell(r['torch'])} | "
-                 f"{r['ratio']:.2f}× | {floor} |")
+    floor = (
+      (
+        f"{r['xla_flops_per_step'] / 1e9:.2f} | {r['mfu']['slicetr_jax']:.0%} / "
+        f"{r['mfu']['torch']:.0%} | {r['floor_s'] * 1e3:.1f} | {r['ratio_bound']:.2f}×"
+      )
+      if "floor_s" in r
+      else "n/a | n/a | n/a | n/a"
+    )
+    lines.append(
+      f"| {name} | {r['params']:,} | {cell(r['slicetr_jax'])} | {cell(r['torch'])} | "
+      f"{r['ratio']:.2f}× | {floor} |"
+    )
   return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--presets", default="tiny,small,paper",
-                      help="comma-separated presets of slicetr_jax.model.PRESETS")
+  parser.add_argument(
+    "--presets",
+    default="tiny,small,paper",
+    help="comma-separated presets of slicetr_jax.model.PRESETS",
+  )
   parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds")
   parser.add_argument("--steps", type=int, default=2, help="timed steps per side per round")
   parser.add_argument("--warmup", type=int, default=2, help="untimed steps per side first")
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
-  parser.add_argument("--torch_adam", default="default", choices=("default", "foreach", "fused"),
-                      help="torch.optim.Adam's implementation (default: its CPU for-loop)")
-  parser.add_argument("--torch_pointwise", default="conv", choices=("conv", "matmul"),
-                      help="the 1×1 convs as torch's Conv1d / Conv2d, or as batched matmuls")
-  parser.add_argument("--quick", action="store_true",
-                      help="tiny only, 2 rounds of 1 step after 1 warm-up: a smoke test")
+  parser.add_argument(
+    "--torch_adam",
+    default="default",
+    choices=("default", "foreach", "fused"),
+    help="torch.optim.Adam's implementation (default: its CPU for-loop)",
+  )
+  parser.add_argument(
+    "--torch_pointwise",
+    default="conv",
+    choices=("conv", "matmul"),
+    help="the 1×1 convs as torch's Conv1d / Conv2d, or as batched matmuls",
+  )
+  parser.add_argument(
+    "--quick",
+    action="store_true",
+    help="tiny only, 2 rounds of 1 step after 1 warm-up: a smoke test",
+  )
   parser.add_argument("--json", default=None, help="also write the raw numbers here")
   args = parser.parse_args(argv)
   if torch is None:
@@ -466,10 +536,20 @@ def main(argv: list[str] | None = None) -> int:
   text = table(results, args, load_before, peaks)
   print(text)
   if args.json:
-    pathlib.Path(args.json).write_text(json.dumps(
-        {"args": vars(args), "cpu": m.cpu_name(), "cores": os.cpu_count(),
-         "versions": {"jax": jax.__version__, "torch": torch.__version__},
-         "matmul_peaks": peaks, "presets": results, "table": text}, indent=2))
+    pathlib.Path(args.json).write_text(
+      json.dumps(
+        {
+          "args": vars(args),
+          "cpu": m.cpu_name(),
+          "cores": os.cpu_count(),
+          "versions": {"jax": jax.__version__, "torch": torch.__version__},
+          "matmul_peaks": peaks,
+          "presets": results,
+          "table": text,
+        },
+        indent=2,
+      )
+    )
   return 0
 
 

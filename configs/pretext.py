@@ -1,8 +1,8 @@
 """Pretext pre-training recipe: quadrant shuffling, 24 pseudo-labels (paper Sec. III-A).
 
-    python train.py --config=pretext            # the paper recipe (default variant)
-    python train.py --config=pretext:tiny       # the CPU quickstart on synthetic_town/tiny
-    python train.py --config=pretext:tiny --config.batch_size=4
+python train.py --config=pretext            # the paper recipe (default variant)
+python train.py --config=pretext:tiny       # the CPU quickstart on synthetic_town/tiny
+python train.py --config=pretext:tiny --config.batch_size=4
 """
 
 import ml_collections

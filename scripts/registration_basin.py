@@ -39,13 +39,20 @@ def small_gicp_solver():
   def solve(target, frames, priors):
     out = []
     for points, prior in zip(frames, priors):
-      source, _ = small_gicp.preprocess_points(np.asarray(points[:, :3], np.float64),
-                                               downsampling_resolution=0.25, num_threads=2)
+      source, _ = small_gicp.preprocess_points(
+        np.asarray(points[:, :3], np.float64), downsampling_resolution=0.25, num_threads=2
+      )
       guess = np.asarray(prior, np.float64)
       for distance in (8.0, 4.0, 2.0, 1.0, 0.5):
-        result = small_gicp.align(target[0], source, target[1], init_T_target_source=guess,
-                                  registration_type="GICP",
-                                  max_correspondence_distance=distance, num_threads=2)
+        result = small_gicp.align(
+          target[0],
+          source,
+          target[1],
+          init_T_target_source=guess,
+          registration_type="GICP",
+          max_correspondence_distance=distance,
+          num_threads=2,
+        )
         guess = result.T_target_source
       out.append(guess)
     return np.stack(out)
@@ -87,8 +94,10 @@ def main(argv: list[str] | None = None) -> int:
   pick = np.linspace(0, len(every) - 1, args.frames).astype(int)
   frames = [every[i]["points"] for i in pick]
   truth = np.stack([every[i]["pose"] for i in pick]).astype(np.float64)
-  methods = {"local": RegistrationConfig(),
-             "global search": RegistrationConfig(search_radius=30.0, search_candidates=6)}
+  methods = {
+    "local": RegistrationConfig(),
+    "global search": RegistrationConfig(search_radius=30.0, search_candidates=6),
+  }
   peer = small_gicp_solver()
   if peer is not None:
     lib, solve = peer
@@ -98,8 +107,12 @@ def main(argv: list[str] | None = None) -> int:
   seconds = {}
   for axis, values in (("translation", TRANSLATIONS), ("yaw", YAWS)):
     for v in values:
-      begin = starts(truth, v if axis == "translation" else 0.0,
-                     v if axis == "yaw" else 0.0, seed=int(v * 10) + (axis == "yaw"))
+      begin = starts(
+        truth,
+        v if axis == "translation" else 0.0,
+        v if axis == "yaw" else 0.0,
+        seed=int(v * 10) + (axis == "yaw"),
+      )
       for name, cfg in methods.items():
         t0 = time.perf_counter()
         pose = refine.refine_frames(vmap, frames, begin, cfg, show_progress=False)["pose"]
@@ -111,13 +124,18 @@ def main(argv: list[str] | None = None) -> int:
         seconds["small_gicp GICP"] = seconds.get("small_gicp GICP", 0.0) + time.perf_counter() - t0
         pose = np.asarray(geometry.matrix_to_pose(matrices.astype(np.float32)))
         rates[axis].setdefault("small_gicp GICP", []).append(float(success(pose, truth).mean()))
-      print(f"{axis} {v:g}: " + ", ".join(f"{k} {r[-1]:.0%}" for k, r in rates[axis].items()),
-            file=sys.stderr)
-  plots.convergence_basin(out / "basin.png", np.asarray(TRANSLATIONS),
-                          {k: np.asarray(v) for k, v in rates["translation"].items()},
-                          np.asarray(YAWS), {k: np.asarray(v) for k, v in rates["yaw"].items()},
-                          title=f"Convergence basin: synthetic_town/tiny test, {args.frames} "
-                          "frames per point")
+      print(
+        f"{axis} {v:g}: " + ", ".join(f"{k} {r[-1]:.0%}" for k, r in rates[axis].items()),
+        file=sys.stderr,
+      )
+  plots.convergence_basin(
+    out / "basin.png",
+    np.asarray(TRANSLATIONS),
+    {k: np.asarray(v) for k, v in rates["translation"].items()},
+    np.asarray(YAWS),
+    {k: np.asarray(v) for k, v in rates["yaw"].items()},
+    title=f"Convergence basin: synthetic_town/tiny test, {args.frames} frames per point",
+  )
   # The target trial: starts up to 3 m and 15° of yaw off, every test frame several times.
   rng = np.random.default_rng(2026)
   idx = rng.integers(0, len(every), args.trials)
@@ -133,16 +151,28 @@ def main(argv: list[str] | None = None) -> int:
   result = refine.refine_frames(vmap, t_frames, t_start, methods["local"], show_progress=True)
   trial_s = time.perf_counter() - t0
   e = metrics.pose_errors(result["pose"].astype(np.float64), t_truth)
-  trial = {"trials": args.trials, "success_0.1m_0.3deg": float(success(result["pose"], t_truth,
-                                                                         0.3).mean()),
-           "median_translation_cm": float(100 * np.median(e.translation_norm)),
-           "median_rotation_deg": float(np.rad2deg(np.median(e.rotation_angle))),
-           "converged": float(result["converged"].mean()),
-           "false_converged": int(np.sum(result["converged"] & ~success(result["pose"], t_truth))),
-           "ms_per_frame_with_compile": 1e3 * trial_s / args.trials}
-  (out / "basin.json").write_text(json.dumps({"translation_m": TRANSLATIONS, "yaw_deg": YAWS,
-                                              "rates": rates, "trial": trial,
-                                              "seconds": seconds}, indent=1) + "\n")
+  trial = {
+    "trials": args.trials,
+    "success_0.1m_0.3deg": float(success(result["pose"], t_truth, 0.3).mean()),
+    "median_translation_cm": float(100 * np.median(e.translation_norm)),
+    "median_rotation_deg": float(np.rad2deg(np.median(e.rotation_angle))),
+    "converged": float(result["converged"].mean()),
+    "false_converged": int(np.sum(result["converged"] & ~success(result["pose"], t_truth))),
+    "ms_per_frame_with_compile": 1e3 * trial_s / args.trials,
+  }
+  (out / "basin.json").write_text(
+    json.dumps(
+      {
+        "translation_m": TRANSLATIONS,
+        "yaw_deg": YAWS,
+        "rates": rates,
+        "trial": trial,
+        "seconds": seconds,
+      },
+      indent=1,
+    )
+    + "\n"
+  )
   names = list(rates["translation"])
   print("| initial translation error (m) | " + " | ".join(names) + " |")
   print("| ---: |" + " ---: |" * len(names))
@@ -154,10 +184,12 @@ def main(argv: list[str] | None = None) -> int:
   for i, v in enumerate(YAWS):
     print(f"| {v:g} | " + " | ".join(f"{rates['yaw'][n][i]:.0%}" for n in names) + " |")
   print()
-  print(f"3 m / 15° trial, {args.trials} starts: within 0.1 m and 0.3° "
-        f"{trial['success_0.1m_0.3deg']:.1%}; median {trial['median_translation_cm']:.2f} cm, "
-        f"{trial['median_rotation_deg']:.4f}°; converged {trial['converged']:.1%}, of them "
-        f"wrong {trial['false_converged']}")
+  print(
+    f"3 m / 15° trial, {args.trials} starts: within 0.1 m and 0.3° "
+    f"{trial['success_0.1m_0.3deg']:.1%}; median {trial['median_translation_cm']:.2f} cm, "
+    f"{trial['median_rotation_deg']:.4f}°; converged {trial['converged']:.1%}, of them "
+    f"wrong {trial['false_converged']}"
+  )
   return 0
 
 

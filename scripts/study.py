@@ -38,6 +38,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from slicetr_jax.training import monitor  # noqa: E402
+
 RUNS_DIR = ROOT / "docs" / "results" / "runs"
 SEEDS = (0, 1, 2)
 # The pretext run every fine-tuned arm starts from.
@@ -47,6 +48,7 @@ PRETEXT = "pretext"
 @dataclasses.dataclass(frozen=True)
 class Run:
   """One train.py run and the splits eval.py scores it on."""
+
   name: str
   group: str
   config: str
@@ -62,15 +64,25 @@ class Run:
     return argv
 
   def eval_argv(self, out: pathlib.Path) -> list[str]:
-    return [sys.executable, "eval.py", f"--workdir={out / self.name}",
-            f"--split={','.join(self.splits)}"]
+    return [
+      sys.executable,
+      "eval.py",
+      f"--workdir={out / self.name}",
+      f"--split={','.join(self.splits)}",
+    ]
 
 
-def _seeded(name: str, group: str, config: str, overrides: tuple[str, ...] = (),
-            splits: tuple[str, ...] = ("test", "test_far"), init_from: str | None = PRETEXT
-            ) -> list[Run]:
-  return [Run(f"{name}_s{s}", group, config, (f"seed={s}",) + overrides, splits, init_from)
-          for s in SEEDS]
+def _seeded(
+  name: str,
+  group: str,
+  config: str,
+  overrides: tuple[str, ...] = (),
+  splits: tuple[str, ...] = ("test", "test_far"),
+  init_from: str | None = PRETEXT,
+) -> list[Run]:
+  return [
+    Run(f"{name}_s{s}", group, config, (f"seed={s}",) + overrides, splits, init_from) for s in SEEDS
+  ]
 
 
 # The interpretations (docs/results.md, "Interpretations"), 3 seeds each, the localize:tiny
@@ -82,30 +94,45 @@ def _seeded(name: str, group: str, config: str, overrides: tuple[str, ...] = (),
 SMALL = ("model=small", "slicing.points_per_slice=512", "optimizer.learning_rate=3e-4")
 
 ABLATIONS = {
-    "rotloss_vector": (("pose_loss.rotation=vector_cosine",), PRETEXT),
-    # A unit-vector output needs the length-blind loss (ModelConfig refuses it with per_angle).
-    "rotnorm_l2": (("pose_head.rotation_norm=l2", "pose_loss.rotation=vector_cosine"), PRETEXT),
-    "input_spherical": (("input.channels=spherical",), None),
-    "input_scaled": (("input.scale=10.0",), None),
+  "rotloss_vector": (("pose_loss.rotation=vector_cosine",), PRETEXT),
+  # A unit-vector output needs the length-blind loss (ModelConfig refuses it with per_angle).
+  "rotnorm_l2": (("pose_head.rotation_norm=l2", "pose_loss.rotation=vector_cosine"), PRETEXT),
+  "input_spherical": (("input.channels=spherical",), None),
+  "input_scaled": (("input.scale=10.0",), None),
 }
 
 RUNS: list[Run] = [
-    Run(PRETEXT, "reproduction", "pretext:tiny", ("num_epochs=300",), ("test", "test_far")),
-    *_seeded("localize_pretrained", "reproduction", "localize:tiny"),
-    *_seeded("localize_scratch", "reproduction", "localize:tiny", init_from=None),
-    Run("pretext_quickstart", "pretraining", "pretext:tiny", (), ("test", "test_far")),
-    Run("localize_quickstart_s0", "pretraining", "localize:tiny", ("seed=0",),
-        ("test", "test_far"), "pretext_quickstart"),
-    *_seeded("classify_pretrained", "transfer", "classify:tiny", splits=("test",)),
-    *_seeded("classify_scratch", "transfer", "classify:tiny", splits=("test",), init_from=None),
-    *[r for name, (o, init) in ABLATIONS.items()
-      for r in _seeded(f"ablation_{name}", "ablation", "localize:tiny", o, init_from=init)],
-    *_seeded("pointloc", "pointloc", "pointloc:tiny", init_from=None),
-    # One step up in scale: the quickstart's budget (the `pretraining` group) with the `small`
-    # preset (D = 512, 4 heads) in place of `tiny`, and its learning rate (SMALL).
-    Run("scale_pretext", "scale", "pretext:tiny", SMALL, ("test", "test_far")),
-    Run("scale_localize_s0", "scale", "localize:tiny", ("seed=0",) + SMALL,
-        ("test", "test_far"), "scale_pretext"),
+  Run(PRETEXT, "reproduction", "pretext:tiny", ("num_epochs=300",), ("test", "test_far")),
+  *_seeded("localize_pretrained", "reproduction", "localize:tiny"),
+  *_seeded("localize_scratch", "reproduction", "localize:tiny", init_from=None),
+  Run("pretext_quickstart", "pretraining", "pretext:tiny", (), ("test", "test_far")),
+  Run(
+    "localize_quickstart_s0",
+    "pretraining",
+    "localize:tiny",
+    ("seed=0",),
+    ("test", "test_far"),
+    "pretext_quickstart",
+  ),
+  *_seeded("classify_pretrained", "transfer", "classify:tiny", splits=("test",)),
+  *_seeded("classify_scratch", "transfer", "classify:tiny", splits=("test",), init_from=None),
+  *[
+    r
+    for name, (o, init) in ABLATIONS.items()
+    for r in _seeded(f"ablation_{name}", "ablation", "localize:tiny", o, init_from=init)
+  ],
+  *_seeded("pointloc", "pointloc", "pointloc:tiny", init_from=None),
+  # One step up in scale: the quickstart's budget (the `pretraining` group) with the `small`
+  # preset (D = 512, 4 heads) in place of `tiny`, and its learning rate (SMALL).
+  Run("scale_pretext", "scale", "pretext:tiny", SMALL, ("test", "test_far")),
+  Run(
+    "scale_localize_s0",
+    "scale",
+    "localize:tiny",
+    ("seed=0",) + SMALL,
+    ("test", "test_far"),
+    "scale_pretext",
+  ),
 ]
 
 
@@ -148,8 +175,10 @@ def run(runs: list[Run], out: pathlib.Path) -> None:
       print(f"[{i}/{len(runs)}] {r.name}: done")
       continue
     if r.init_from and not _finished(out / r.init_from):
-      raise SystemExit(f"study: {r.name} fine-tunes from {r.init_from}, which has not finished; "
-                       f"run its group ({by_name()[r.init_from].group}) first")
+      raise SystemExit(
+        f"study: {r.name} fine-tunes from {r.init_from}, which has not finished; "
+        f"run its group ({by_name()[r.init_from].group}) first"
+      )
     started = time.perf_counter()
     print(f"[{i}/{len(runs)}] {r.name}: {' '.join(r.train_argv(out)[1:])}", flush=True)
     log = out / f"{r.name}.log"
@@ -167,8 +196,13 @@ def _headings(predictions: pathlib.Path) -> dict:
   near_pi = lambda yaw: abs(math.remainder(float(yaw), 2 * math.pi)) > math.pi / 2
   true = [near_pi(r["true_yaw"]) for r in rows]
   pred = [near_pi(r["pred_yaw"]) for r in rows]
-  return {"frames": len(rows), "true_near_180": sum(true), "true_near_0": len(rows) - sum(true),
-          "pred_near_180": sum(pred), "pred_near_0": len(rows) - sum(pred)}
+  return {
+    "frames": len(rows),
+    "true_near_180": sum(true),
+    "true_near_0": len(rows) - sum(true),
+    "pred_near_180": sum(pred),
+    "pred_near_0": len(rows) - sum(pred),
+  }
 
 
 def wall_seconds(wall: str) -> int:
@@ -180,7 +214,7 @@ def wall_seconds(wall: str) -> int:
 
 def wall_text(seconds: int) -> str:
   h, rest = divmod(int(seconds), 3600)
-  return (f"{h}h {rest // 60:02d}m {rest % 60:02d}s" if h else f"{rest // 60}m {rest % 60:02d}s")
+  return f"{h}h {rest // 60:02d}m {rest % 60:02d}s" if h else f"{rest // 60}m {rest % 60:02d}s"
 
 
 def _train_summary(log: pathlib.Path, workdir: pathlib.Path) -> dict:
@@ -191,23 +225,40 @@ def _train_summary(log: pathlib.Path, workdir: pathlib.Path) -> dict:
   # A resumed run's log holds one summary per session: the wall time is their sum.
   wall = wall_text(sum(wall_seconds(t) for t, _ in times)) if times else None
   fps = times[-1][1] if times else None
-  return {"steps": records[-1]["step"] if records else None, "wall": wall,
-          "frames_per_s": float(fps) if fps else None,
-          "last_eval": {k: v for k, v in last_eval.items() if k.startswith("eval_")},
-          "eval_curve": [{"step": r["step"], **{k: v for k, v in r.items()
-                                                 if k in ("eval_loss", "eval_accuracy",
-                                                          "eval_translation_error_m")}}
-                         for r in records if "eval_loss" in r]}
+  return {
+    "steps": records[-1]["step"] if records else None,
+    "wall": wall,
+    "frames_per_s": float(fps) if fps else None,
+    "last_eval": {k: v for k, v in last_eval.items() if k.startswith("eval_")},
+    "eval_curve": [
+      {
+        "step": r["step"],
+        **{
+          k: v
+          for k, v in r.items()
+          if k in ("eval_loss", "eval_accuracy", "eval_translation_error_m")
+        },
+      }
+      for r in records
+      if "eval_loss" in r
+    ],
+  }
 
 
 # The page's figures: (run, file under its eval/test/) -> docs/images/results/<name>.
-IMAGES = {("pretext", "training_curves.png"): "pretext_curves.png",
-          ("pretext", "confusion.png"): "pretext_confusion.png",
-          **{(f"localize_{arm}_s0", "trajectory.png"): f"trajectory_{arm}_s0.png"
-             for arm in ("pretrained", "scratch")},
-          **{(f"localize_{arm}_s0", "training_curves.png"): f"localize_curves_{arm}_s0.png"
-             for arm in ("pretrained", "scratch")},
-          ("localize_pretrained_s0", "error_cdf.png"): "error_cdf_pretrained_s0.png"}
+IMAGES = {
+  ("pretext", "training_curves.png"): "pretext_curves.png",
+  ("pretext", "confusion.png"): "pretext_confusion.png",
+  **{
+    (f"localize_{arm}_s0", "trajectory.png"): f"trajectory_{arm}_s0.png"
+    for arm in ("pretrained", "scratch")
+  },
+  **{
+    (f"localize_{arm}_s0", "training_curves.png"): f"localize_curves_{arm}_s0.png"
+    for arm in ("pretrained", "scratch")
+  },
+  ("localize_pretrained_s0", "error_cdf.png"): "error_cdf_pretrained_s0.png",
+}
 IMAGES_DIR = ROOT / "docs" / "images" / "results"
 
 
@@ -223,12 +274,15 @@ def collect(runs: list[Run], out: pathlib.Path, dest: pathlib.Path = RUNS_DIR) -
       source = out / r.name / "eval" / split
       shutil.copyfile(source / "metrics.json", target / f"{split}.json")
       if (source / "predictions.csv").exists() and "true_yaw" in (
-          source / "predictions.csv").open().readline():
+        source / "predictions.csv"
+      ).open().readline():
         (target / f"{split}.headings.json").write_text(
-            json.dumps(_headings(source / "predictions.csv"), indent=1) + "\n")
+          json.dumps(_headings(source / "predictions.csv"), indent=1) + "\n"
+        )
     summary = _train_summary(out / f"{r.name}.log", out / r.name)
-    summary["command"] = " ".join(["python"] + [a.replace(str(out), "$OUT")
-                                                for a in r.train_argv(out)[1:]])
+    summary["command"] = " ".join(
+      ["python"] + [a.replace(str(out), "$OUT") for a in r.train_argv(out)[1:]]
+    )
     (target / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     if dest == RUNS_DIR:  # the page's own runs: their figures too
       for (name, file), image in IMAGES.items():
@@ -241,8 +295,12 @@ def collect(runs: list[Run], out: pathlib.Path, dest: pathlib.Path = RUNS_DIR) -
 def main(argv: list[str]) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("action", choices=("run", "collect", "list"))
-  parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/slicetr_study"),
-                      help="where the runs' workdirs and logs go")
+  parser.add_argument(
+    "--out",
+    type=pathlib.Path,
+    default=pathlib.Path("/tmp/slicetr_study"),
+    help="where the runs' workdirs and logs go",
+  )
   parser.add_argument("--group", action="append", help="only these groups (default: all)")
   parser.add_argument("--only", action="append", help="only these runs")
   args = parser.parse_args(argv)
@@ -250,10 +308,15 @@ def main(argv: list[str]) -> int:
   if args.group and set(args.group) - set(groups):
     parser.error(f"--group: expected some of {', '.join(groups)}, got {args.group}")
   if args.only and set(args.only) - {r.name for r in RUNS}:
-    parser.error(f"--only: no run named {', '.join(sorted(set(args.only) - {r.name for r in RUNS}))}"
-                 "; `study.py list` names them")
-  runs = [r for r in RUNS if (not args.group or r.group in args.group)
-          and (not args.only or r.name in args.only)]
+    parser.error(
+      f"--only: no run named {', '.join(sorted(set(args.only) - {r.name for r in RUNS}))}"
+      "; `study.py list` names them"
+    )
+  runs = [
+    r
+    for r in RUNS
+    if (not args.group or r.group in args.group) and (not args.only or r.name in args.only)
+  ]
   out = args.out.expanduser().resolve()
   if args.action == "list":
     for r in runs:

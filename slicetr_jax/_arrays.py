@@ -52,8 +52,9 @@ def check_shape(x: chex.Array, expected: ShapeSpec, message: str) -> None:
     raise ValueError(message) from None
 
 
-def check_type(x: chex.Array, expected: Any, message: str,
-               error: type[Exception] = TypeError) -> None:
+def check_type(
+  x: chex.Array, expected: Any, message: str, error: type[Exception] = TypeError
+) -> None:
   """``chex.assert_type(x, expected)`` (``int``: any integer dtype), raising ``error(message)``."""
   try:
     chex.assert_type(x, expected)

@@ -101,8 +101,9 @@ def wrap_angle(angle: ArrayLike) -> Array | np.ndarray:
   # the input's ulp (3e-5 at 100*pi in float32), and eager and jit (fused)
   # round it differently. turns * _TWO_PI_HI is exact, so only the small
   # _TWO_PI_LO term rounds: about one ulp of pi, with or without jit.
-  out = ((angle - turns * xp.asarray(_TWO_PI_HI, angle.dtype))
-         - turns * xp.asarray(_TWO_PI_LO, angle.dtype))
+  out = (angle - turns * xp.asarray(_TWO_PI_HI, angle.dtype)) - turns * xp.asarray(
+    _TWO_PI_LO, angle.dtype
+  )
   # Rounding can still leave the result a hair below -pi or on +pi.
   out = xp.where(out >= pi, out - two_pi, out)
   out = xp.where(out < -pi, out + two_pi, out)
@@ -113,8 +114,12 @@ def wrap_angle(angle: ArrayLike) -> Array | np.ndarray:
 # once at import. Its own error (4e-8 rad) is below float32 rounding.
 _TAN_PI_8 = math.tan(math.pi / 8)
 _ATAN_NODES = _TAN_PI_8 * 0.5 * (1 + np.cos(np.linspace(0, np.pi, 2000, endpoint=False)))
-_ATAN_COEFFS = tuple(float(c) for c in np.polynomial.polynomial.polyfit(
-    _ATAN_NODES**2, np.arctan(_ATAN_NODES) / _ATAN_NODES, 4)[::-1])
+_ATAN_COEFFS = tuple(
+  float(c)
+  for c in np.polynomial.polynomial.polyfit(
+    _ATAN_NODES**2, np.arctan(_ATAN_NODES) / _ATAN_NODES, 4
+  )[::-1]
+)
 
 
 def azimuth(x: ArrayLike, y: ArrayLike) -> Array:
@@ -170,8 +175,7 @@ def cartesian_to_spherical(xyz: ArrayLike) -> tuple[Array, Array, Array]:
   xyz = xyz[..., :3]
   # XLA's CPU atan2 returns NaN for two subnormal arguments while other ops
   # flush them to zero; flushing up front keeps all three outputs consistent.
-  xyz = jnp.where(jnp.abs(xyz) < jnp.finfo(xyz.dtype).tiny,
-                  jnp.zeros_like(xyz), xyz)
+  xyz = jnp.where(jnp.abs(xyz) < jnp.finfo(xyz.dtype).tiny, jnp.zeros_like(xyz), xyz)
   x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
   azimuth_ = azimuth(x, y)
   horizontal = jnp.hypot(x, y)
@@ -182,8 +186,7 @@ def cartesian_to_spherical(xyz: ArrayLike) -> tuple[Array, Array, Array]:
   return azimuth_, elevation, radius
 
 
-def spherical_to_cartesian(
-    azimuth: ArrayLike, elevation: ArrayLike, radius: ArrayLike) -> Array:
+def spherical_to_cartesian(azimuth: ArrayLike, elevation: ArrayLike, radius: ArrayLike) -> Array:
   """Converts (azimuth, elevation, radius) to Cartesian points.
 
   Args:
@@ -195,16 +198,15 @@ def spherical_to_cartesian(
   Returns:
     (..., 3) points [x, y, z].
   """
-  azimuth, elevation, radius = (
-      as_float(azimuth), as_float(elevation), as_float(radius))
+  azimuth, elevation, radius = (as_float(azimuth), as_float(elevation), as_float(radius))
   horizontal = radius * jnp.cos(elevation)
   return jnp.stack(
-      jnp.broadcast_arrays(
-          horizontal * jnp.cos(azimuth),
-          horizontal * jnp.sin(azimuth),
-          radius * jnp.sin(elevation),
-      ),
-      axis=-1,
+    jnp.broadcast_arrays(
+      horizontal * jnp.cos(azimuth),
+      horizontal * jnp.sin(azimuth),
+      radius * jnp.sin(elevation),
+    ),
+    axis=-1,
   )
 
 
@@ -220,11 +222,14 @@ def rotation_z(angle: ArrayLike) -> Array:
   angle = as_float(angle)
   c, s = jnp.cos(angle), jnp.sin(angle)
   zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-  return jnp.stack([
+  return jnp.stack(
+    [
       jnp.stack([c, -s, zero], axis=-1),
       jnp.stack([s, c, zero], axis=-1),
       jnp.stack([zero, zero, one], axis=-1),
-  ], axis=-2)
+    ],
+    axis=-2,
+  )
 
 
 def rotate_z(points: ArrayLike, angle: ArrayLike) -> Array:
@@ -261,13 +266,14 @@ def euler_to_matrix(rpy: ArrayLike) -> Array:
   cp, sp = jnp.cos(rpy[..., 1]), jnp.sin(rpy[..., 1])
   cy, sy = jnp.cos(rpy[..., 2]), jnp.sin(rpy[..., 2])
   # Closed form of the product, written out to avoid two batched matmuls.
-  return jnp.stack([
-      jnp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                axis=-1),
-      jnp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                axis=-1),
+  return jnp.stack(
+    [
+      jnp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+      jnp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
       jnp.stack([-sp, cp * sr, cp * cr], axis=-1),
-  ], axis=-2)
+    ],
+    axis=-2,
+  )
 
 
 def matrix_to_euler(rot: ArrayLike) -> Array:
@@ -300,12 +306,15 @@ def matrix_to_euler(rot: ArrayLike) -> Array:
   # angles consistent so the matrix is reproduced to float precision.
   # At lock, with roll = 0 the second column is (-sin yaw, cos yaw, 0) for
   # either sign of sin(pitch), which gives yaw directly.
-  yaw = jnp.where(locked,
-                  jnp.arctan2(-rot[..., 0, 1], rot[..., 1, 1]),
-                  jnp.arctan2(rot[..., 1, 0], rot[..., 0, 0]))
+  yaw = jnp.where(
+    locked,
+    jnp.arctan2(-rot[..., 0, 1], rot[..., 1, 1]),
+    jnp.arctan2(rot[..., 1, 0], rot[..., 0, 0]),
+  )
   cy, sy = jnp.cos(yaw), jnp.sin(yaw)
-  roll = jnp.arctan2(sy * rot[..., 0, 2] - cy * rot[..., 1, 2],
-                     cy * rot[..., 1, 1] - sy * rot[..., 0, 1])
+  roll = jnp.arctan2(
+    sy * rot[..., 0, 2] - cy * rot[..., 1, 2], cy * rot[..., 1, 1] - sy * rot[..., 0, 1]
+  )
   roll = jnp.where(locked, jnp.zeros_like(roll), roll)
   return jnp.stack([roll, pitch, yaw], axis=-1).astype(rot.dtype)
 
@@ -314,10 +323,13 @@ def _assemble(rot: Array, trans: Array) -> Array:
   """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4)."""
   batch = jnp.broadcast_shapes(rot.shape[:-2], trans.shape[:-1])
   dtype = jnp.result_type(rot, trans)
-  top = jnp.concatenate([
+  top = jnp.concatenate(
+    [
       jnp.broadcast_to(rot, batch + (3, 3)).astype(dtype),
       jnp.broadcast_to(trans[..., None], batch + (3, 1)).astype(dtype),
-  ], axis=-1)
+    ],
+    axis=-1,
+  )
   bottom = jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], dtype), batch + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
 
@@ -392,8 +404,7 @@ def transform_points(transform: ArrayLike, points: ArrayLike) -> Array:
   return _replace_xyz(points, xyz)
 
 
-def chain_transforms(
-    relative: ArrayLike, initial: ArrayLike | None = None) -> Array:
+def chain_transforms(relative: ArrayLike, initial: ArrayLike | None = None) -> Array:
   """Composes relative transforms into global poses.
 
   Builds ground truth the way the Perth-WA paper does:
@@ -414,8 +425,11 @@ def chain_transforms(
     initial @ relative[0] @ ... @ relative[i].
   """
   relative = as_float(relative)
-  check_shape(relative, (..., None, 4, 4), shape_message(
-      "chain_transforms", "relative of shape (..., T, 4, 4)", relative.shape))
+  check_shape(
+    relative,
+    (..., None, 4, 4),
+    shape_message("chain_transforms", "relative of shape (..., T, 4, 4)", relative.shape),
+  )
   if initial is not None:
     initial = as_float(initial)
     _check_trailing("chain_transforms", initial, (4, 4))
@@ -448,6 +462,5 @@ def kitti_camera_to_velodyne(poses_cam: ArrayLike, tr: ArrayLike) -> Array:
   poses_cam = as_float(poses_cam)
   tr = as_float(tr)
   _check_trailing("kitti_camera_to_velodyne", poses_cam, (4, 4))
-  check_shape(tr, (4, 4), shape_message(
-      "kitti_camera_to_velodyne", "tr of shape (4, 4)", tr.shape))
+  check_shape(tr, (4, 4), shape_message("kitti_camera_to_velodyne", "tr of shape (4, 4)", tr.shape))
   return _matmul(_matmul(invert_transform(tr), poses_cam), tr)

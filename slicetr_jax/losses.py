@@ -67,9 +67,15 @@ MIN_STD = 1e-2
 def _check_logits_labels(fn: str, logits: Array, labels: Array) -> None:
   """Checks logits (B, C) and integer labels (B,) at trace time."""
   check_shape(logits, (None, None), shape_message(fn, "logits of shape (B, C)", logits.shape))
-  check_shape(labels, (logits.shape[0],), shape_message(
-      fn, f"labels of shape (B,) = ({logits.shape[0]},) matching logits "
-      f"(B, C) = {tuple(logits.shape)}", labels.shape))
+  check_shape(
+    labels,
+    (logits.shape[0],),
+    shape_message(
+      fn,
+      f"labels of shape (B,) = ({logits.shape[0]},) matching logits (B, C) = {tuple(logits.shape)}",
+      labels.shape,
+    ),
+  )
   check_type(labels, int, f"{fn} expects integer labels, got dtype {labels.dtype}")
 
 
@@ -133,18 +139,19 @@ def rotation_cosine(pred: Array, target: Array, rotation: str = "per_angle") -> 
     # 2*pi periodic: a yaw of pi - eps against -pi + eps costs ~2 eps^2, not ~2.
     return jnp.mean(1.0 - jnp.cos(pred - target))
   if rotation == "vector_cosine":
-    norms = jnp.maximum(jnp.linalg.norm(pred, axis=-1) * jnp.linalg.norm(target, axis=-1),
-                        _COSINE_EPS)
+    norms = jnp.maximum(
+      jnp.linalg.norm(pred, axis=-1) * jnp.linalg.norm(target, axis=-1), _COSINE_EPS
+    )
     return jnp.mean(1.0 - jnp.sum(pred * target, axis=-1) / norms)
   raise ValueError(f"pose_loss: rotation must be one of {ROTATION_LOSSES}, got {rotation!r}")
 
 
 def pose_loss(
-    pred: ArrayLike,
-    target: ArrayLike,
-    s_t: ArrayLike,
-    s_r: ArrayLike,
-    rotation: str = "per_angle",
+  pred: ArrayLike,
+  target: ArrayLike,
+  s_t: ArrayLike,
+  s_r: ArrayLike,
+  rotation: str = "per_angle",
 ) -> tuple[Array, dict[str, Array]]:
   """Pose loss with learned log-variance weights (Kendall et al. form).
 
@@ -173,20 +180,22 @@ def pose_loss(
   pred, target = as_float(pred), as_float(target)
   s_t, s_r = as_float(s_t), as_float(s_r)
   check_shape(pred, (None, 6), shape_message("pose_loss", "pred of shape (B, 6)", pred.shape))
-  check_shape(target, pred.shape, shape_message(
-      "pose_loss", f"target of shape {tuple(pred.shape)} like pred", target.shape))
+  check_shape(
+    target,
+    pred.shape,
+    shape_message("pose_loss", f"target of shape {tuple(pred.shape)} like pred", target.shape),
+  )
   for name, s in (("s_t", s_t), ("s_r", s_r)):
     check_shape(s, (), shape_message("pose_loss", f"scalar {name} of shape ()", s.shape))
 
   translation_l1 = jnp.mean(jnp.abs(pred[:, :3] - target[:, :3]))
   rotation_cos = rotation_cosine(pred[:, 3:], target[:, 3:], rotation)
-  loss = (jnp.exp(-s_t) * translation_l1 + s_t
-          + jnp.exp(-s_r) * rotation_cos + s_r)
+  loss = jnp.exp(-s_t) * translation_l1 + s_t + jnp.exp(-s_r) * rotation_cos + s_r
   aux = {
-      "translation_l1": translation_l1,
-      "rotation_cos": rotation_cos,
-      "s_t": s_t,
-      "s_r": s_r,
+    "translation_l1": translation_l1,
+    "rotation_cos": rotation_cos,
+    "s_t": s_t,
+    "s_r": s_r,
   }
   return loss, aux
 
@@ -203,8 +212,7 @@ def _check_stats(fn: str, t: Array, mean: Array, std: Array) -> None:
   check_shape(std, (3,), shape_message(fn, "std of shape (3,)", std.shape))
 
 
-def normalize_translation(
-    t: ArrayLike, mean: ArrayLike, std: ArrayLike) -> Array:
+def normalize_translation(t: ArrayLike, mean: ArrayLike, std: ArrayLike) -> Array:
   """Per-axis standardization (t - mean) / std.
 
   Args:
@@ -220,8 +228,7 @@ def normalize_translation(
   return (t - mean) / std
 
 
-def denormalize_translation(
-    t: ArrayLike, mean: ArrayLike, std: ArrayLike) -> Array:
+def denormalize_translation(t: ArrayLike, mean: ArrayLike, std: ArrayLike) -> Array:
   """Inverse of `normalize_translation`: t * std + mean.
 
   Args:
@@ -249,12 +256,12 @@ class TranslationStats(NamedTuple):
       least `min_std` (default `MIN_STD` = 1 cm) so that a constant axis
       normalizes to finite values (0) instead of dividing by zero.
   """
+
   mean: np.ndarray
   std: np.ndarray
 
   @classmethod
-  def from_poses(cls, poses: np.ndarray,
-                 min_std: float = MIN_STD) -> "TranslationStats":
+  def from_poses(cls, poses: np.ndarray, min_std: float = MIN_STD) -> "TranslationStats":
     """Computes the statistics from training-split poses.
 
     Args:
@@ -271,8 +278,9 @@ class TranslationStats(NamedTuple):
     """
     poses = np.asarray(poses)
     expected = "poses of shape (N, 6) or (N, 3) with N >= 1"
-    check_shape(poses, (None, {3, 6}),
-                shape_message("TranslationStats.from_poses", expected, poses.shape))
+    check_shape(
+      poses, (None, {3, 6}), shape_message("TranslationStats.from_poses", expected, poses.shape)
+    )
     if poses.shape[0] < 1:  # by hand: chex's shapes cannot bound a size
       raise shape_error("TranslationStats.from_poses", expected, poses.shape)
     # float64 accumulation: KITTI translations reach hundreds of meters.

@@ -23,28 +23,37 @@ NUM_PERMUTATIONS = len(PERMUTATIONS)
 # INVERSE_PERMUTATIONS[l] undoes PERMUTATIONS[l]; INVERSE_LABELS[l] is its label.
 INVERSE_PERMUTATIONS = np.argsort(PERMUTATIONS, axis=1).astype(np.int32)
 INVERSE_LABELS = np.array(
-    [int(np.flatnonzero((PERMUTATIONS == inv).all(axis=1))[0]) for inv in INVERSE_PERMUTATIONS],
-    np.int32)
+  [int(np.flatnonzero((PERMUTATIONS == inv).all(axis=1))[0]) for inv in INVERSE_PERMUTATIONS],
+  np.int32,
+)
 
 
 def _check_labels(label) -> jax.Array:
   label = jnp.asarray(label)
-  check_type(label, int, f"labels must be integers in [0, {NUM_PERMUTATIONS}), got dtype "
-             f"{label.dtype}", error=ValueError)
+  check_type(
+    label,
+    int,
+    f"labels must be integers in [0, {NUM_PERMUTATIONS}), got dtype {label.dtype}",
+    error=ValueError,
+  )
   if not isinstance(label, jax.core.Tracer):  # concrete: check the range now, not silently clip
     value = np.asarray(label)
     if value.size and (value.min() < 0 or value.max() >= NUM_PERMUTATIONS):
-      raise ValueError(f"labels must be in [0, {NUM_PERMUTATIONS}), got values "
-                       f"{value.min()}..{value.max()}")
+      raise ValueError(
+        f"labels must be in [0, {NUM_PERMUTATIONS}), got values {value.min()}..{value.max()}"
+      )
   return label.astype(jnp.int32)
 
 
 def _permute_quadrants(slices: jax.Array, label: jax.Array, table: np.ndarray) -> jax.Array:
   label = _check_labels(label)
   axis = label.ndim  # slices = label.shape + (S, ...)
-  check_shape(slices, (*label.shape, None, ...),
-              f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
-              f"(S, ...); got {tuple(slices.shape)}")
+  check_shape(
+    slices,
+    (*label.shape, None, ...),
+    f"slices must have shape label.shape + (S, ...) = {tuple(label.shape)} + "
+    f"(S, ...); got {tuple(slices.shape)}",
+  )
   S = slices.shape[axis]
   if S % NUM_QUADRANTS:
     raise ValueError(f"the slice axis (axis {axis}, size {S}) must be divisible by {NUM_QUADRANTS}")
@@ -91,14 +100,18 @@ def make_pretext_batch(key: jax.Array, slices: jax.Array) -> tuple[jax.Array, ja
     shuffled: (B, S, ...) and labels: (B,) int32, the classification targets.
   """
   slices = jnp.asarray(slices)
-  check_shape(slices, (None, None, ...),
-              shape_message("make_pretext_batch", "slices of shape (B, S, ...)", slices.shape))
+  check_shape(
+    slices,
+    (None, None, ...),
+    shape_message("make_pretext_batch", "slices of shape (B, S, ...)", slices.shape),
+  )
   labels = sample_labels(key, slices.shape[0])
   return shuffle_quadrants(slices, labels), labels
 
 
-def random_yaw(key: jax.Array, points: jax.Array,
-               max_angle: float = np.pi / 8) -> tuple[jax.Array, jax.Array]:
+def random_yaw(
+  key: jax.Array, points: jax.Array, max_angle: float = np.pi / 8
+) -> tuple[jax.Array, jax.Array]:
   """Rotates each frame about z by its own angle, uniform in [-max_angle, max_angle).
 
   An augmentation before slicing. Keep ``max_angle`` well under 45° for the pretext task: a

@@ -47,8 +47,12 @@ def _xla_sort(keys: jax.Array) -> jax.Array:
 
 def _host_sort(keys: jax.Array) -> jax.Array:
   # expand_dims: a vmapped call reaches NumPy once, as one (B, N) array.
-  return jax.pure_callback(lambda k: np.sort(k, axis=-1), jax.ShapeDtypeStruct(keys.shape, keys.dtype),
-                           keys, vmap_method="expand_dims")
+  return jax.pure_callback(
+    lambda k: np.sort(k, axis=-1),
+    jax.ShapeDtypeStruct(keys.shape, keys.dtype),
+    keys,
+    vmap_method="expand_dims",
+  )
 
 
 def sort_keys(keys: jax.Array, how: str = "auto") -> jax.Array:
@@ -62,8 +66,9 @@ def _sort_then_search(sort, keys: jax.Array, bounds: jax.Array) -> tuple[jax.Arr
   return order, jnp.searchsorted(order, bounds, side="left", method="scan").astype(jnp.int32)
 
 
-def sort_and_search(keys: jax.Array, bounds: jax.Array, how: str = "auto"
-                    ) -> tuple[jax.Array, jax.Array]:
+def sort_and_search(
+  keys: jax.Array, bounds: jax.Array, how: str = "auto"
+) -> tuple[jax.Array, jax.Array]:
   """Sorts keys and finds where bounds fall in them; ``how`` as in :attr:`SliceConfig.sort`.
 
   Args:
@@ -130,7 +135,9 @@ class SliceConfig:
     if self.num_slices % 4:
       fail("num_slices", "a multiple of 4 (the pretext task shuffles 4 quadrants)", self.num_slices)
     if self.stride <= 0 or not math.isclose(self.stride * self.num_slices, 360.0, abs_tol=1e-9):
-      fail("stride", f"360 / num_slices = {360.0 / self.num_slices:g} (stride · S = 360°)", self.stride)
+      fail(
+        "stride", f"360 / num_slices = {360.0 / self.num_slices:g} (stride · S = 360°)", self.stride
+      )
     ratio = self.width / self.stride
     if self.width <= 0 or not math.isclose(ratio, round(ratio), abs_tol=1e-9):
       fail("width", f"a positive multiple of stride = {self.stride:g}", self.width)
@@ -143,8 +150,11 @@ class SliceConfig:
     if self.sort not in SORTS:
       fail("sort", f"one of {SORTS}", self.sort)
     if self.num_azimuth_cells >= 2**_KEY_BITS - 1:
-      fail("azimuth_bins_per_stride", "fewer cells in all than fit a 32-bit key",
-           self.azimuth_bins_per_stride)
+      fail(
+        "azimuth_bins_per_stride",
+        "fewer cells in all than fit a 32-bit key",
+        self.azimuth_bins_per_stride,
+      )
 
   @property
   def slices_per_window(self) -> int:
@@ -165,13 +175,19 @@ class SliceConfig:
 def _check_points(points: jax.Array, valid: jax.Array | None, batched: bool, name: str):
   """Checks points (N, 3|4), or (B, N, 3|4) when ``batched``, and valid (N,) / (B, N)."""
   lead = "B, N" if batched else "N"
-  check_shape(points, (None,) * (2 if batched else 1) + ({3, 4},),
-              f"{name}: points must have shape ({lead}, 3) or ({lead}, 4) "
-              f"(x, y, z[, intensity]); got {tuple(points.shape)}")
+  check_shape(
+    points,
+    (None,) * (2 if batched else 1) + ({3, 4},),
+    f"{name}: points must have shape ({lead}, 3) or ({lead}, 4) "
+    f"(x, y, z[, intensity]); got {tuple(points.shape)}",
+  )
   if valid is not None:
-    check_shape(valid, points.shape[:-1],
-                f"{name}: valid must have shape ({lead},) = {tuple(points.shape[:-1])}, "
-                f"got {tuple(valid.shape)}")
+    check_shape(
+      valid,
+      points.shape[:-1],
+      f"{name}: valid must have shape ({lead},) = {tuple(points.shape[:-1])}, "
+      f"got {tuple(valid.shape)}",
+    )
 
 
 def keep_mask(points: jax.Array, valid: jax.Array | None, config: SliceConfig) -> jax.Array:
@@ -195,10 +211,10 @@ def keep_mask(points: jax.Array, valid: jax.Array | None, config: SliceConfig) -
 
 
 def slice_frame(
-    points: jax.Array,
-    valid: jax.Array | None = None,
-    config: SliceConfig = SliceConfig(),
-    key: jax.Array | None = None,
+  points: jax.Array,
+  valid: jax.Array | None = None,
+  config: SliceConfig = SliceConfig(),
+  key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
   """Slices one frame.
 
@@ -225,9 +241,11 @@ def slice_frame(
   if n == 0:
     return jnp.zeros((S, D, 3), jnp.float32), jnp.zeros((S,), jnp.int32)
   if n > config.max_points:
-    raise ValueError(f"slice_frame: a frame has {n} rows, but the packed sort key indexes at most "
-                     f"{config.max_points} with azimuth_bins_per_stride="
-                     f"{config.azimuth_bins_per_stride}; pad/subsample to fewer rows or lower it")
+    raise ValueError(
+      f"slice_frame: a frame has {n} rows, but the packed sort key indexes at most "
+      f"{config.max_points} with azimuth_bins_per_stride="
+      f"{config.azimuth_bins_per_stride}; pad/subsample to fewer rows or lower it"
+    )
 
   keep = keep_mask(points, valid, config)
   # Columns, not rows: XLA's CPU backend vectorizes (N,) arrays far better than (N, 3).
@@ -280,10 +298,10 @@ def slice_frame(
 
 
 def slice_frames(
-    points: jax.Array,
-    valid: jax.Array | None = None,
-    config: SliceConfig = SliceConfig(),
-    key: jax.Array | None = None,
+  points: jax.Array,
+  valid: jax.Array | None = None,
+  config: SliceConfig = SliceConfig(),
+  key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
   """Slices a batch of padded frames: ``vmap`` of :func:`slice_frame`.
 
@@ -327,11 +345,13 @@ def input_channels(slices: jax.Array, channels: str = "xyz", scale: float = 1.0)
     (..., S, D, 3) float32; empty slots stay zeros.
   """
   slices = jnp.asarray(slices, jnp.float32)
-  check_shape(slices, (..., 3), f"input_channels expects (..., S, D, 3) slices, got shape "
-              f"{tuple(slices.shape)}")
+  check_shape(
+    slices,
+    (..., 3),
+    f"input_channels expects (..., S, D, 3) slices, got shape {tuple(slices.shape)}",
+  )
   if channels not in INPUT_CHANNELS:
-    raise ValueError(f"input_channels: channels must be one of {INPUT_CHANNELS}, got "
-                     f"{channels!r}")
+    raise ValueError(f"input_channels: channels must be one of {INPUT_CHANNELS}, got {channels!r}")
   if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
     raise ValueError(f"input_channels: scale must be meters > 0, got {scale!r}")
   if channels == "xyz":

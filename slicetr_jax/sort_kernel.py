@@ -56,12 +56,18 @@ def sort_and_search(keys: jax.Array, bounds: jax.Array) -> tuple[jax.Array, jax.
     RuntimeError: where the kernel is not :func:`available`.
   """
   if not available():
-    raise RuntimeError(f"{_MODULE} was not built (no C++ compiler at install time?); "
-                       "reinstall with one, or use SliceConfig(sort='host')")
-  check_shape(bounds, keys.shape[:-1] + (None,), f"sort_and_search: bounds must have shape "
-              f"{keys.shape[:-1]} + (M,), got {bounds.shape}")
+    raise RuntimeError(
+      f"{_MODULE} was not built (no C++ compiler at install time?); "
+      "reinstall with one, or use SliceConfig(sort='host')"
+    )
+  check_shape(
+    bounds,
+    keys.shape[:-1] + (None,),
+    f"sort_and_search: bounds must have shape {keys.shape[:-1]} + (M,), got {bounds.shape}",
+  )
   # broadcast_all: a vmapped call reaches the kernel once, with (B, N) keys and (B, M) bounds.
   return jax.ffi.ffi_call(
-      TARGET, (jax.ShapeDtypeStruct(keys.shape, jnp.uint32),
-               jax.ShapeDtypeStruct(bounds.shape, jnp.int32)),
-      vmap_method="broadcast_all")(keys.astype(jnp.uint32), bounds.astype(jnp.uint32))
+    TARGET,
+    (jax.ShapeDtypeStruct(keys.shape, jnp.uint32), jax.ShapeDtypeStruct(bounds.shape, jnp.int32)),
+    vmap_method="broadcast_all",
+  )(keys.astype(jnp.uint32), bounds.astype(jnp.uint32))

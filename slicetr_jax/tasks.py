@@ -42,33 +42,54 @@ Meta = Mapping[str, Any]
 
 # --- shared pieces of the steps --------------------------------------------------------------
 
-def apply_gradients(state: TrainState, tx: optax.GradientTransformation, grads, batch_stats,
-                    key: jax.Array) -> TrainState:
+
+def apply_gradients(
+  state: TrainState, tx: optax.GradientTransformation, grads, batch_stats, key: jax.Array
+) -> TrainState:
   """One optimizer update; ``key`` becomes the state's next RNG."""
   with jax.named_scope("optimizer"):  # the scopes name the phases in profiles
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-  return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats,
-                       opt_state=opt_state, rng=jax.random.key_data(key))
+  return state.replace(
+    step=state.step + 1,
+    params=params,
+    batch_stats=batch_stats,
+    opt_state=opt_state,
+    rng=jax.random.key_data(key),
+  )
 
 
 def _train_apply(state: TrainState, params, inputs: jax.Array, model_config, key: jax.Array):
-  return model_lib.apply({"params": params, "batch_stats": state.batch_stats},
-                         mesh_lib.constrain_batch(inputs), model_config=model_config,
-                         train=True, rngs={"dropout": key})
+  return model_lib.apply(
+    {"params": params, "batch_stats": state.batch_stats},
+    mesh_lib.constrain_batch(inputs),
+    model_config=model_config,
+    train=True,
+    rngs={"dropout": key},
+  )
 
 
-def _cross_entropy_update(state: TrainState, tx: optax.GradientTransformation, slices: jax.Array,
-                          labels: jax.Array, model_config, k_drop: jax.Array, key: jax.Array
-                          ) -> tuple[TrainState, Metrics]:
+def _cross_entropy_update(
+  state: TrainState,
+  tx: optax.GradientTransformation,
+  slices: jax.Array,
+  labels: jax.Array,
+  model_config,
+  k_drop: jax.Array,
+  key: jax.Array,
+) -> tuple[TrainState, Metrics]:
   """One optimizer step on the cross-entropy of (B, S, D, 3) slices against (B,) labels."""
+
   def loss_fn(params):
     outputs, batch_stats = _train_apply(state, params, slices, model_config, k_drop)
     return losses.softmax_cross_entropy(outputs["logits"], labels), (batch_stats, outputs)
 
   (loss, (batch_stats, outputs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-  metrics_ = {"loss": loss, "accuracy": losses.accuracy(outputs["logits"], labels),
-              "grad_norm": optax.tree.norm(grads)}
+  metrics_ = {
+    "loss": loss,
+    "accuracy": losses.accuracy(outputs["logits"], labels),
+    "grad_norm": optax.tree.norm(grads),
+  }
   return apply_gradients(state, tx, grads, batch_stats, key), metrics_
 
 
@@ -92,6 +113,7 @@ def _mean_eval(sums: Mapping[str, np.ndarray], batches: int) -> dict[str, float]
 
 
 # --- the interface ---------------------------------------------------------------------------
+
 
 class Task(abc.ABC):
   """One job. Subclasses set the class attributes and the three steps.
@@ -129,8 +151,9 @@ class Task(abc.ABC):
     del train_source, show
     return {}
 
-  def complete_meta(self, meta: Meta, saved_shapes: Callable[[], Mapping[str, Any]]
-                    ) -> dict[str, Any]:
+  def complete_meta(
+    self, meta: Meta, saved_shapes: Callable[[], Mapping[str, Any]]
+  ) -> dict[str, Any]:
     """``meta`` of an older checkpoint, completed from its arrays' shapes where it lacks a key."""
     del saved_shapes
     return dict(meta)
@@ -139,20 +162,28 @@ class Task(abc.ABC):
   def model_overrides(self, config: ml_collections.ConfigDict, meta: Meta) -> dict[str, Any]:
     """The ``ModelConfig`` fields the job sets: its head, and what the head needs."""
 
-  def model_config(self, config: ml_collections.ConfigDict, meta: Meta | None = None
-                   ) -> model_lib.NetworkConfig:
+  def model_config(
+    self, config: ml_collections.ConfigDict, meta: Meta | None = None
+  ) -> model_lib.NetworkConfig:
     """The network of a recipe: its Slice Transformer preset, the job's head, and the config's
     options. A ValueError when the recipe's slicing does not produce the preset's D."""
     # .get: configs saved before these options existed ran their defaults.
     model_config = model_lib.get_preset(
-        config.model, dtype=config.dtype, attention=config.attention, remat=config.remat,
-        fused_bn=_fused_bn(config), num_pairs=_num_pairs(config),
-        input_channels=_option(config, "input", "channels", "xyz"),
-        input_scale=float(_option(config, "input", "scale", 1.0)),
-        **self.model_overrides(config, meta or {}))
+      config.model,
+      dtype=config.dtype,
+      attention=config.attention,
+      remat=config.remat,
+      fused_bn=_fused_bn(config),
+      num_pairs=_num_pairs(config),
+      input_channels=_option(config, "input", "channels", "xyz"),
+      input_scale=float(_option(config, "input", "scale", 1.0)),
+      **self.model_overrides(config, meta or {}),
+    )
     if model_config.points_per_slice != config.slicing.points_per_slice:
-      raise ValueError(f"slicing.points_per_slice={config.slicing.points_per_slice} must equal "
-                       f"the {config.model!r} preset's D={model_config.points_per_slice}")
+      raise ValueError(
+        f"slicing.points_per_slice={config.slicing.points_per_slice} must equal "
+        f"the {config.model!r} preset's D={model_config.points_per_slice}"
+      )
     return model_config
 
   def step_args(self, meta: Meta) -> dict[str, Any]:
@@ -168,21 +199,41 @@ class Task(abc.ABC):
   # --- steps -----------------------------------------------------------------------------------
 
   @abc.abstractmethod
-  def train_step(self, state: TrainState, batch: Mapping[str, jax.Array], *,
-                 model_config: model_lib.NetworkConfig, slice_config: SliceConfig,
-                 tx: optax.GradientTransformation, **args) -> tuple[TrainState, Metrics]:
+  def train_step(
+    self,
+    state: TrainState,
+    batch: Mapping[str, jax.Array],
+    *,
+    model_config: model_lib.NetworkConfig,
+    slice_config: SliceConfig,
+    tx: optax.GradientTransformation,
+    **args,
+  ) -> tuple[TrainState, Metrics]:
     """One optimizer step on a training batch; metrics averaged over the global batch."""
 
   @abc.abstractmethod
-  def eval_step(self, state: TrainState, batch: Mapping[str, jax.Array], key: jax.Array, *,
-                model_config: model_lib.NetworkConfig, slice_config: SliceConfig, **args
-                ) -> Metrics:
+  def eval_step(
+    self,
+    state: TrainState,
+    batch: Mapping[str, jax.Array],
+    key: jax.Array,
+    *,
+    model_config: model_lib.NetworkConfig,
+    slice_config: SliceConfig,
+    **args,
+  ) -> Metrics:
     """Metrics of an eval batch (eval-mode slicing and BatchNorm), deterministic in ``key``."""
 
   @abc.abstractmethod
-  def predict(self, variables: Mapping[str, Any], batch: Mapping[str, jax.Array], *,
-              model_config: model_lib.NetworkConfig, slice_config: SliceConfig, **args
-              ) -> jax.Array:
+  def predict(
+    self,
+    variables: Mapping[str, Any],
+    batch: Mapping[str, jax.Array],
+    *,
+    model_config: model_lib.NetworkConfig,
+    slice_config: SliceConfig,
+    **args,
+  ) -> jax.Array:
     """The job's predictions for a padded batch (B leading, or as :meth:`per_example` reads)."""
 
   def reduce_eval(self, sums: Mapping[str, np.ndarray], batches: int) -> dict[str, float]:
@@ -193,8 +244,7 @@ class Task(abc.ABC):
     """The first ``real`` examples' rows of a :meth:`predict` output (B, ...)."""
     return out[:real]
 
-  def points_used(self, points: np.ndarray, valid: np.ndarray, slice_config: SliceConfig
-                  ) -> int:
+  def points_used(self, points: np.ndarray, valid: np.ndarray, slice_config: SliceConfig) -> int:
     """How many of a frame's (Nmax, C) rows (``valid``: (Nmax,) bool) the network reads: the
     slicer keeps those within ``[min_radius, max_radius]`` (``slicing.keep_mask``)."""
     return int(np.count_nonzero(keep_mask(points, valid, slice_config)))
@@ -212,16 +262,24 @@ class Task(abc.ABC):
 
   def headline(self, scores: Mapping[str, Any]) -> str:
     """One line of the main figures."""
-    return (f"accuracy {scores['accuracy']:.1%}, mean per-class {scores['class_accuracy']:.1%}"
-            + (f" (chance {scores['chance']:.1%})" if "chance" in scores else ""))
+    return f"accuracy {scores['accuracy']:.1%}, mean per-class {scores['class_accuracy']:.1%}" + (
+      f" (chance {scores['chance']:.1%})" if "chance" in scores else ""
+    )
 
   @abc.abstractmethod
-  def write_files(self, out: pathlib.Path, result: Mapping[str, np.ndarray],
-                  scores: Mapping[str, Any], header: Mapping[str, Any], **context) -> list[str]:
+  def write_files(
+    self,
+    out: pathlib.Path,
+    result: Mapping[str, np.ndarray],
+    scores: Mapping[str, Any],
+    header: Mapping[str, Any],
+    **context,
+  ) -> list[str]:
     """Writes the job's predictions CSV and plots into ``out``; returns its report.md body."""
 
 
 # --- pretext ---------------------------------------------------------------------------------
+
 
 def permutation_names() -> list[str]:
   """The 24 labels as the permutations they name, e.g. '0123' (the identity), '1032'."""
@@ -259,8 +317,10 @@ class Pretext(Task):
     slices, _ = slice_frames(batch["points"], batch["valid"], slice_config)
     shuffled, labels = pretext.make_pretext_batch(key, slices)
     outputs = model_lib.apply(state.variables, shuffled, model_config=model_config)
-    return {"loss": losses.softmax_cross_entropy(outputs["logits"], labels),
-            "accuracy": losses.accuracy(outputs["logits"], labels)}
+    return {
+      "loss": losses.softmax_cross_entropy(outputs["logits"], labels),
+      "accuracy": losses.accuracy(outputs["logits"], labels),
+    }
 
   def predict(self, variables, batch, *, model_config, slice_config):
     """(24, B) predicted labels: row ``l`` is every frame shuffled by permutation ``l``."""
@@ -268,8 +328,9 @@ class Pretext(Task):
 
     def predict(label):
       shuffled = pretext.shuffle_quadrants(slices, jnp.full(slices.shape[:1], label))
-      return jnp.argmax(model_lib.apply(variables, shuffled, model_config=model_config)["logits"],
-                        -1).astype(jnp.int32)
+      return jnp.argmax(
+        model_lib.apply(variables, shuffled, model_config=model_config)["logits"], -1
+      ).astype(jnp.int32)
 
     # One permutation at a time: 24 copies of a paper-size batch would not fit.
     return jax.lax.map(predict, jnp.arange(pretext.NUM_PERMUTATIONS))
@@ -288,11 +349,13 @@ class Pretext(Task):
 
   def write_files(self, out, result, scores, header, **context):
     report.permutations_csv(out / report.PREDICTIONS, result, permutation_names())
-    return report.classification_files(out, scores, header, permutation_names(), self.name,
-                                       per="permutation")
+    return report.classification_files(
+      out, scores, header, permutation_names(), self.name, per="permutation"
+    )
 
 
 # --- localization ----------------------------------------------------------------------------
+
 
 def pose_target(pose: jax.Array, stats: losses.TranslationStats) -> jax.Array:
   """(B, 6) poses in meters/radians -> the regression target: translation normalized."""
@@ -318,11 +381,18 @@ def pose_error_means(pred: jax.Array, pose: jax.Array, stats: losses.Translation
   return out
 
 
-def translation_stats(source: Sequence[Mapping[str, Any]], show: bool = False
-                      ) -> losses.TranslationStats:
+def translation_stats(
+  source: Sequence[Mapping[str, Any]], show: bool = False
+) -> losses.TranslationStats:
   """Per-axis translation statistics of a training split."""
-  poses = np.stack([source[i]["pose"] for i in tqdm.trange(
-      len(source), desc="translation statistics", unit="frame", disable=not show, leave=False)])
+  poses = np.stack(
+    [
+      source[i]["pose"]
+      for i in tqdm.trange(
+        len(source), desc="translation statistics", unit="frame", disable=not show, leave=False
+      )
+    ]
+  )
   return losses.TranslationStats.from_poses(poses)
 
 
@@ -332,10 +402,23 @@ class Localize(Task):
   name = "localize"
   batch_keys = ("points", "valid", "pose")
   features = ("pose",)
-  shown = {"loss": "loss", "translation_error_m": "t_err_m", "rotation_error_deg": "r_err_deg",
-           "frames_per_s": "fps"}
-  summary_keys = ("loss", "translation_error_m", "rotation_error_deg", "mae_x_m", "mae_y_m",
-                  "mae_z_m", "mae_roll_deg", "mae_pitch_deg", "mae_yaw_deg")
+  shown = {
+    "loss": "loss",
+    "translation_error_m": "t_err_m",
+    "rotation_error_deg": "r_err_deg",
+    "frames_per_s": "fps",
+  }
+  summary_keys = (
+    "loss",
+    "translation_error_m",
+    "rotation_error_deg",
+    "mae_x_m",
+    "mae_y_m",
+    "mae_z_m",
+    "mae_roll_deg",
+    "mae_pitch_deg",
+    "mae_yaw_deg",
+  )
   carried = ("pose", "sequence_id", "frame_id")
   predicts_poses = True
 
@@ -344,14 +427,22 @@ class Localize(Task):
     return {"translation_mean": stats.mean.tolist(), "translation_std": stats.std.tolist()}
 
   def model_overrides(self, config, meta):
-    return {"head": "pose", "init_s_t": config.pose_loss.init_s_t,
-            "init_s_r": config.pose_loss.init_s_r,
-            "rotation_loss": _option(config, "pose_loss", "rotation", "per_angle"),
-            "rotation_norm": _option(config, "pose_head", "rotation_norm", "layernorm")}
+    return {
+      "head": "pose",
+      "init_s_t": config.pose_loss.init_s_t,
+      "init_s_r": config.pose_loss.init_s_r,
+      "rotation_loss": _option(config, "pose_loss", "rotation", "per_angle"),
+      "rotation_norm": _option(config, "pose_head", "rotation_norm", "layernorm"),
+    }
 
-  def network_input(self, batch: Mapping[str, jax.Array], *,
-                    model_config: model_lib.NetworkConfig, slice_config: SliceConfig,
-                    key: jax.Array | None = None) -> jax.Array:
+  def network_input(
+    self,
+    batch: Mapping[str, jax.Array],
+    *,
+    model_config: model_lib.NetworkConfig,
+    slice_config: SliceConfig,
+    key: jax.Array | None = None,
+  ) -> jax.Array:
     """What the network reads of a batch: (B, S, D, 3) slices, training-mode slicing when
     ``key`` is given."""
     del model_config
@@ -360,8 +451,11 @@ class Localize(Task):
   def step_args(self, meta):
     if "translation_mean" not in meta:
       raise ValueError("the checkpoint's meta has no translation statistics")
-    return {"stats": losses.TranslationStats(np.float32(meta["translation_mean"]),
-                                             np.float32(meta["translation_std"]))}
+    return {
+      "stats": losses.TranslationStats(
+        np.float32(meta["translation_mean"]), np.float32(meta["translation_std"])
+      )
+    }
 
   def train_step(self, state, batch, *, model_config, slice_config, tx, stats):
     """The network's input (training mode: slicing, or PointLoc's point draw), the pose
@@ -369,22 +463,29 @@ class Localize(Task):
     key = jax.random.wrap_key_data(state.rng)
     key, k_input, k_drop = jax.random.split(key, 3)
     with jax.named_scope("slicing"):
-      inputs = self.network_input(batch, model_config=model_config, slice_config=slice_config,
-                                  key=k_input)
+      inputs = self.network_input(
+        batch, model_config=model_config, slice_config=slice_config, key=k_input
+      )
     target = pose_target(batch["pose"], stats)
 
     def loss_fn(params):
       outputs, batch_stats = _train_apply(state, params, inputs, model_config, k_drop)
-      loss, aux = losses.pose_loss(outputs["pose"], target, outputs["s_t"], outputs["s_r"],
-                                   model_config.rotation_loss)
+      loss, aux = losses.pose_loss(
+        outputs["pose"], target, outputs["s_t"], outputs["s_r"], model_config.rotation_loss
+      )
       return loss, (batch_stats, outputs, aux)
 
     (loss, (batch_stats, outputs, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params)
+      state.params
+    )
     errors = pose_error_means(outputs["pose"], batch["pose"], stats)
-    metrics_ = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads),
-                "translation_error_m": errors["translation_error_m"],
-                "rotation_error_deg": errors["rotation_error_deg"]}
+    metrics_ = {
+      "loss": loss,
+      **aux,
+      "grad_norm": optax.tree.norm(grads),
+      "translation_error_m": errors["translation_error_m"],
+      "rotation_error_deg": errors["rotation_error_deg"],
+    }
     return apply_gradients(state, tx, grads, batch_stats, key), metrics_
 
   def eval_step(self, state, batch, key, *, model_config, slice_config, stats):
@@ -392,18 +493,25 @@ class Localize(Task):
     del key  # deterministic
     inputs = self.network_input(batch, model_config=model_config, slice_config=slice_config)
     outputs = model_lib.apply(state.variables, inputs, model_config=model_config)
-    loss, aux = losses.pose_loss(outputs["pose"], pose_target(batch["pose"], stats),
-                                 outputs["s_t"], outputs["s_r"], model_config.rotation_loss)
-    return {"loss": loss, "translation_l1": aux["translation_l1"],
-            "rotation_cos": aux["rotation_cos"],
-            **pose_error_means(outputs["pose"], batch["pose"], stats)}
+    loss, aux = losses.pose_loss(
+      outputs["pose"],
+      pose_target(batch["pose"], stats),
+      outputs["s_t"],
+      outputs["s_r"],
+      model_config.rotation_loss,
+    )
+    return {
+      "loss": loss,
+      "translation_l1": aux["translation_l1"],
+      "rotation_cos": aux["rotation_cos"],
+      **pose_error_means(outputs["pose"], batch["pose"], stats),
+    }
 
   def predict(self, variables, batch, *, model_config, slice_config, stats):
     """(B, 6) predicted poses [x, y, z, roll, pitch, yaw], meters and radians in [-pi, pi)."""
     inputs = self.network_input(batch, model_config=model_config, slice_config=slice_config)
     pose = model_lib.apply(variables, inputs, model_config=model_config)["pose"]
-    return jnp.concatenate([stats.denormalize(pose[:, :3]), geometry.wrap_angle(pose[:, 3:])],
-                           -1)
+    return jnp.concatenate([stats.denormalize(pose[:, :3]), geometry.wrap_angle(pose[:, 3:])], -1)
 
   def report_context(self, builder):
     map_path = pathlib.Path(builder.data_dir) / "map.npy"  # built-in worlds write one
@@ -423,9 +531,11 @@ class Localize(Task):
 
   def headline(self, scores):
     m = scores["overall"]
-    return (f"translation {m['translation_error_m']:.3g} m (Table II Trans {m['trans_mae_m']:.3g}"
-            f" m), rotation {m['rotation_angle_deg']:.3g}°, within 5 m/5° "
-            f"{m['within_5m_5deg']:.0%}")
+    return (
+      f"translation {m['translation_error_m']:.3g} m (Table II Trans {m['trans_mae_m']:.3g}"
+      f" m), rotation {m['rotation_angle_deg']:.3g}°, within 5 m/5° "
+      f"{m['within_5m_5deg']:.0%}"
+    )
 
   def write_files(self, out, result, scores, header, *, map_xy=None, **context):
     report.poses_csv(out / report.PREDICTIONS, result)
@@ -440,31 +550,44 @@ class PointLoc(Localize):
   name = "pointloc"
 
   def model_overrides(self, config, meta):
-    return {"init_s_t": config.pose_loss.init_s_t, "init_s_r": config.pose_loss.init_s_r,
-            "rotation_loss": _option(config, "pose_loss", "rotation", "per_angle")}
+    return {
+      "init_s_t": config.pose_loss.init_s_t,
+      "init_s_r": config.pose_loss.init_s_r,
+      "rotation_loss": _option(config, "pose_loss", "rotation", "per_angle"),
+    }
 
   def model_config(self, config, meta=None):
     """The recipe's PointLoc preset (``model.pointloc.PRESETS``) and its options."""
     for field in ("attention", "remat"):  # Slice Transformer options PointLoc has no use for
       if config.get(field) is not None:
-        raise ValueError(f"{field}={config[field]!r}: PointLoc has no {field} option; leave it "
-                         "unset")
+        raise ValueError(
+          f"{field}={config[field]!r}: PointLoc has no {field} option; leave it unset"
+        )
     if _num_pairs(config) != model_lib.ModelConfig.num_pairs:
-      raise ValueError(f"num_pairs={config.num_pairs!r}: PointLoc has no local feature block; "
-                       f"leave it at {model_lib.ModelConfig.num_pairs}")
+      raise ValueError(
+        f"num_pairs={config.num_pairs!r}: PointLoc has no local feature block; "
+        f"leave it at {model_lib.ModelConfig.num_pairs}"
+      )
     if (_option(config, "input", "channels", "xyz"), _option(config, "input", "scale", 1.0)) != (
-        "xyz", 1.0):
-      raise ValueError("input.channels / input.scale: PointLoc reads the raw points in meters; "
-                       "leave them unset")
-    return model_lib.pointloc.get_preset(config.model, dtype=config.dtype,
-                                         fused_bn=_fused_bn(config),
-                                         **self.model_overrides(config, meta or {}))
+      "xyz",
+      1.0,
+    ):
+      raise ValueError(
+        "input.channels / input.scale: PointLoc reads the raw points in meters; leave them unset"
+      )
+    return model_lib.pointloc.get_preset(
+      config.model,
+      dtype=config.dtype,
+      fused_bn=_fused_bn(config),
+      **self.model_overrides(config, meta or {}),
+    )
 
   def network_input(self, batch, *, model_config, slice_config, key=None):
     """(B, N, 3): N of each frame's valid points, a stratified draw (random with ``key``)."""
     del slice_config  # no slicing
-    return model_lib.pointloc.sample_points(batch["points"], batch["valid"],
-                                            model_config.num_points, key)
+    return model_lib.pointloc.sample_points(
+      batch["points"], batch["valid"], model_config.num_points, key
+    )
 
   def points_used(self, points, valid, slice_config):
     """Every valid row: PointLoc has no range cut-off."""
@@ -474,8 +597,10 @@ class PointLoc(Localize):
 
 # --- classification --------------------------------------------------------------------------
 
-def object_slices(batch: Mapping[str, jax.Array], slice_config: SliceConfig,
-                  key: jax.Array | None = None) -> jax.Array:
+
+def object_slices(
+  batch: Mapping[str, jax.Array], slice_config: SliceConfig, key: jax.Array | None = None
+) -> jax.Array:
   """Centred, unit-normalized objects sliced about their up axis: (B, S, D, 3)."""
   points = normalize_objects(batch["points"], batch["valid"])
   return slice_frames(points, batch["valid"], slice_config, key=key)[0]
@@ -525,20 +650,26 @@ class Classify(Task):
     logits = model_lib.apply(state.variables, slices, model_config=model_config)["logits"]
     one_hot = jax.nn.one_hot(labels, model_config.num_classes)
     hit = (jnp.argmax(logits, -1) == labels)[:, None] * one_hot
-    return {"loss": losses.softmax_cross_entropy(logits, labels),
-            "accuracy": losses.accuracy(logits, labels),
-            "class_hits": jnp.sum(hit, 0), "class_counts": jnp.sum(one_hot, 0)}
+    return {
+      "loss": losses.softmax_cross_entropy(logits, labels),
+      "accuracy": losses.accuracy(logits, labels),
+      "class_hits": jnp.sum(hit, 0),
+      "class_counts": jnp.sum(one_hot, 0),
+    }
 
   def reduce_eval(self, sums, batches):
     out = _mean_eval(sums, batches)
     seen = sums["class_counts"] > 0  # mean per-class accuracy over the classes present
-    out["eval_class_accuracy"] = float(np.mean(sums["class_hits"][seen] / sums["class_counts"][seen]))
+    out["eval_class_accuracy"] = float(
+      np.mean(sums["class_hits"][seen] / sums["class_counts"][seen])
+    )
     return out
 
   def predict(self, variables, batch, *, model_config, slice_config):
     """(B, C) logits of the normalized, sliced objects."""
-    logits = model_lib.apply(variables, object_slices(batch, slice_config),
-                             model_config=model_config)["logits"]
+    logits = model_lib.apply(
+      variables, object_slices(batch, slice_config), model_config=model_config
+    )["logits"]
     return logits.astype(jnp.float32)
 
   def report_context(self, builder):
@@ -569,7 +700,8 @@ def get(name: str) -> Task:
     raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}") from None
 
 
-def model_config(config: ml_collections.ConfigDict, meta: Meta | None = None
-                 ) -> model_lib.NetworkConfig:
+def model_config(
+  config: ml_collections.ConfigDict, meta: Meta | None = None
+) -> model_lib.NetworkConfig:
   """The network of a recipe: ``get(config.task).model_config(config, meta)``."""
   return get(config.task).model_config(config, meta)

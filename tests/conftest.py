@@ -49,6 +49,7 @@ def compilation_cache(shared_dir):
   jax.config.update("jax_compilation_cache_dir", str(shared_dir / "jax_cache"))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
   from jax.experimental.compilation_cache import compilation_cache as cc
+
   cc.reset_cache()  # in case something compiled before the cache was set
   return shared_dir / "jax_cache"
 
@@ -57,6 +58,7 @@ def compilation_cache(shared_dir):
 def tfds_dir(shared_dir) -> pathlib.Path:
   """A TFDS data_dir holding ``synthetic_town/tiny`` and ``synthetic_objects/tiny``."""
   from slicetr_jax.data import datasets
+
   path = shared_dir / "tfds"
   with _locked(shared_dir / "tfds.lock"):
     if not (path / "READY").exists():
@@ -72,11 +74,22 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 # Ordered by the suite's --durations of 2026-12-16 (machine shared; the longest single items:
 # test_training's 8-device subprocess 288 s, test_model's learning test 136 s, test_distributed
 # 105 s, test_train's quickstart run 104 s); the registration files last, 1 to 1.5 min each.
-SLOW_FIRST = ("test_train.py", "test_model.py", "test_training.py", "test_distributed.py",
-              "test_train_tasks.py", "test_eval.py", "test_pointloc.py", "test_reliability.py",
-              "test_model_options.py",
-              "test_registration_peers.py", "test_refine_eval.py", "test_readme.py",
-              "test_registration.py", "test_notebook.py")
+SLOW_FIRST = (
+  "test_train.py",
+  "test_model.py",
+  "test_training.py",
+  "test_distributed.py",
+  "test_train_tasks.py",
+  "test_eval.py",
+  "test_pointloc.py",
+  "test_reliability.py",
+  "test_model_options.py",
+  "test_registration_peers.py",
+  "test_refine_eval.py",
+  "test_readme.py",
+  "test_registration.py",
+  "test_notebook.py",
+)
 
 
 def pytest_collection_modifyitems(items):

@@ -18,8 +18,13 @@ import optax
 
 from slicetr_jax import model, tasks
 from slicetr_jax.slicing import SliceConfig
-from slicetr_jax.training import (checkpoint, distributed, mesh as mesh_lib, prefetch,
-                                  state as state_lib)
+from slicetr_jax.training import (
+  checkpoint,
+  distributed,
+  mesh as mesh_lib,
+  prefetch,
+  state as state_lib,
+)
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--coordinator")
@@ -40,27 +45,39 @@ mesh = mesh_lib.make_mesh()  # data over every process's devices
 abstract_state, shardings = state_lib.state_shardings(config, tx, mesh)
 state = state_lib.create(config, tx, shardings, jax.random.key(0))
 sharding = mesh_lib.batch_sharding(mesh)
-step = jax.jit(lambda s, b: tasks.get("pretext").train_step(
-    s, b, model_config=config, slice_config=slicing, tx=tx),
-    in_shardings=(shardings, sharding), out_shardings=(shardings, None), donate_argnums=0)
+step = jax.jit(
+  lambda s, b: tasks.get("pretext").train_step(
+    s, b, model_config=config, slice_config=slicing, tx=tx
+  ),
+  in_shardings=(shardings, sharding),
+  out_shardings=(shardings, None),
+  donate_argnums=0,
+)
 losses = []
 for i in range(3):
   rng = np.random.default_rng(i)
-  batch = {"points": (rng.normal(size=(4, 1024, 4)) * 10).astype(np.float32),
-           "valid": rng.random((4, 1024)) < 0.9}
+  batch = {
+    "points": (rng.normal(size=(4, 1024, 4)) * 10).astype(np.float32),
+    "valid": rng.random((4, 1024)) < 0.9,
+  }
   rows = slice(index * 4 // count, (index + 1) * 4 // count)
-  state, metrics = step(state, mesh_lib.global_batch({k: v[rows] for k, v in batch.items()},
-                                                     sharding))
+  state, metrics = step(
+    state, mesh_lib.global_batch({k: v[rows] for k, v in batch.items()}, sharding)
+  )
   losses.append(float(jax.device_get(metrics["loss"])))
 print("LOSSES", *losses, flush=True)
 
 if args.workdir:
+
   def batches() -> prefetch.Prefetcher:
     """Batches of 2 of record indices, shuffled, from this process's shard, prefetched."""
     loader = grain.DataLoader(
-        data_source=list(range(64)), operations=[grain.transforms.Batch(2)],
-        sampler=grain.samplers.IndexSampler(64, grain.sharding.ShardOptions(index, count),
-                                            shuffle=True, seed=0))
+      data_source=list(range(64)),
+      operations=[grain.transforms.Batch(2)],
+      sampler=grain.samplers.IndexSampler(
+        64, grain.sharding.ShardOptions(index, count), shuffle=True, seed=0
+      ),
+    )
     return prefetch.Prefetcher(iter(loader), lambda b: b.tolist(), depth=2)
 
   mngr = checkpoint.manager(args.workdir)
@@ -73,9 +90,22 @@ if args.workdir:
   data.close()
   resumed = batches()
   restored = checkpoint.restore(mngr, abstract_state, shardings, resumed)
-  files = sorted(f for f in os.listdir(pathlib.Path(args.workdir) / "checkpoints" / "3" / "data")
-                 if f.startswith("process_"))
-  print("RESUME", json.dumps({"expected": expected, "got": next(resumed),
-                              "step": int(jax.device_get(restored.step)), "files": files,
-                              "meta": checkpoint.read_meta(mngr)}), flush=True)
+  files = sorted(
+    f
+    for f in os.listdir(pathlib.Path(args.workdir) / "checkpoints" / "3" / "data")
+    if f.startswith("process_")
+  )
+  print(
+    "RESUME",
+    json.dumps(
+      {
+        "expected": expected,
+        "got": next(resumed),
+        "step": int(jax.device_get(restored.step)),
+        "files": files,
+        "meta": checkpoint.read_meta(mngr),
+      }
+    ),
+    flush=True,
+  )
   resumed.close()

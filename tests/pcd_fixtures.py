@@ -8,16 +8,24 @@ from pypcd4 import Encoding, PointCloud
 
 ENCODINGS = (Encoding.ASCII, Encoding.BINARY, Encoding.BINARY_COMPRESSED)
 # The bad-input kinds both builders report (slicetr_jax.data.real.pcd's and their pose files').
-BAD_INPUT_KINDS = ("scan_without_pose", "pose_without_scan", "bad_pose_line", "duplicate_pose",
-                   "bad_frame_name", "unreadable_pcd", "nan_rows")
+BAD_INPUT_KINDS = (
+  "scan_without_pose",
+  "pose_without_scan",
+  "bad_pose_line",
+  "duplicate_pose",
+  "bad_frame_name",
+  "unreadable_pcd",
+  "nan_rows",
+)
 
 
 def random_scan(seed: int, n: int, extent: float, max_intensity: float) -> np.ndarray:
   """(n, 4) float32 points: x, y, z uniform in [-extent, extent], intensity in
   [0, max_intensity]; the same for the same seed."""
   rng = np.random.default_rng(seed)
-  return np.concatenate([rng.uniform(-extent, extent, (n, 3)),
-                         rng.uniform(0, max_intensity, (n, 1))], axis=1).astype(np.float32)
+  return np.concatenate(
+    [rng.uniform(-extent, extent, (n, 3)), rng.uniform(0, max_intensity, (n, 1))], axis=1
+  ).astype(np.float32)
 
 
 def save_pcd(path: pathlib.Path, points: np.ndarray, encoding=Encoding.BINARY) -> None:

@@ -15,15 +15,16 @@ def random_frame(seed: int, n: int, safe: bool = False, max_r: float = 90.0) -> 
   else:
     az = rng.uniform(0, 2 * np.pi, n)
   rho = rng.uniform(0.5, max_r, n)
-  return np.stack([rho * np.cos(az), rho * np.sin(az), rng.uniform(-3, 3, n),
-                   rng.uniform(0, 1, n)], axis=1).astype(np.float32)
+  return np.stack(
+    [rho * np.cos(az), rho * np.sin(az), rng.uniform(-3, 3, n), rng.uniform(0, 1, n)], axis=1
+  ).astype(np.float32)
 
 
 def pad(points: np.ndarray, nmax: int = NMAX) -> tuple[np.ndarray, np.ndarray]:
   out = np.zeros((nmax, points.shape[1]), np.float32)
-  out[:len(points)] = points
+  out[: len(points)] = points
   valid = np.zeros(nmax, bool)
-  valid[:len(points)] = True
+  valid[: len(points)] = True
   return out, valid
 
 

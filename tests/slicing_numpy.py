@@ -14,10 +14,10 @@ from slicetr_jax.slicing import SliceConfig
 
 
 def slice_frame_numpy(
-    points: np.ndarray,
-    valid: np.ndarray | None = None,
-    config: SliceConfig = SliceConfig(),
-    u: np.ndarray | None = None,
+  points: np.ndarray,
+  valid: np.ndarray | None = None,
+  config: SliceConfig = SliceConfig(),
+  u: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
   """Slices one frame, one slice at a time.
 
@@ -35,7 +35,9 @@ def slice_frame_numpy(
   finite = np.isfinite(points).all(axis=1)
   xyz = np.where(finite[:, None], points[:, :3], 0.0).astype(np.float32)
   r2 = (xyz**2).sum(axis=1)
-  keep = finite & (r2 >= np.float32(config.min_radius**2)) & (r2 <= np.float32(config.max_radius**2))
+  keep = (
+    finite & (r2 >= np.float32(config.min_radius**2)) & (r2 <= np.float32(config.max_radius**2))
+  )
   if valid is not None:
     keep &= np.asarray(valid, bool)
   cells_per_turn = config.num_azimuth_cells

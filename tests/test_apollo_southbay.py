@@ -68,9 +68,11 @@ def test_read_points_every_encoding(tmp_path, encoding):
 def test_read_points_other_fields_and_types(tmp_path):
   xyz = np.random.default_rng(2).normal(size=(20, 3))
   ring, i = np.arange(20, dtype=np.uint16), np.arange(20, dtype=np.uint8) * 10
-  PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], ring, i], ("x", "y", "z", "ring", "i"),
-                         (np.float64, np.float64, np.float64, np.uint16, np.uint8)
-                         ).save(tmp_path / "b.pcd", encoding=Encoding.BINARY_COMPRESSED)
+  PointCloud.from_points(
+    [xyz[:, 0], xyz[:, 1], xyz[:, 2], ring, i],
+    ("x", "y", "z", "ring", "i"),
+    (np.float64, np.float64, np.float64, np.uint16, np.uint8),
+  ).save(tmp_path / "b.pcd", encoding=Encoding.BINARY_COMPRESSED)
   got = pcd.read_points(tmp_path / "b.pcd")
   np.testing.assert_allclose(got[:, :3], xyz, rtol=1e-6)
   np.testing.assert_array_equal(got[:, 3], i)  # 'i' counts as intensity; 'ring' is ignored
@@ -95,34 +97,43 @@ def test_read_points_errors_name_the_file(tmp_path):
 
 def test_quaternion_hand_cases():
   # qz = sin 45°, qw = cos 45°: +90° about z, x -> y.
-  np.testing.assert_allclose(aps.quaternion_to_matrix([0, 0, S45, S45]),
-                             [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+  np.testing.assert_allclose(
+    aps.quaternion_to_matrix([0, 0, S45, S45]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12
+  )
   # qx = sin 45°: +90° about x, y -> z.
-  np.testing.assert_allclose(aps.quaternion_to_matrix([S45, 0, 0, S45]),
-                             [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+  np.testing.assert_allclose(
+    aps.quaternion_to_matrix([S45, 0, 0, S45]), [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12
+  )
   np.testing.assert_allclose(aps.quaternion_to_matrix([0, 0, 0, 2.0]), np.eye(3))  # normalized
   matrix = np.eye(4)
   matrix[:3, :3] = aps.quaternion_to_matrix([0, 0, S45, S45])
-  np.testing.assert_allclose(np.asarray(geometry.matrix_to_pose(matrix)),
-                             [0, 0, 0, 0, 0, np.pi / 2], atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(geometry.matrix_to_pose(matrix)), [0, 0, 0, 0, 0, np.pi / 2], atol=1e-6
+  )
 
 
 def test_quaternion_matches_scipy():
   q = np.random.default_rng(0).normal(size=(16, 4))
-  np.testing.assert_allclose(aps.quaternion_to_matrix(q), Rotation.from_quat(q).as_matrix(),
-                             atol=1e-12)  # scipy: scalar last, Hamilton
+  np.testing.assert_allclose(
+    aps.quaternion_to_matrix(q), Rotation.from_quat(q).as_matrix(), atol=1e-12
+  )  # scipy: scalar last, Hamilton
 
 
 # --- a clean build -------------------------------------------------------------------------
 
 
 FRAMES = {
-    # (route, kind, session) -> {index: (points, translation offset, yaw)}
-    ("ColumbiaPark", "TrainData", "2018-10-03"): {1: (scan(10), 0.0, 0.0), 2: (scan(11), 1.0, 0.5),
-                                                  3: (scan(12), 2.0, np.pi / 2)},
-    ("ColumbiaPark", "TestData", "2018-10-11"): {1: (scan(20), 0.5, -0.3),
-                                                 7: (scan(21, 150), 1.5, 3.0)},
-    ("SunnyvaleBigloop", "TestData", "2018-10-03"): {4: (scan(30, 60), 9.0, 1.0)},
+  # (route, kind, session) -> {index: (points, translation offset, yaw)}
+  ("ColumbiaPark", "TrainData", "2018-10-03"): {
+    1: (scan(10), 0.0, 0.0),
+    2: (scan(11), 1.0, 0.5),
+    3: (scan(12), 2.0, np.pi / 2),
+  },
+  ("ColumbiaPark", "TestData", "2018-10-11"): {
+    1: (scan(20), 0.5, -0.3),
+    7: (scan(21, 150), 1.5, 3.0),
+  },
+  ("SunnyvaleBigloop", "TestData", "2018-10-03"): {4: (scan(30, 60), 9.0, 1.0)},
 }
 
 
@@ -132,9 +143,11 @@ def manual(tmp_path_factory) -> pathlib.Path:
   root = tmp_path_factory.mktemp("apollo")
   for (route, kind, date), frames in FRAMES.items():
     where = root / kind / route / date if route == "ColumbiaPark" else root / route / kind / date
-    session(where, {i: f[0] for i, f in frames.items()},
-            [pose_line(i, T0 + [d, 2 * d, 0.1 * d], yaw_q(yaw)) for i, (_, d, yaw) in
-             frames.items()])
+    session(
+      where,
+      {i: f[0] for i, f in frames.items()},
+      [pose_line(i, T0 + [d, 2 * d, 0.1 * d], yaw_q(yaw)) for i, (_, d, yaw) in frames.items()],
+    )
   # MapData is not read by default: a broken one must not matter.
   (root / "MapData" / "ColumbiaPark" / "2018-09-21" / "1" / "pcds").mkdir(parents=True)
   return root
@@ -142,22 +155,33 @@ def manual(tmp_path_factory) -> pathlib.Path:
 
 @pytest.fixture(scope="module")
 def built(manual, tmp_path_factory):
-  b = prepare(config("two", ("ColumbiaPark", "SunnyvaleBigloop")), manual,
-              tmp_path_factory.mktemp("tfds"))
+  b = prepare(
+    config("two", ("ColumbiaPark", "SunnyvaleBigloop")), manual, tmp_path_factory.mktemp("tfds")
+  )
   return b, b.as_data_source()
 
 
 def test_counts_ids_and_points(built):
   _, source = built
   assert {k: len(v) for k, v in source.items()} == {"train": 3, "test": 3}
-  got = {(split, int(e["sequence_id"]), int(e["frame_id"])): e
-         for split, src in source.items() for e in src}
+  got = {
+    (split, int(e["sequence_id"]), int(e["frame_id"])): e
+    for split, src in source.items()
+    for e in src
+  }
   # sequence_id = 1000 route + 100 split + session.
-  assert set(got) == {("train", 1000, 1), ("train", 1000, 2), ("train", 1000, 3),
-                      ("test", 1100, 1), ("test", 1100, 7), ("test", 5100, 4)}
+  assert set(got) == {
+    ("train", 1000, 1),
+    ("train", 1000, 2),
+    ("train", 1000, 3),
+    ("test", 1100, 1),
+    ("test", 1100, 7),
+    ("test", 5100, 4),
+  }
   e = got[("test", 1100, 7)]
-  np.testing.assert_allclose(e["points"], FRAMES["ColumbiaPark", "TestData", "2018-10-11"][7][0],
-                             atol=1e-4)
+  np.testing.assert_allclose(
+    e["points"], FRAMES["ColumbiaPark", "TestData", "2018-10-11"][7][0], atol=1e-4
+  )
   assert e["points"].dtype == np.float32 and e["num_points"] == 150 and not e["empty"]
 
 
@@ -175,8 +199,9 @@ def test_poses_relative_to_the_origin(built):
       # Millimeters: the origin is subtracted before the float32 rounding.
       np.testing.assert_allclose(e["pose_matrix"][:3, 3], t, atol=1e-3)
       np.testing.assert_allclose(e["pose"][:3], t, atol=1e-3)
-      np.testing.assert_allclose(e["pose"][3:], [0, 0, math.atan2(math.sin(yaw), math.cos(yaw))],
-                                 atol=1e-5)
+      np.testing.assert_allclose(
+        e["pose"][3:], [0, 0, math.atan2(math.sin(yaw), math.cos(yaw))], atol=1e-5
+      )
       np.testing.assert_allclose(e["pose_matrix"], geometry.pose_to_matrix(e["pose"]), atol=1e-3)
 
 
@@ -188,8 +213,9 @@ def test_clean_build_tally(built):
 
 def test_cli_named_config_and_data_source(manual, tmp_path, capsys):
   data_dir = tmp_path / "tfds"
-  assert aps.main([f"--manual_dir={manual}", "--config=SunnyvaleBigloop",
-                   f"--data_dir={data_dir}"]) == 0
+  assert (
+    aps.main([f"--manual_dir={manual}", "--config=SunnyvaleBigloop", f"--data_dir={data_dir}"]) == 0
+  )
   out = capsys.readouterr().out
   assert "apollo_southbay/SunnyvaleBigloop" in out and "test 1" in out
   assert "bad input (policy 'strict'): none" in out
@@ -212,10 +238,16 @@ def test_map_split_and_layouts(tmp_path):
   base = tmp_path / "m" / "Highway237"
   session(base / "TrainData" / "d", {1: scan(1)}, [pose_line(1, T0, yaw_q(0))])
   session(base / "TestData" / "d", {1: scan(2)}, [pose_line(1, T0, yaw_q(0))])
-  session(base / "MapData" / "2018-10-05" / "1", {5: scan(3), 6: scan(4)},
-          [pose_line(5, T0, yaw_q(0)), pose_line(6, T0, yaw_q(0))])
-  b = prepare(config("map", ("HighWay237",), splits=("train", "test", "map"), origin=T0),
-              tmp_path / "m", tmp_path / "tfds")
+  session(
+    base / "MapData" / "2018-10-05" / "1",
+    {5: scan(3), 6: scan(4)},
+    [pose_line(5, T0, yaw_q(0)), pose_line(6, T0, yaw_q(0))],
+  )
+  b = prepare(
+    config("map", ("HighWay237",), splits=("train", "test", "map"), origin=T0),
+    tmp_path / "m",
+    tmp_path / "tfds",
+  )
   source = b.as_data_source()
   assert {k: len(v) for k, v in source.items()} == {"train": 1, "test": 1, "map": 2}
   assert {int(e["sequence_id"]) for e in source["map"]} == {2200}
@@ -228,19 +260,22 @@ def test_map_split_and_layouts(tmp_path):
 def test_missing_layout_names_the_path(manual, tmp_path):
   cfg = config("one", ("ColumbiaPark",))
   (tmp_path / "empty").mkdir()
-  with pytest.raises(FileNotFoundError, match=re.escape(f"{tmp_path / 'empty'} does not exist "
-                                                        "or is empty")):
+  with pytest.raises(
+    FileNotFoundError, match=re.escape(f"{tmp_path / 'empty'} does not exist or is empty")
+  ):
     prepare(cfg, tmp_path / "empty", tmp_path / "tfds")
-  with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "TrainData" /
-                                                            "ColumbiaPark"))):
+  with pytest.raises(
+    FileNotFoundError, match=re.escape(str(tmp_path / "TrainData" / "ColumbiaPark"))
+  ):
     prepare(cfg, tmp_path, tmp_path / "tfds")  # no route folders
   session(tmp_path / "TrainData" / "ColumbiaPark" / "d", {1: scan(1)}, [pose_line(1, T0, yaw_q(0))])
   with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "TestData"))):
     prepare(cfg, tmp_path, tmp_path / "tfds")  # no TestData
   test_dir = tmp_path / "TestData" / "ColumbiaPark"
   (test_dir / "d" / "pcds").mkdir(parents=True)
-  with pytest.raises(FileNotFoundError, match=re.escape(str(test_dir / "d" / "poses" /
-                                                            "gt_poses.txt"))):
+  with pytest.raises(
+    FileNotFoundError, match=re.escape(str(test_dir / "d" / "poses" / "gt_poses.txt"))
+  ):
     prepare(cfg, tmp_path, tmp_path / "tfds")
   (test_dir / "d" / "pcds").rmdir()
   with pytest.raises(FileNotFoundError, match="session folders under " + re.escape(str(test_dir))):
@@ -256,23 +291,34 @@ def bad_manual(root: pathlib.Path) -> pathlib.Path:
   """One ColumbiaPark with every kind of bad input; 2 train and 1 test frames survive."""
   nan_scan = scan(2)
   nan_scan[[3, 10, 40], 1] = np.nan
-  train = session(root / "TrainData" / "ColumbiaPark" / "2018-10-03",
-                  {1: scan(1), 2: nan_scan, 4: scan(4), 5: scan(5), 6: scan(6)},
-                  [pose_line(1, T0, yaw_q(0)), pose_line(2, T0, yaw_q(0)),
-                   pose_line(3, T0, yaw_q(0)),                    # 3: its PCD is garbage
-                   "5 1507765412.05 1.0 2.0 3.0 0 0 0",           # 8 fields
-                   pose_line(6, T0, yaw_q(0)), pose_line(6, T0, yaw_q(1)),  # twice
-                   pose_line(7, T0, yaw_q(0)), pose_line(8, T0, yaw_q(0))])  # no PCDs
+  train = session(
+    root / "TrainData" / "ColumbiaPark" / "2018-10-03",
+    {1: scan(1), 2: nan_scan, 4: scan(4), 5: scan(5), 6: scan(6)},
+    [
+      pose_line(1, T0, yaw_q(0)),
+      pose_line(2, T0, yaw_q(0)),
+      pose_line(3, T0, yaw_q(0)),  # 3: its PCD is garbage
+      "5 1507765412.05 1.0 2.0 3.0 0 0 0",  # 8 fields
+      pose_line(6, T0, yaw_q(0)),
+      pose_line(6, T0, yaw_q(1)),  # twice
+      pose_line(7, T0, yaw_q(0)),
+      pose_line(8, T0, yaw_q(0)),
+    ],
+  )  # no PCDs
   (train / "pcds" / "3.pcd").write_bytes(np.random.default_rng(0).bytes(200))
   save_pcd(train / "pcds" / "x.pcd", scan(9))
-  session(root / "TestData" / "ColumbiaPark" / "2018-10-11", {1: scan(11), 2: scan(12)},
-          [pose_line(1, T0, yaw_q(0)), pose_line(2, T0, ("abc", 0, 0, 1))])
+  session(
+    root / "TestData" / "ColumbiaPark" / "2018-10-11",
+    {1: scan(11), 2: scan(12)},
+    [pose_line(1, T0, yaw_q(0)), pose_line(2, T0, ("abc", 0, 0, 1))],
+  )
   return root
 
 
 def test_skip_leaves_out_and_counts(tmp_path):
-  b = prepare(config("bad", ("ColumbiaPark",)), bad_manual(tmp_path / "m"), tmp_path / "tfds",
-              policy="skip")
+  b = prepare(
+    config("bad", ("ColumbiaPark",)), bad_manual(tmp_path / "m"), tmp_path / "tfds", policy="skip"
+  )
   source = b.as_data_source()
   assert {k: len(v) for k, v in source.items()} == {"train": 2, "test": 1}
   frames = {int(e["frame_id"]): e for e in source["train"]}
@@ -280,9 +326,15 @@ def test_skip_leaves_out_and_counts(tmp_path):
   assert not np.isnan(frames[2]["points"]).any()
   tally = json.loads((pathlib.Path(b.data_dir) / "bad_input.json").read_text())
   assert tally["policy"] == "skip"
-  assert tally["counts"] == {"nan_rows": 3, "unreadable_pcd": 1, "scan_without_pose": 1,
-                             "bad_pose_line": 2, "pose_without_scan": 2, "duplicate_pose": 1,
-                             "bad_frame_name": 1}
+  assert tally["counts"] == {
+    "nan_rows": 3,
+    "unreadable_pcd": 1,
+    "scan_without_pose": 1,
+    "bad_pose_line": 2,
+    "pose_without_scan": 2,
+    "duplicate_pose": 1,
+    "bad_frame_name": 1,
+  }
   assert "frame 7, 8" in tally["examples"]["pose_without_scan"][0]
 
 
@@ -292,10 +344,15 @@ def single_problem(root: pathlib.Path, kind: str) -> str:
   session(root / "TestData" / "ColumbiaPark" / "d", {1: scan(1)}, [pose_line(1, T0, yaw_q(0))])
   points, lines = {1: scan(2)}, [pose_line(1, T0, yaw_q(0))]
   poses = train / "poses" / "gt_poses.txt"
-  where = {"scan_without_pose": train / "pcds" / "2.pcd", "pose_without_scan": f"{poses}:2",
-           "bad_pose_line": f"{poses}:2", "duplicate_pose": f"{poses}:2",
-           "bad_frame_name": train / "pcds" / "first.pcd",
-           "unreadable_pcd": train / "pcds" / "1.pcd", "nan_rows": train / "pcds" / "1.pcd"}[kind]
+  where = {
+    "scan_without_pose": train / "pcds" / "2.pcd",
+    "pose_without_scan": f"{poses}:2",
+    "bad_pose_line": f"{poses}:2",
+    "duplicate_pose": f"{poses}:2",
+    "bad_frame_name": train / "pcds" / "first.pcd",
+    "unreadable_pcd": train / "pcds" / "1.pcd",
+    "nan_rows": train / "pcds" / "1.pcd",
+  }[kind]
   if kind == "scan_without_pose":
     points[2] = scan(3)
   elif kind == "pose_without_scan":
@@ -325,14 +382,19 @@ def test_eval_reports_table3_per_route(built, tmp_path):
   from slicetr_jax import tasks
   from slicetr_jax.data import datasets
   from slicetr_jax.evaluation import report
+
   b, source = built
   test = source["test"]
   poses = np.stack([e["pose"] for e in test]).astype(np.float64)
   ids = np.array([e["sequence_id"] for e in test])
   pred = poses.copy()
   pred[:, 0] += np.where(ids // 1000 == 1, 1.0, 3.0)  # ColumbiaPark off by 1 m, Sunnyvale 3 m
-  result = {"prediction": pred, "pose": poses, "sequence_id": ids,
-            "frame_id": np.array([e["frame_id"] for e in test])}
+  result = {
+    "prediction": pred,
+    "pose": poses,
+    "sequence_id": ids,
+    "frame_id": np.array([e["frame_id"] for e in test]),
+  }
   localize = tasks.get("localize")
   scores = localize.score(result, groups=datasets.report_groups(b))
   rows = scores["per_sequence"]
@@ -340,6 +402,11 @@ def test_eval_reports_table3_per_route(built, tmp_path):
   assert rows["ColumbiaPark"]["rmse_x_m"] == pytest.approx(1.0, abs=1e-4)
   assert rows["SunnyvaleBigloop"]["rmse_x_m"] == pytest.approx(3.0, abs=1e-4)
   assert rows["average"]["rmse_x_m"] == pytest.approx(2.0, abs=1e-4)
-  text = report.write(tmp_path, task=localize, result=result, scores=scores,
-                      header={"dataset": "apollo_southbay/two", "split": "test"}).read_text()
+  text = report.write(
+    tmp_path,
+    task=localize,
+    result=result,
+    scores=scores,
+    header={"dataset": "apollo_southbay/two", "split": "test"},
+  ).read_text()
   assert "| ColumbiaPark |" in text and "| SunnyvaleBigloop |" in text and "| average |" in text

@@ -16,7 +16,10 @@ import train_step  # noqa: E402
 def test_parse_variant():
   assert train_step.parse_variant("base") == {}
   assert train_step.parse_variant("remat=blocks, fused_bn=false,attention=none") == {
-      "remat": "blocks", "fused_bn": False, "attention": None}
+    "remat": "blocks",
+    "fused_bn": False,
+    "attention": None,
+  }
   assert train_step.parse_variant("num_pairs=1") == {"num_pairs": 1}
   with pytest.raises(ValueError, match="unknown key 'colour'"):
     train_step.parse_variant("colour=red")
@@ -27,19 +30,25 @@ def test_parse_variant():
 def test_variant_settings_split_run_keys_from_model_fields():
   class Args:
     sort, dtype = "xla", "float32"
+
   run, model = train_step.variant_settings(Args, "sort=auto,donate=false,remat=dots")
   assert run == {"sort": "auto", "dtype": "float32", "donate": False}
   assert model == {"remat": "dots"}
 
 
-@pytest.mark.parametrize("op_name, phase", [
+@pytest.mark.parametrize(
+  "op_name, phase",
+  [
     ("jit(pretext_train_step)/slicing/vmap()/sort", "slicing"),
     ("jit(pretext_train_step)/optimizer/add", "optimizer"),
     ("jit(pretext_train_step)/jvp(SliceTransformerNet)/backbone/x/dot_general", "forward"),
-    ("jit(pretext_train_step)/transpose(jvp(SliceTransformerNet))/backbone/x/dot_general",
-     "backward"),
+    (
+      "jit(pretext_train_step)/transpose(jvp(SliceTransformerNet))/backbone/x/dot_general",
+      "backward",
+    ),
     ("jit(pretext_train_step)/reduce_max", "other"),
-])
+  ],
+)
 def test_phase_of(op_name, phase):
   assert profile_step.phase_of(op_name) == phase
 
@@ -49,6 +58,7 @@ def test_hlo_instructions_read_opcodes_and_jax_names():
     with jax.named_scope("slicing"):
       c = jnp.sort(a)
     return jnp.tanh(c @ b)
+
   text = jax.jit(f).lower(jnp.ones((64, 64)), jnp.ones((64, 64))).compile().as_text()
   info = profile_step.hlo_instructions(text)
   kinds = {profile_step.kind_of(name, *info[name]) for name in info}

@@ -17,8 +17,12 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 WORKER = pathlib.Path(__file__).resolve().parent / "multihost_worker.py"
 
 
-SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "localhost", "SLURM_PROCID": "0",
-         "SLURM_LOCALID": "0"}
+SLURM = {
+  "SLURM_JOB_ID": "7",
+  "SLURM_STEP_NODELIST": "localhost",
+  "SLURM_PROCID": "0",
+  "SLURM_LOCALID": "0",
+}
 
 
 @pytest.fixture
@@ -37,9 +41,16 @@ def test_no_settings_and_no_cluster_is_one_process(no_cluster):
 def test_explicit_flags_win_and_environment_fills_in():
   p = distributed.plan("10.0.0.1:1234", 4, 2, env={})
   assert (p.mode, p.coordinator_address, p.num_processes, p.process_id) == (
-      "explicit", "10.0.0.1:1234", 4, 2)
-  env = {"SLICETR_COORDINATOR_ADDRESS": "h:1", "SLICETR_NUM_PROCESSES": "2",
-         "SLICETR_PROCESS_ID": "1"}
+    "explicit",
+    "10.0.0.1:1234",
+    4,
+    2,
+  )
+  env = {
+    "SLICETR_COORDINATOR_ADDRESS": "h:1",
+    "SLICETR_NUM_PROCESSES": "2",
+    "SLICETR_PROCESS_ID": "1",
+  }
   p = distributed.plan(env=env)
   assert (p.mode, p.coordinator_address, p.num_processes, p.process_id) == ("explicit", "h:1", 2, 1)
   assert distributed.plan(process_id=0, env=env).process_id == 0  # a flag beats the environment
@@ -62,11 +73,14 @@ def test_cluster_detection_is_jax_s_and_one_process_starts_nothing(no_cluster):
   assert distributed.plan("h:1", 2, 0, env={}).mode == "explicit"  # settings win
 
 
-@pytest.mark.parametrize("kwargs, message", [
+@pytest.mark.parametrize(
+  "kwargs, message",
+  [
     (dict(coordinator_address="h:1"), "num_processes, process_id missing"),
     (dict(coordinator_address="h:1", num_processes=2, process_id=2), "0 <= process_id"),
     (dict(coordinator_address="h:1", num_processes="two", process_id=0), "must be an integer"),
-])
+  ],
+)
 def test_incomplete_settings_are_refused(kwargs, message):
   if isinstance(kwargs.get("num_processes"), str):
     kwargs = dict(kwargs, num_processes=None)
@@ -84,21 +98,35 @@ def _free_port() -> int:
 
 
 def _run(*args, devices=1, env=None):
-  env = dict({k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_"))},
-             PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu",
-             XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **(env or {}))
-  return subprocess.Popen([sys.executable, str(WORKER), *map(str, args)], env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  env = dict(
+    {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_"))},
+    PYTHONPATH=str(ROOT),
+    JAX_PLATFORMS="cpu",
+    XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    **(env or {}),
+  )
+  return subprocess.Popen(
+    [sys.executable, str(WORKER), *map(str, args)],
+    env=env,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
 
 
 def _output(proc) -> tuple[np.ndarray, dict]:
   """(the losses, the RESUME record) a worker printed."""
   out, err = proc.communicate(timeout=600)
   assert proc.returncode == 0, err[-4000:]
-  lines = {line.split(" ", 1)[0]: line.split(" ", 1)[1] for line in out.splitlines()
-           if line.startswith(("LOSSES", "RESUME", "PLAN"))}
+  lines = {
+    line.split(" ", 1)[0]: line.split(" ", 1)[1]
+    for line in out.splitlines()
+    if line.startswith(("LOSSES", "RESUME", "PLAN"))
+  }
   return np.array([float(v) for v in lines["LOSSES"].split()]), {
-      "plan": lines["PLAN"], **json.loads(lines["RESUME"])}
+    "plan": lines["PLAN"],
+    **json.loads(lines["RESUME"]),
+  }
 
 
 def test_two_processes_equal_one_process_and_each_resumes_its_own_shard(tmp_path):
@@ -112,10 +140,22 @@ def test_two_processes_equal_one_process_and_each_resumes_its_own_shard(tmp_path
   """
   port = _free_port()
   workers = [
-      _run("--coordinator", f"localhost:{port}", "--num_processes", 2, "--process_id", 0,
-           "--workdir", tmp_path / "two"),
-      _run("--workdir", tmp_path / "two", env={**SLURM, "SLURM_NTASKS": "2", "SLURM_PROCID": "1",
-                                               "JAX_COORDINATOR_PORT": str(port)})]
+    _run(
+      "--coordinator",
+      f"localhost:{port}",
+      "--num_processes",
+      2,
+      "--process_id",
+      0,
+      "--workdir",
+      tmp_path / "two",
+    ),
+    _run(
+      "--workdir",
+      tmp_path / "two",
+      env={**SLURM, "SLURM_NTASKS": "2", "SLURM_PROCID": "1", "JAX_COORDINATOR_PORT": str(port)},
+    ),
+  ]
   single = _run("--workdir", tmp_path / "one", devices=2)  # at once: compiling is serial anyway
   (loss0, run0), (loss1, run1) = [_output(w) for w in workers]
   one_process, run = _output(single)

@@ -19,7 +19,12 @@ def load_config(name, arg=None):
 
 def test_pretext_recipe_matches_the_design():
   c = load_config("pretext")
-  assert (c.optimizer.name, c.optimizer.learning_rate, c.batch_size, c.num_epochs) == ("adam", 1e-3, 8, 100)
+  assert (c.optimizer.name, c.optimizer.learning_rate, c.batch_size, c.num_epochs) == (
+    "adam",
+    1e-3,
+    8,
+    100,
+  )
   assert SliceConfig(**c.slicing) == SliceConfig()  # the paper geometry
   tiny = load_config("pretext", "tiny")
   assert SliceConfig(**tiny.slicing).num_slices == 36  # presets shrink D, never the geometry

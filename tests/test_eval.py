@@ -25,10 +25,15 @@ CONFIGS = ROOT / "configs"
 def env(tfds_dir, tmp_path_factory):
   town = datasets.prepare("synthetic_town/tiny", tfds_dir)
   train = datasets.open_split(town, "train")
-  stats = losses.TranslationStats.from_poses(np.stack([train[i]["pose"] for i in range(len(train))]))
+  stats = losses.TranslationStats.from_poses(
+    np.stack([train[i]["pose"] for i in range(len(train))])
+  )
   runs = tmp_path_factory.mktemp("runs")
-  task_meta = {"localize": dict(translation_mean=stats.mean, translation_std=stats.std),
-               "classify": dict(num_classes=8), "pretext": {}}
+  task_meta = {
+    "localize": dict(translation_mean=stats.mean, translation_std=stats.std),
+    "classify": dict(num_classes=8),
+    "pretext": {},
+  }
   configs = {}
   for name, extra in task_meta.items():
     config = recipe.load(f"{name}:tiny", CONFIGS)
@@ -37,17 +42,30 @@ def env(tfds_dir, tmp_path_factory):
     make_checkpoint(runs / name, config, step=7, **extra)
     configs[name] = config
   # A training log, for the curves.
-  (runs / "localize" / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
-      {"step": 5, "loss": 2.0, "translation_error_m": 40.0},
-      {"step": 7, "loss": 1.5, "translation_error_m": 35.0, "eval_loss": 1.8,
-       "eval_translation_error_m": 38.0}]) + "\n")
+  (runs / "localize" / "metrics.jsonl").write_text(
+    "\n".join(
+      json.dumps(r)
+      for r in [
+        {"step": 5, "loss": 2.0, "translation_error_m": 40.0},
+        {
+          "step": 7,
+          "loss": 1.5,
+          "translation_error_m": 35.0,
+          "eval_loss": 1.8,
+          "eval_translation_error_m": 38.0,
+        },
+      ]
+    )
+    + "\n"
+  )
   return {"data_dir": tfds_dir, "runs": runs, "town": town, "configs": configs}
 
 
 def run_eval(env, task, splits=None, batch_size=None):
   """``runner.evaluate`` with the config saved in the checkpoint (``eval.py --workdir`` alone)."""
-  return runner.evaluate(None, env["runs"] / task, splits, batch_size=batch_size,
-                         show_progress=False)
+  return runner.evaluate(
+    None, env["runs"] / task, splits, batch_size=batch_size, show_progress=False
+  )
 
 
 def test_localize_report_scores_every_frame_in_the_paper_layouts(env):
@@ -72,8 +90,9 @@ def test_localize_report_scores_every_frame_in_the_paper_layouts(env):
     for png in ("trajectory.png", "error_cdf.png", "axis_errors.png", "training_curves.png"):
       assert (out / png).read_bytes()[:4] == b"\x89PNG", png
   # test holds three training drives: one Table III row each, and their average.
-  per_sequence = json.loads((env["runs"] / "localize" / "eval" / "test" / "metrics.json"
-                             ).read_text())["metrics"]["per_sequence"]
+  per_sequence = json.loads(
+    (env["runs"] / "localize" / "eval" / "test" / "metrics.json").read_text()
+  )["metrics"]["per_sequence"]
   assert len(per_sequence) == 4 and "average" in per_sequence
   assert scores["test"]["per_sequence"] == per_sequence  # what evaluate returns is what it wrote
 
@@ -96,13 +115,24 @@ def test_classify_report_has_overall_and_mean_class_accuracy(env):
   out = env["runs"] / "classify" / "eval" / "test"
   m = json.loads((out / "metrics.json").read_text())["metrics"]
   assert m["num_examples"] == 80
-  assert set(m["per_class"]) == {"car", "pedestrian", "light_pole", "traffic_sign", "tree",
-                                 "bush", "wall", "building"}
+  assert set(m["per_class"]) == {
+    "car",
+    "pedestrian",
+    "light_pole",
+    "traffic_sign",
+    "tree",
+    "bush",
+    "wall",
+    "building",
+  }
   rows = list(csv.DictReader(open(out / "predictions.csv")))
   hits = [r["label"] == r["predicted"] for r in rows]
   assert m["accuracy"] == pytest.approx(np.mean(hits))
-  per_class = [np.mean([h for h, r in zip(hits, rows) if r["label_name"] == c])
-               for c in m["per_class"] if m["per_class"][c]["count"]]
+  per_class = [
+    np.mean([h for h, r in zip(hits, rows) if r["label_name"] == c])
+    for c in m["per_class"]
+    if m["per_class"][c]["count"]
+  ]
   assert m["class_accuracy"] == pytest.approx(np.mean(per_class))
   report = (out / "report.md").read_text()
   assert "mean per-class accuracy" in report and "| car |" in report
@@ -114,27 +144,45 @@ def test_predict_poses_matches_the_eval_step(env):
   assert infer.step == 7 and infer.task == "localize"
   source = datasets.open_split(env["town"], "test")
   examples = [source[i] for i in range(5)]
-  poses = inference.predict_poses(variables, infer, [e["points"] for e in examples],
-                                  batch_size=4)  # 4 + a padded batch of 1
+  poses = inference.predict_poses(
+    variables, infer, [e["points"] for e in examples], batch_size=4
+  )  # 4 + a padded batch of 1
   assert poses.shape == (5, 6) and poses.dtype == np.float32
   assert np.all((poses[:, 3:] >= -np.pi) & (poses[:, 3:] < np.pi))
   # The training code's eval step on the same frames, padded as the input pipeline pads them.
   fitted = [pipeline.pad_or_subsample(e["points"], config.max_points) for e in examples]
-  batch = {"points": np.stack([p for p, _ in fitted]), "valid": np.stack([v for _, v in fitted]),
-           "pose": np.stack([e["pose"] for e in examples])}
-  state = TrainState(step=0, params=variables["params"], batch_stats=variables["batch_stats"],
-                     opt_state=None, rng=None)
-  step_metrics = jax.jit(lambda s, b: tasks.get("localize").eval_step(
-      s, b, None, model_config=infer.model_config, slice_config=infer.slice_config,
-      stats=infer.stats))(state, batch)
+  batch = {
+    "points": np.stack([p for p, _ in fitted]),
+    "valid": np.stack([v for _, v in fitted]),
+    "pose": np.stack([e["pose"] for e in examples]),
+  }
+  state = TrainState(
+    step=0,
+    params=variables["params"],
+    batch_stats=variables["batch_stats"],
+    opt_state=None,
+    rng=None,
+  )
+  step_metrics = jax.jit(
+    lambda s, b: tasks.get("localize").eval_step(
+      s,
+      b,
+      None,
+      model_config=infer.model_config,
+      slice_config=infer.slice_config,
+      stats=infer.stats,
+    )
+  )(state, batch)
   ours = metrics.localization_metrics(poses, batch["pose"])
-  assert ours["translation_error_m"] == pytest.approx(float(step_metrics["translation_error_m"]),
-                                                      rel=1e-4)
+  assert ours["translation_error_m"] == pytest.approx(
+    float(step_metrics["translation_error_m"]), rel=1e-4
+  )
   for axis in ("x", "y", "z"):
     assert ours[f"mae_{axis}_m"] == pytest.approx(float(step_metrics[f"mae_{axis}_m"]), rel=1e-4)
   for angle in ("roll", "pitch", "yaw"):
-    assert ours[f"mae_{angle}_deg"] == pytest.approx(float(step_metrics[f"mae_{angle}_deg"]),
-                                                     rel=1e-3, abs=1e-3)
+    assert ours[f"mae_{angle}_deg"] == pytest.approx(
+      float(step_metrics[f"mae_{angle}_deg"]), rel=1e-3, abs=1e-3
+    )
   # A frame's pose does not depend on its batch, nor on intensity being given.
   alone = inference.predict_poses(variables, infer, [examples[2]["points"][:, :3]], batch_size=1)
   np.testing.assert_allclose(alone[0], poses[2], rtol=1e-5, atol=1e-5)
@@ -193,12 +241,18 @@ def test_eval_on_a_workdir_alone_uses_the_saved_config_and_an_override_wins(env,
 
 def test_a_checkpoint_without_a_saved_config_asks_for_the_recipe(tmp_path):
   mngr = checkpoint.manager(tmp_path)
-  state = TrainState(step=jnp.int32(1), params={}, batch_stats={}, opt_state={},
-                     rng=jax.random.key_data(jax.random.key(0)))
+  state = TrainState(
+    step=jnp.int32(1),
+    params={},
+    batch_stats={},
+    opt_state={},
+    rng=jax.random.key_data(jax.random.key(0)),
+  )
 
   class Position:
     def get_state(self):
       return b"{}"
+
   checkpoint.save(mngr, state, Position(), {"task": "pretext", "model": "tiny"})
   mngr.wait_until_finished()
   with pytest.raises(ValueError, match="holds no config .*pass the recipe"):

@@ -24,7 +24,6 @@ PI32 = np.float32(np.pi)
 SAFE_PITCH = math.pi / 2 - 0.05
 
 
-
 def _to_numpy(fn):
   # NumPy outputs keep the assertions' indexing and arithmetic off JAX's
   # eager (per-op compiled) path.
@@ -41,19 +40,36 @@ def _jit_to_numpy(fn):
 # `test_eager_matches_jit` compares the two paths on random inputs.
 
 
-J = {name: _jit_to_numpy(getattr(geometry, name)) for name in (
-    "cartesian_to_spherical", "spherical_to_cartesian", "rotation_z",
-    "rotate_z", "euler_to_matrix", "matrix_to_euler", "pose_to_matrix",
-    "matrix_to_pose", "invert_transform", "transform_points",
-    "chain_transforms", "kitti_camera_to_velodyne", "wrap_angle")}
+J = {
+  name: _jit_to_numpy(getattr(geometry, name))
+  for name in (
+    "cartesian_to_spherical",
+    "spherical_to_cartesian",
+    "rotation_z",
+    "rotate_z",
+    "euler_to_matrix",
+    "matrix_to_euler",
+    "pose_to_matrix",
+    "matrix_to_pose",
+    "invert_transform",
+    "transform_points",
+    "chain_transforms",
+    "kitti_camera_to_velodyne",
+    "wrap_angle",
+  )
+}
 
 
-def _floats(lo: float, hi: float,
-            subnormal: bool = False) -> st.SearchStrategy:
+def _floats(lo: float, hi: float, subnormal: bool = False) -> st.SearchStrategy:
   # Bounds must be float32-representable; rounding them moves them < 1 ulp.
-  return st.floats(float(np.float32(lo)), float(np.float32(hi)), width=32,
-                   allow_nan=False, allow_infinity=False,
-                   allow_subnormal=subnormal)
+  return st.floats(
+    float(np.float32(lo)),
+    float(np.float32(hi)),
+    width=32,
+    allow_nan=False,
+    allow_infinity=False,
+    allow_subnormal=subnormal,
+  )
 
 
 def _array(shape: tuple[int, ...], lo: float, hi: float) -> st.SearchStrategy:
@@ -62,15 +78,14 @@ def _array(shape: tuple[int, ...], lo: float, hi: float) -> st.SearchStrategy:
 
 def _rpy(n: int, pitch: float = SAFE_PITCH) -> st.SearchStrategy:
   """(n, 3) [roll, pitch, yaw] with |pitch| <= `pitch`."""
-  return st.tuples(_array((n,), -math.pi, math.pi), _array((n,), -pitch, pitch),
-                   _array((n,), -math.pi, math.pi)).map(
-                       lambda c: np.stack(c, axis=-1))
+  return st.tuples(
+    _array((n,), -math.pi, math.pi), _array((n,), -pitch, pitch), _array((n,), -math.pi, math.pi)
+  ).map(lambda c: np.stack(c, axis=-1))
 
 
 def _poses(n: int, trans: float = 100.0) -> st.SearchStrategy:
   """(n, 6) poses with translations in [-trans, trans]."""
-  return st.tuples(_array((n, 3), -trans, trans), _rpy(n)).map(
-      lambda c: np.concatenate(c, axis=-1))
+  return st.tuples(_array((n, 3), -trans, trans), _rpy(n)).map(lambda c: np.concatenate(c, axis=-1))
 
 
 def _circular_diff(a, b) -> np.ndarray:
@@ -79,8 +94,7 @@ def _circular_diff(a, b) -> np.ndarray:
   return np.abs(np.angle(np.exp(1j * d)))
 
 
-def _random_transforms(rng: np.random.Generator, n: int,
-                       trans: float = 2.0) -> np.ndarray:
+def _random_transforms(rng: np.random.Generator, n: int, trans: float = 2.0) -> np.ndarray:
   """(n, 4, 4) float64 rigid transforms built with NumPy only."""
   rpy = rng.uniform(-np.pi, np.pi, size=(n, 3))
   rpy[:, 1] /= 2.5
@@ -115,54 +129,58 @@ class ConventionsTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      ("yaw_x", (0, 0, 90), (1, 0, 0), (0, 1, 0)),    # yaw: x -> y (counter-clockwise)
-      ("yaw_y", (0, 0, 90), (0, 1, 0), (-1, 0, 0)),
-      ("pitch_x", (0, 90, 0), (1, 0, 0), (0, 0, -1)),   # pitch: x -> -z
-      ("pitch_z", (0, 90, 0), (0, 0, 1), (1, 0, 0)),
-      ("roll_y", (90, 0, 0), (0, 1, 0), (0, 0, 1)),    # roll: y -> z
-      # Order: Rz(90) @ Rx(90) sends y -> z; Rx @ Rz would send it to -x.
-      ("yaw_after_roll", (90, 0, 90), (0, 1, 0), (0, 0, 1)),
-      # Rz(90) @ Ry(90) sends x -> -z; Ry @ Rz would send it to y.
-      ("yaw_after_pitch", (0, 90, 90), (1, 0, 0), (0, 0, -1)),
-      # Ry(90) @ Rx(90) sends y -> z -> x; Rx @ Ry would send it to z.
-      ("pitch_after_roll", (90, 90, 0), (0, 1, 0), (1, 0, 0)),
+    ("yaw_x", (0, 0, 90), (1, 0, 0), (0, 1, 0)),  # yaw: x -> y (counter-clockwise)
+    ("yaw_y", (0, 0, 90), (0, 1, 0), (-1, 0, 0)),
+    ("pitch_x", (0, 90, 0), (1, 0, 0), (0, 0, -1)),  # pitch: x -> -z
+    ("pitch_z", (0, 90, 0), (0, 0, 1), (1, 0, 0)),
+    ("roll_y", (90, 0, 0), (0, 1, 0), (0, 0, 1)),  # roll: y -> z
+    # Order: Rz(90) @ Rx(90) sends y -> z; Rx @ Rz would send it to -x.
+    ("yaw_after_roll", (90, 0, 90), (0, 1, 0), (0, 0, 1)),
+    # Rz(90) @ Ry(90) sends x -> -z; Ry @ Rz would send it to y.
+    ("yaw_after_pitch", (0, 90, 90), (1, 0, 0), (0, 0, -1)),
+    # Ry(90) @ Rx(90) sends y -> z -> x; Rx @ Ry would send it to z.
+    ("pitch_after_roll", (90, 90, 0), (0, 1, 0), (1, 0, 0)),
   )
   def test_euler_convention_hand_cases(self, rpy, vector, expected):
     rot = _to_numpy(self.variant(geometry.euler_to_matrix))(np.radians(rpy))
-    np.testing.assert_allclose(rot @ np.asarray(vector, np.float32), expected,
-                               atol=1e-6)
+    np.testing.assert_allclose(rot @ np.asarray(vector, np.float32), expected, atol=1e-6)
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_euler_to_matrix_matches_elementary_product(self):
     roll, pitch, yaw = 0.1, -0.7, 2.3
     expected = _rz(yaw) @ _ry(pitch) @ _rx(roll)
     np.testing.assert_allclose(
-        _to_numpy(self.variant(geometry.euler_to_matrix))(np.array([roll, pitch, yaw])),
-        expected, atol=1e-6)
+      _to_numpy(self.variant(geometry.euler_to_matrix))(np.array([roll, pitch, yaw])),
+      expected,
+      atol=1e-6,
+    )
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_pose_to_matrix_hand_case(self):
     # Yaw 90 deg then translate by (1, 2, 3): (1, 0, 0) -> (0, 1, 0) + t.
     transform = _to_numpy(self.variant(geometry.pose_to_matrix))(
-        np.array([1, 2, 3, 0, 0, np.pi / 2]))
+      np.array([1, 2, 3, 0, 0, np.pi / 2])
+    )
     point = _to_numpy(self.variant(geometry.transform_points))(
-        transform, np.array([[1.0, 0.0, 0.0]]))
+      transform, np.array([[1.0, 0.0, 0.0]])
+    )
     np.testing.assert_allclose(point, [[1, 3, 3]], atol=1e-6)
     np.testing.assert_array_equal(transform[3], [0, 0, 0, 1])
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_rotation_z_is_counter_clockwise(self):
     rot = _to_numpy(self.variant(geometry.rotation_z))(np.pi / 2)
-    np.testing.assert_allclose(rot @ np.array([1.0, 0, 0]), [0, 1, 0],
-                               atol=1e-6)
+    np.testing.assert_allclose(rot @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-6)
     np.testing.assert_allclose(rot, _rz(np.pi / 2), atol=1e-6)
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_rotate_z_hand_case(self):
     points = np.array([[1.0, 0.0, 2.0, 0.25]], np.float32)
     np.testing.assert_allclose(
-        _to_numpy(self.variant(geometry.rotate_z))(points, np.pi / 2),
-        [[0.0, 1.0, 2.0, 0.25]], atol=1e-6)
+      _to_numpy(self.variant(geometry.rotate_z))(points, np.pi / 2),
+      [[0.0, 1.0, 2.0, 0.25]],
+      atol=1e-6,
+    )
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(("up", np.pi / 2), ("down", -np.pi / 2))
@@ -176,17 +194,16 @@ class ConventionsTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      ("below_2pi_tiny", (1.0, -1e-30, 0.0), 0.0),  # atan2 = -1e-30; + 2*pi rounds to 2*pi.
-      ("below_2pi_ulp", (1.0, -1e-7, 0.0), 0.0),    # Same, one ulp below 2*pi in float32.
-      ("minus_zero", (1.0, -0.0, 0.0), 0.0),
-      ("minus_x_minus_zero", (-1.0, -0.0, 0.0), np.pi),  # atan2 = -pi.
-      ("minus_x", (-1.0, 0.0, 0.0), np.pi),
-      ("minus_y", (0.0, -1.0, 0.0), 1.5 * np.pi),
-      ("origin", (0.0, 0.0, 0.0), 0.0),
+    ("below_2pi_tiny", (1.0, -1e-30, 0.0), 0.0),  # atan2 = -1e-30; + 2*pi rounds to 2*pi.
+    ("below_2pi_ulp", (1.0, -1e-7, 0.0), 0.0),  # Same, one ulp below 2*pi in float32.
+    ("minus_zero", (1.0, -0.0, 0.0), 0.0),
+    ("minus_x_minus_zero", (-1.0, -0.0, 0.0), np.pi),  # atan2 = -pi.
+    ("minus_x", (-1.0, 0.0, 0.0), np.pi),
+    ("minus_y", (0.0, -1.0, 0.0), 1.5 * np.pi),
+    ("origin", (0.0, 0.0, 0.0), 0.0),
   )
   def test_azimuth_edge_cases(self, point, expected):
-    az, _, _ = _to_numpy(self.variant(geometry.cartesian_to_spherical))(
-        np.array(point, np.float32))
+    az, _, _ = _to_numpy(self.variant(geometry.cartesian_to_spherical))(np.array(point, np.float32))
     az = float(az)
     assert 0.0 <= az < TWO_PI32
     assert _circular_diff(az, expected) < 2e-7
@@ -207,12 +224,10 @@ class ConventionsTest(chex.TestCase):
 @given(_array((16, 3), -50, 50))
 def test_cartesian_spherical_round_trip(xyz):
   az, el, r = J["cartesian_to_spherical"](xyz)
-  np.testing.assert_allclose(J["spherical_to_cartesian"](az, el, r), xyz,
-                             atol=2e-4)
+  np.testing.assert_allclose(J["spherical_to_cartesian"](az, el, r), xyz, atol=2e-4)
   # Definitions, checked against float64 NumPy.
   x, y, z = xyz.astype(np.float64).T
-  np.testing.assert_allclose(r, np.sqrt(x**2 + y**2 + z**2), rtol=1e-6,
-                             atol=1e-6)
+  np.testing.assert_allclose(r, np.sqrt(x**2 + y**2 + z**2), rtol=1e-6, atol=1e-6)
   np.testing.assert_allclose(el, np.arctan2(z, np.hypot(x, y)), atol=1e-6)
   # On the z axis the azimuth is arbitrary (atan2(-0, -0) = -pi, for one).
   off_axis = np.hypot(x, y) > 0
@@ -220,11 +235,13 @@ def test_cartesian_spherical_round_trip(xyz):
 
 
 @PROPERTY
-@given(_array((16,), 0, 2 * math.pi - 1e-3),
-       _array((16,), -SAFE_PITCH, SAFE_PITCH), _array((16,), 0.1, 100))
+@given(
+  _array((16,), 0, 2 * math.pi - 1e-3),
+  _array((16,), -SAFE_PITCH, SAFE_PITCH),
+  _array((16,), 0.1, 100),
+)
 def test_spherical_cartesian_round_trip(az, el, r):
-  az2, el2, r2 = J["cartesian_to_spherical"](
-      J["spherical_to_cartesian"](az, el, r))
+  az2, el2, r2 = J["cartesian_to_spherical"](J["spherical_to_cartesian"](az, el, r))
   assert np.all(_circular_diff(az2, az) < 1e-5)
   np.testing.assert_allclose(el2, el, atol=1e-5)
   np.testing.assert_allclose(r2, r, rtol=1e-5)
@@ -232,13 +249,13 @@ def test_spherical_cartesian_round_trip(az, el, r):
 
 # Signed zeros, values whose angle rounds onto 2*pi, and subnormals.
 # Each as the float32 it stands for: Hypothesis refuses an element the array cannot hold exactly.
-_EDGE = st.sampled_from([float(np.float32(v)) for v in (0.0, -0.0, 1e-30, -1e-30, -1e-7, 1e-38,
-                                                          -1e-45)])
+_EDGE = st.sampled_from(
+  [float(np.float32(v)) for v in (0.0, -0.0, 1e-30, -1e-30, -1e-7, 1e-38, -1e-45)]
+)
 
 
 @PROPERTY
-@given(hnp.arrays(np.float32, (32, 3),
-                  elements=st.one_of(_EDGE, _floats(-1e3, 1e3, True))))
+@given(hnp.arrays(np.float32, (32, 3), elements=st.one_of(_EDGE, _floats(-1e3, 1e3, True))))
 def test_azimuth_always_in_range(xyz):
   az, el, r = J["cartesian_to_spherical"](xyz)
   az = np.asarray(az)
@@ -278,8 +295,7 @@ def test_pose_matrix_round_trip(pose):
   pose2 = J["matrix_to_pose"](transform)
   np.testing.assert_array_equal(pose2[:, :3], pose[:, :3])
   assert np.all(_circular_diff(pose2[:, 3:], pose[:, 3:]) < 5e-5)
-  np.testing.assert_allclose(J["pose_to_matrix"](pose2), transform,
-                             atol=2e-6)
+  np.testing.assert_allclose(J["pose_to_matrix"](pose2), transform, atol=2e-6)
 
 
 # ------------------------------------------------------------ transforms
@@ -293,8 +309,7 @@ def test_invert_transform(pose):
   eye = np.broadcast_to(np.eye(4), (8, 4, 4))
   np.testing.assert_allclose(inverse @ transform, eye, atol=1e-4)
   np.testing.assert_allclose(transform @ inverse, eye, atol=1e-4)
-  np.testing.assert_allclose(
-      inverse, np.linalg.inv(np.asarray(transform, np.float64)), atol=1e-4)
+  np.testing.assert_allclose(inverse, np.linalg.inv(np.asarray(transform, np.float64)), atol=1e-4)
 
 
 @PROPERTY
@@ -302,8 +317,9 @@ def test_invert_transform(pose):
 def test_rotation_z_orthonormal(angle):
   rot = np.asarray(J["rotation_z"](angle), np.float64)
   assert rot.shape == (8, 3, 3)
-  np.testing.assert_allclose(rot @ np.swapaxes(rot, -1, -2),
-                             np.broadcast_to(np.eye(3), (8, 3, 3)), atol=1e-6)
+  np.testing.assert_allclose(
+    rot @ np.swapaxes(rot, -1, -2), np.broadcast_to(np.eye(3), (8, 3, 3)), atol=1e-6
+  )
   np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-6)
 
 
@@ -358,8 +374,7 @@ def _chain_loop(relative: np.ndarray, initial: np.ndarray) -> np.ndarray:
 
 
 @PROPERTY
-@given(st.integers(0, 2**32 - 1), st.sampled_from([1, 2, 7]),
-       st.booleans())
+@given(st.integers(0, 2**32 - 1), st.sampled_from([1, 2, 7]), st.booleans())
 def test_chain_transforms_matches_loop(seed, length, with_initial):
   rng = np.random.default_rng(seed)
   relative = _random_transforms(rng, length)
@@ -376,10 +391,10 @@ def test_chain_transforms_paper_recurrence():
   step = J["pose_to_matrix"](np.array([[1.0, 0, 0, 0, 0, 0]] * 3))
   initial = J["pose_to_matrix"](np.array([10.0, 0, 0, 0, 0, np.pi / 2]))
   out = J["chain_transforms"](step, initial)
-  np.testing.assert_allclose(out[:, :3, 3],
-                             [[10, 1, 0], [10, 2, 0], [10, 3, 0]], atol=1e-5)
-  np.testing.assert_allclose(J["chain_transforms"](step)[:, :3, 3],
-                             [[1, 0, 0], [2, 0, 0], [3, 0, 0]], atol=1e-6)
+  np.testing.assert_allclose(out[:, :3, 3], [[10, 1, 0], [10, 2, 0], [10, 3, 0]], atol=1e-5)
+  np.testing.assert_allclose(
+    J["chain_transforms"](step)[:, :3, 3], [[1, 0, 0], [2, 0, 0], [3, 0, 0]], atol=1e-6
+  )
 
 
 def test_chain_transforms_batched_matches_per_sequence():
@@ -389,11 +404,11 @@ def test_chain_transforms_batched_matches_per_sequence():
   batched = J["chain_transforms"](relative, initial)
   for b in range(2):
     np.testing.assert_allclose(
-        batched[b], J["chain_transforms"](relative[b], initial[b]),
-        atol=1e-5)
+      batched[b], J["chain_transforms"](relative[b], initial[b]), atol=1e-5
+    )
   np.testing.assert_allclose(
-      jax.jit(jax.vmap(geometry.chain_transforms))(relative, initial),
-      batched, atol=1e-5)
+    jax.jit(jax.vmap(geometry.chain_transforms))(relative, initial), batched, atol=1e-5
+  )
 
 
 def test_kitti_camera_to_velodyne_synthetic():
@@ -403,11 +418,9 @@ def test_kitti_camera_to_velodyne_synthetic():
   vel = J["kitti_camera_to_velodyne"](poses, tr)
   # A Velodyne point mapped to the Velodyne world and then into cam0-world
   # coordinates must agree with going through the camera pose.
-  np.testing.assert_allclose(tr @ np.asarray(vel, np.float64), poses @ tr,
-                             atol=1e-4)
+  np.testing.assert_allclose(tr @ np.asarray(vel, np.float64), poses @ tr, atol=1e-4)
   # The identity camera pose is the identity Velodyne pose.
-  np.testing.assert_allclose(
-      J["kitti_camera_to_velodyne"](np.eye(4), tr), np.eye(4), atol=1e-5)
+  np.testing.assert_allclose(J["kitti_camera_to_velodyne"](np.eye(4), tr), np.eye(4), atol=1e-5)
 
 
 # ------------------------------------------------------------------ wrap_angle
@@ -442,18 +455,24 @@ class WrapAngleTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      ("pi", np.pi, -np.pi), ("minus_pi", -np.pi, -np.pi), ("zero", 0.0, 0.0),
-      ("three_halves_pi", 1.5 * np.pi, -0.5 * np.pi),
-      ("minus_five_halves_pi", -2.5 * np.pi, -0.5 * np.pi), ("seven", 7.0, 7.0 - 2 * np.pi))
+    ("pi", np.pi, -np.pi),
+    ("minus_pi", -np.pi, -np.pi),
+    ("zero", 0.0, 0.0),
+    ("three_halves_pi", 1.5 * np.pi, -0.5 * np.pi),
+    ("minus_five_halves_pi", -2.5 * np.pi, -0.5 * np.pi),
+    ("seven", 7.0, 7.0 - 2 * np.pi),
+  )
   def test_hand_cases(self, angle, expected):
-    np.testing.assert_allclose(self.variant(geometry.wrap_angle)(jnp.asarray(angle)), expected,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+      self.variant(geometry.wrap_angle)(jnp.asarray(angle)), expected, atol=1e-6
+    )
 
 
 def test_wrap_angle_numpy_in_numpy_out():
   # Host code (metrics, synthetic trajectories) wraps float64 NumPy arrays: no float32 detour.
-  angle = np.concatenate([np.random.default_rng(9).uniform(-50, 50, 1000),
-                          np.arange(-101, 102) * np.pi, [-0.0, 1e-300]])
+  angle = np.concatenate(
+    [np.random.default_rng(9).uniform(-50, 50, 1000), np.arange(-101, 102) * np.pi, [-0.0, 1e-300]]
+  )
   wrapped = geometry.wrap_angle(angle)
   assert isinstance(wrapped, np.ndarray) and wrapped.dtype == np.float64
   assert np.all(wrapped >= -np.pi) and np.all(wrapped < np.pi)
@@ -477,21 +496,20 @@ def test_wrap_angle_leaves_the_principal_range_unchanged():
 
 _Z = np.zeros
 _SHAPE_ERRORS = [
-    (geometry.pose_to_matrix, (_Z((5, 7)),), "pose_to_matrix expects (..., 6), "
-     "got shape (5, 7)"),
-    (geometry.matrix_to_pose, (_Z((3, 4)),), "(..., 4, 4), got shape (3, 4)"),
-    (geometry.euler_to_matrix, (_Z((2,)),), "(..., 3), got shape (2,)"),
-    (geometry.matrix_to_euler, (_Z((4, 4)),), "(..., 3, 3), got shape (4, 4)"),
-    (geometry.invert_transform, (_Z((4, 3)),), "(..., 4, 4), got shape (4, 3)"),
-    (geometry.cartesian_to_spherical, (_Z((10, 2)),), "(..., C>=3)"),
-    (geometry.rotate_z, (_Z((10, 2)), 0.0), "(..., N, C>=3), got shape (10, 2)"),
-    (geometry.rotate_z, (_Z((3,)), 0.0), "(..., N, C>=3), got shape (3,)"),
-    (geometry.transform_points, (np.eye(4), _Z((10, 2))), "(..., N, C>=3)"),
-    (geometry.transform_points, (np.eye(3), _Z((10, 3))), "(..., 4, 4)"),
-    (geometry.chain_transforms, (np.eye(4),), "(..., T, 4, 4), got shape (4, 4)"),
-    (geometry.chain_transforms, (_Z((3, 4, 4)), np.eye(3)), "(..., 4, 4)"),
-    (geometry.kitti_camera_to_velodyne, (np.eye(4), _Z((3, 4))), "(4, 4)"),
-    (geometry.kitti_camera_to_velodyne, (_Z((3, 4)), np.eye(4)), "(..., 4, 4)"),
+  (geometry.pose_to_matrix, (_Z((5, 7)),), "pose_to_matrix expects (..., 6), got shape (5, 7)"),
+  (geometry.matrix_to_pose, (_Z((3, 4)),), "(..., 4, 4), got shape (3, 4)"),
+  (geometry.euler_to_matrix, (_Z((2,)),), "(..., 3), got shape (2,)"),
+  (geometry.matrix_to_euler, (_Z((4, 4)),), "(..., 3, 3), got shape (4, 4)"),
+  (geometry.invert_transform, (_Z((4, 3)),), "(..., 4, 4), got shape (4, 3)"),
+  (geometry.cartesian_to_spherical, (_Z((10, 2)),), "(..., C>=3)"),
+  (geometry.rotate_z, (_Z((10, 2)), 0.0), "(..., N, C>=3), got shape (10, 2)"),
+  (geometry.rotate_z, (_Z((3,)), 0.0), "(..., N, C>=3), got shape (3,)"),
+  (geometry.transform_points, (np.eye(4), _Z((10, 2))), "(..., N, C>=3)"),
+  (geometry.transform_points, (np.eye(3), _Z((10, 3))), "(..., 4, 4)"),
+  (geometry.chain_transforms, (np.eye(4),), "(..., T, 4, 4), got shape (4, 4)"),
+  (geometry.chain_transforms, (_Z((3, 4, 4)), np.eye(3)), "(..., 4, 4)"),
+  (geometry.kitti_camera_to_velodyne, (np.eye(4), _Z((3, 4))), "(4, 4)"),
+  (geometry.kitti_camera_to_velodyne, (_Z((3, 4)), np.eye(4)), "(..., 4, 4)"),
 ]
 
 
@@ -500,8 +518,9 @@ class ShapesAndDtypesTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      (f"{fn.__name__}_{i}", fn, args, expected)
-      for i, (fn, args, expected) in enumerate(_SHAPE_ERRORS))
+    (f"{fn.__name__}_{i}", fn, args, expected)
+    for i, (fn, args, expected) in enumerate(_SHAPE_ERRORS)
+  )
   def test_shape_errors_name_expected_shape(self, fn, args, expected):
     with pytest.raises(ValueError, match=re.escape(expected)):
       self.variant(fn)(*args)
@@ -534,13 +553,15 @@ def test_eager_matches_jit():
   points = rng.normal(size=(4, 20, 4)).astype(np.float32)
   # Eager mode compiles every primitive separately, so only a few functions.
   cases = [
-      (geometry.pose_to_matrix, (pose,)),
-      (geometry.cartesian_to_spherical, (points,)),
+    (geometry.pose_to_matrix, (pose,)),
+    (geometry.cartesian_to_spherical, (points,)),
   ]
   for fn, args in cases:
     jax.tree.map(
-        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
-        fn(*args), J[fn.__name__](*args))
+      lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
+      fn(*args),
+      J[fn.__name__](*args),
+    )
 
 
 def test_vmap_matches_batched():
@@ -553,31 +574,46 @@ def test_vmap_matches_batched():
   def vmapped(name, *args, in_axes=0):
     return jax.jit(jax.vmap(getattr(geometry, name), in_axes=in_axes))(*args)
 
-  np.testing.assert_allclose(vmapped("pose_to_matrix", pose), transform,
-                             atol=1e-6)
-  np.testing.assert_allclose(vmapped("transform_points", transform, points),
-                             J["transform_points"](transform, points),
-                             atol=1e-5)
-  np.testing.assert_allclose(vmapped("rotate_z", points, angle),
-                             J["rotate_z"](points, angle), atol=1e-5)
-  np.testing.assert_allclose(vmapped("invert_transform", transform),
-                             J["invert_transform"](transform), atol=1e-6)
+  np.testing.assert_allclose(vmapped("pose_to_matrix", pose), transform, atol=1e-6)
   np.testing.assert_allclose(
-      np.stack(vmapped("cartesian_to_spherical", points)),
-      np.stack(J["cartesian_to_spherical"](points)), atol=1e-6)
+    vmapped("transform_points", transform, points),
+    J["transform_points"](transform, points),
+    atol=1e-5,
+  )
+  np.testing.assert_allclose(
+    vmapped("rotate_z", points, angle), J["rotate_z"](points, angle), atol=1e-5
+  )
+  np.testing.assert_allclose(
+    vmapped("invert_transform", transform), J["invert_transform"](transform), atol=1e-6
+  )
+  np.testing.assert_allclose(
+    np.stack(vmapped("cartesian_to_spherical", points)),
+    np.stack(J["cartesian_to_spherical"](points)),
+    atol=1e-6,
+  )
   # One transform per frame applied to one shared cloud.
-  shared = vmapped("transform_points", transform, points[0],
-                   in_axes=(0, None))
-  np.testing.assert_allclose(
-      shared[2], J["transform_points"](transform[2], points[0]), atol=1e-5)
+  shared = vmapped("transform_points", transform, points[0], in_axes=(0, None))
+  np.testing.assert_allclose(shared[2], J["transform_points"](transform[2], points[0]), atol=1e-5)
 
 
 def test_polynomial_azimuth_error_bound_against_float64():
   """The slicer's azimuth: at most 6e-7 rad (about 3 float32 ulps of 2π) from float64 atan2."""
   rng = np.random.default_rng(0)
   xy = rng.normal(size=(2, 1_000_000)).astype(np.float32) * np.float32(30)
-  special = np.array([[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [-1, 1], [1, -1e-7], [-1, -1e-7],
-                      [np.cos(np.pi / 8), np.sin(np.pi / 8)]], np.float32).T
+  special = np.array(
+    [
+      [1, 0],
+      [0, 1],
+      [-1, 0],
+      [0, -1],
+      [1, 1],
+      [-1, 1],
+      [1, -1e-7],
+      [-1, -1e-7],
+      [np.cos(np.pi / 8), np.sin(np.pi / 8)],
+    ],
+    np.float32,
+  ).T
   x, y = np.concatenate([xy, special], axis=1)
   got = np.asarray(jax.jit(geometry.azimuth)(x, y), np.float64)
   want = np.mod(np.arctan2(y.astype(np.float64), x.astype(np.float64)), 2 * np.pi)

@@ -10,18 +10,25 @@ from slicetr_jax.training import host_memory as hm
 GLIBC = (2, 36)
 
 
-@pytest.mark.parametrize("environ, glibc, thp, want", [
+@pytest.mark.parametrize(
+  "environ, glibc, thp, want",
+  [
     ({}, GLIBC, "madvise", "glibc.malloc.hugetlb=1"),
     ({}, GLIBC, "always", "glibc.malloc.hugetlb=1"),
-    ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, GLIBC, "madvise",
-     "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"),  # the user's tunables are kept
+    (
+      {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"},
+      GLIBC,
+      "madvise",
+      "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1",
+    ),  # the user's tunables are kept
     ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, GLIBC, "madvise", None),  # the opt-out
     ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, GLIBC, "madvise", None),  # after the re-exec
     ({}, GLIBC, "never", None),
     ({}, GLIBC, None, None),  # no THP file
     ({}, (2, 31), "madvise", None),  # glibc before the tunable
     ({}, None, "madvise", None),  # musl, macOS
-])
+  ],
+)
 def test_the_environment_to_re_execute_with(environ, glibc, thp, want):
   env = hm.huge_page_environment({"PATH": "/bin", **environ}, glibc, thp)
   if want is None:
@@ -65,9 +72,15 @@ def test_reexec_replaces_the_process_with_the_same_argv_and_the_tunable(monkeypa
   monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
   with pytest.raises(_Exec):
     hm.reexec_with_huge_pages()
-  (path, argv, env), = calls
+  ((path, argv, env),) = calls
   # The interpreter's own options survive: sys.orig_argv, not sys.argv.
-  assert path == sys.executable and argv == [sys.executable, "-X", "dev", "train.py", "--workdir=/w"]
+  assert path == sys.executable and argv == [
+    sys.executable,
+    "-X",
+    "dev",
+    "train.py",
+    "--workdir=/w",
+  ]
   assert env["GLIBC_TUNABLES"] == "glibc.malloc.hugetlb=1"
 
   # The re-executed process (the variable set) goes on without a second exec.

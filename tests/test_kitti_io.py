@@ -38,8 +38,9 @@ def test_real_poses_and_calib(kitti_dir):
   np.testing.assert_array_equal(poses[:, 3], np.tile([0, 0, 0, 1], (4541, 1)))
   np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
   rot = poses[:, :3, :3]
-  np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2),
-                             np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
+  np.testing.assert_allclose(
+    rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5
+  )
 
   calib = kitti.read_calib(kitti_dir / "sequences" / "00" / "calib.txt")
   tr = kitti.read_velodyne_to_cam(kitti_dir / "sequences" / "00" / "calib.txt")
@@ -114,7 +115,8 @@ def test_poses_parse_row_major(tmp_path):
   poses = kitti.read_poses(path)
   assert poses.shape == (1, 4, 4) and poses.dtype == np.float64
   np.testing.assert_array_equal(
-      poses[0], [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9, 10, 11], [0, 0, 0, 1]])
+    poses[0], [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9, 10, 11], [0, 0, 0, 1]]
+  )
 
 
 def test_calib_without_tr_names_file(tmp_path):

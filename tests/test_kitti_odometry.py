@@ -11,10 +11,9 @@ from slicetr_jax.data import builders
 from slicetr_jax.data.real import bad_input, kitti, kitti_odometry
 
 # A fabricated Velodyne -> cam0 calibration: a 90 degree turn about z plus an offset.
-_TR = np.array([[0., -1., 0., 0.1],
-                [1., 0., 0., 0.2],
-                [0., 0., 1., 0.3],
-                [0., 0., 0., 1.]])
+_TR = np.array(
+  [[0.0, -1.0, 0.0, 0.1], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.3], [0.0, 0.0, 0.0, 1.0]]
+)
 
 
 def _cam_translation(frame: int) -> np.ndarray:
@@ -22,8 +21,9 @@ def _cam_translation(frame: int) -> np.ndarray:
   return np.array([1.0 * frame, 0.5, 2.0 * frame])
 
 
-def _write_sequence(root: pathlib.Path, seq: str, scans: dict[int, np.ndarray | bytes],
-                    num_poses: int) -> None:
+def _write_sequence(
+  root: pathlib.Path, seq: str, scans: dict[int, np.ndarray | bytes], num_poses: int
+) -> None:
   """Writes sequences/seq/{velodyne/*.bin, calib.txt} and poses/seq.txt under ``root``."""
   velodyne = root / "sequences" / seq / "velodyne"
   velodyne.mkdir(parents=True)
@@ -34,8 +34,9 @@ def _write_sequence(root: pathlib.Path, seq: str, scans: dict[int, np.ndarray | 
     else:
       np.asarray(scan, "<f4").tofile(path)
   calib = root / "sequences" / seq / "calib.txt"
-  calib.write_text("P0: " + " ".join(["0"] * 12) + "\nTr: "
-                   + " ".join(f"{v:.12e}" for v in _TR[:3].ravel()) + "\n")
+  calib.write_text(
+    "P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12e}" for v in _TR[:3].ravel()) + "\n"
+  )
   (root / "poses").mkdir(exist_ok=True)
   lines = []
   for frame in range(num_poses):
@@ -60,8 +61,10 @@ def _prepare(manual_dir, data_dir, config="seq00", policy="strict"):
 
 def _read(b, split: str) -> list[dict]:
   source = b.as_data_source()[split]
-  return sorted((source[i] for i in range(len(source))),
-                key=lambda e: (int(e["sequence_id"]), int(e["frame_id"])))
+  return sorted(
+    (source[i] for i in range(len(source))),
+    key=lambda e: (int(e["sequence_id"]), int(e["frame_id"])),
+  )
 
 
 # The real fixture: 4 scans of sequence 00, all 4,541 poses.
@@ -100,8 +103,11 @@ def test_real_pose_matches_hand_computation(real_skip, kitti_dir):
   b, _ = real_skip
   frame5 = next(e for e in _read(b, "train") if e["frame_id"] == 5)
   # Independent of the library: parse the text files with numpy, float64.
-  tr_line = next(line for line in (kitti_dir / "sequences/00/calib.txt").read_text().splitlines()
-                 if line.startswith("Tr:"))
+  tr_line = next(
+    line
+    for line in (kitti_dir / "sequences/00/calib.txt").read_text().splitlines()
+    if line.startswith("Tr:")
+  )
   tr = np.vstack([np.array(tr_line.split()[1:], float).reshape(3, 4), [0, 0, 0, 1]])
   p5 = np.vstack([np.loadtxt(kitti_dir / "poses/00.txt")[5].reshape(3, 4), [0, 0, 0, 1]])
   expected = np.linalg.inv(tr) @ p5 @ tr
@@ -117,14 +123,18 @@ def test_real_pose_matches_hand_computation(real_skip, kitti_dir):
 
 def test_configs_map_splits_to_sequences():
   configs = kitti_odometry.CONFIGS
-  assert configs["default"].splits == {"train": ("00", "01", "02", "03", "04", "05", "06", "07"),
-                                       "test": ("08", "09", "10")}
+  assert configs["default"].splits == {
+    "train": ("00", "01", "02", "03", "04", "05", "06", "07"),
+    "test": ("08", "09", "10"),
+  }
   assert configs["per_sequence"].splits == {f"seq_{i:02d}": (f"{i:02d}",) for i in range(11)}
   assert configs["seq00"].splits == {"train": ("00",)}
   assert _config(train=(0, "1")).splits == {"train": ("00", "01")}
 
 
-@pytest.mark.parametrize("splits, match", [
+@pytest.mark.parametrize(
+  "splits, match",
+  [
     ({"test": ("11",)}, "11, which have no ground-truth poses"),
     ({"train": ("00", "21")}, "21, which have no ground-truth poses"),
     ({"train": ("22",)}, "no sequence 22"),
@@ -132,7 +142,8 @@ def test_configs_map_splits_to_sequences():
     ({"train": ()}, "no sequences"),
     ({"train": "00"}, "must list sequences"),
     ({"train/x": ("00",)}, "not an identifier"),
-])
+  ],
+)
 def test_bad_configs_raise(splits, match):
   with pytest.raises(ValueError, match=match):
     kitti_odometry.KittiOdometryConfig(name="custom", splits=splits)
@@ -206,8 +217,9 @@ def test_scan_without_pose(tmp_path):
 def test_pose_without_scan(tmp_path):
   manual = tmp_path / "dataset"
   _write_sequence(manual, "00", {0: _scan(2, 0), 2: _scan(2, 2)}, num_poses=5)
-  with pytest.raises(bad_input.BadInputError,
-                     match=r"3 of 5 poses have no scan .* \(frames 1, 3, 4\)") as e:
+  with pytest.raises(
+    bad_input.BadInputError, match=r"3 of 5 poses have no scan .* \(frames 1, 3, 4\)"
+  ) as e:
     _prepare(manual, tmp_path / "strict")
   assert str(manual / "poses/00.txt") in str(e.value)
   b = _prepare(manual, tmp_path / "skip", policy="skip")
@@ -220,8 +232,9 @@ def test_odd_scan_names(tmp_path):
   _write_sequence(manual, "00", {0: _scan(2, 0), 1: _scan(2, 1)}, num_poses=2)
   _scan(2, 5).tofile(manual / "sequences/00/velodyne/1.bin")  # frame 1 again
   _scan(2, 6).tofile(manual / "sequences/00/velodyne/extra.bin")
-  with pytest.raises(bad_input.BadInputError,
-                     match=r"/1\.bin: a second scan of frame 1, beside 000001\.bin"):
+  with pytest.raises(
+    bad_input.BadInputError, match=r"/1\.bin: a second scan of frame 1, beside 000001\.bin"
+  ):
     _prepare(manual, tmp_path / "strict")
   b = _prepare(manual, tmp_path / "skip", policy="skip")
   assert len(_read(b, "train")) == 2
@@ -239,8 +252,10 @@ def test_bad_poses_line_is_an_error_under_both_policies(tmp_path, policy):
     _prepare(manual, tmp_path / "data", policy=policy)
 
 
-@pytest.mark.parametrize("missing", ["sequences/00/calib.txt", "sequences/00/velodyne",
-                                     "poses/00.txt", "sequences", "poses"])
+@pytest.mark.parametrize(
+  "missing",
+  ["sequences/00/calib.txt", "sequences/00/velodyne", "poses/00.txt", "sequences", "poses"],
+)
 def test_missing_layout_names_the_path(tmp_path, missing):
   manual = tmp_path / "dataset"
   _write_sequence(manual, "00", {0: _scan(2, 0)}, num_poses=1)
@@ -281,8 +296,17 @@ def test_bad_policy_and_config():
 def test_main_prints_sizes_and_tally(tmp_path, capsys):
   manual = tmp_path / "dataset"
   _write_sequence(manual, "00", {0: _scan(2, 0), 2: _scan(2, 2)}, num_poses=3)
-  assert kitti_odometry.main([f"--manual_dir={manual}", "--config=seq00",
-                              f"--data_dir={tmp_path / 'data'}", "--bad_input=skip"]) == 0
+  assert (
+    kitti_odometry.main(
+      [
+        f"--manual_dir={manual}",
+        "--config=seq00",
+        f"--data_dir={tmp_path / 'data'}",
+        "--bad_input=skip",
+      ]
+    )
+    == 0
+  )
   out = capsys.readouterr().out
   assert "kitti_odometry/seq00 is in" in out and "train 2" in out
   assert "bad input (policy 'skip'): 1 pose_without_scan" in out
@@ -291,8 +315,12 @@ def test_main_prints_sizes_and_tally(tmp_path, capsys):
 def test_main_reports_bad_input_without_a_traceback(tmp_path, capsys):
   manual = tmp_path / "dataset"
   _write_sequence(manual, "00", {0: _scan(2, 0), 2: _scan(2, 2)}, num_poses=3)
-  assert kitti_odometry.main([f"--manual_dir={manual}", "--config=seq00",
-                              f"--data_dir={tmp_path / 'data'}"]) == 1
+  assert (
+    kitti_odometry.main(
+      [f"--manual_dir={manual}", "--config=seq00", f"--data_dir={tmp_path / 'data'}"]
+    )
+    == 1
+  )
   assert "1 of 3 poses have no scan" in capsys.readouterr().err
 
 

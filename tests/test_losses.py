@@ -21,8 +21,11 @@ PROPERTY = settings(max_examples=50, deadline=None)
 
 # One compile per shape; eager mode would compile every primitive instead.
 _pose_loss = jax.jit(losses.pose_loss)
-_grad_s = jax.jit(jax.grad(lambda s_t, s_r, pred, target: losses.pose_loss(
-    pred, target, s_t, s_r)[0], argnums=(0, 1)))
+_grad_s = jax.jit(
+  jax.grad(
+    lambda s_t, s_r, pred, target: losses.pose_loss(pred, target, s_t, s_r)[0], argnums=(0, 1)
+  )
+)
 
 
 def _numpy_pose_loss(pred, target, s_t, s_r):
@@ -66,14 +69,14 @@ class ClassificationTest(chex.TestCase):
     logits = np.array([[1.0, 2.0, 3.0]], np.float32)
     expected = -(1.0 - math.log(math.exp(1) + math.exp(2) + math.exp(3)))
     np.testing.assert_allclose(
-        self.variant(losses.softmax_cross_entropy)(logits, np.array([0])), expected, rtol=1e-6)
+      self.variant(losses.softmax_cross_entropy)(logits, np.array([0])), expected, rtol=1e-6
+    )
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_accuracy_hand_case(self):
-    logits = np.array([[2.0, 1.0, 0.0],
-                       [0.0, 5.0, 1.0],
-                       [0.0, 0.0, 9.0],
-                       [3.0, 1.0, 2.0]], np.float32)
+    logits = np.array(
+      [[2.0, 1.0, 0.0], [0.0, 5.0, 1.0], [0.0, 0.0, 9.0], [3.0, 1.0, 2.0]], np.float32
+    )
     labels = np.array([0, 1, 1, 2])  # Hits on rows 0 and 1 only.
     got = self.variant(losses.accuracy)(logits, labels)
     assert got.dtype == jnp.float32 and got.shape == ()
@@ -81,14 +84,15 @@ class ClassificationTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      (f"{fn.__name__}_{case}", fn, logits_shape, labels_shape, match)
-      for fn in (losses.softmax_cross_entropy, losses.accuracy)
-      for case, logits_shape, labels_shape, match in [
-          ("rank1_logits", (4,), (4,), r"logits of shape \(B, C\)"),
-          ("rank3_logits", (2, 4, 3), (2,), r"logits of shape \(B, C\)"),
-          ("short_labels", (4, 3), (3,), r"labels of shape \(B,\)"),
-          ("rank2_labels", (4, 3), (4, 1), r"labels of shape \(B,\)"),
-      ])
+    (f"{fn.__name__}_{case}", fn, logits_shape, labels_shape, match)
+    for fn in (losses.softmax_cross_entropy, losses.accuracy)
+    for case, logits_shape, labels_shape, match in [
+      ("rank1_logits", (4,), (4,), r"logits of shape \(B, C\)"),
+      ("rank3_logits", (2, 4, 3), (2,), r"logits of shape \(B, C\)"),
+      ("short_labels", (4, 3), (3,), r"labels of shape \(B,\)"),
+      ("rank2_labels", (4, 3), (4, 1), r"labels of shape \(B,\)"),
+    ]
+  )
   def test_classification_shape_errors(self, fn, logits_shape, labels_shape, match):
     with pytest.raises(ValueError, match=match):
       self.variant(fn)(np.zeros(logits_shape, np.float32), np.zeros(labels_shape, np.int32))
@@ -102,8 +106,7 @@ class ClassificationTest(chex.TestCase):
 def test_cross_entropy_under_jit():
   logits = np.array([[0.0, 0.0], [math.log(3.0), 0.0]], np.float32)
   got = jax.jit(losses.softmax_cross_entropy)(logits, np.array([0, 1]))
-  np.testing.assert_allclose(got, (math.log(2.0) + math.log(4.0)) / 2,
-                             rtol=1e-6)
+  np.testing.assert_allclose(got, (math.log(2.0) + math.log(4.0)) / 2, rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------
@@ -116,10 +119,12 @@ class PoseLossTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_pose_loss_hand_value(self):
-    pred = np.array([[0.5, -1.0, 2.0, 0.1, -0.2, 3.0],
-                     [0.0, 0.3, -0.4, -3.0, 0.5, 0.0]], np.float32)
-    target = np.array([[0.0, 1.0, 1.5, 0.0, 0.0, -3.0],
-                       [0.2, 0.3, 0.6, 3.0, 0.25, 1.0]], np.float32)
+    pred = np.array(
+      [[0.5, -1.0, 2.0, 0.1, -0.2, 3.0], [0.0, 0.3, -0.4, -3.0, 0.5, 0.0]], np.float32
+    )
+    target = np.array(
+      [[0.0, 1.0, 1.5, 0.0, 0.0, -3.0], [0.2, 0.3, 0.6, 3.0, 0.25, 1.0]], np.float32
+    )
     s_t, s_r = 0.7, -2.0
     # |residuals| = 0.5, 2, 0.5, 0.2, 0, 1 -> mean 4.2 / 6 = 0.7.
     expected_l1 = 0.7
@@ -189,15 +194,16 @@ class PoseLossTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.named_parameters(
-      ("pred_width", (2, 5), (2, 5), (), r"pred of shape \(B, 6\)"),
-      ("pred_rank", (6,), (6,), (), r"pred of shape \(B, 6\)"),
-      ("target_batch", (2, 6), (3, 6), (), r"target of shape \(2, 6\)"),
-      ("s_t_rank", (2, 6), (2, 6), (1,), r"scalar s_t of shape \(\)"),
+    ("pred_width", (2, 5), (2, 5), (), r"pred of shape \(B, 6\)"),
+    ("pred_rank", (6,), (6,), (), r"pred of shape \(B, 6\)"),
+    ("target_batch", (2, 6), (3, 6), (), r"target of shape \(2, 6\)"),
+    ("s_t_rank", (2, 6), (2, 6), (1,), r"scalar s_t of shape \(\)"),
   )
   def test_pose_loss_shape_errors(self, pred_shape, target_shape, s_shape, match):
     with pytest.raises(ValueError, match=match):
-      self.variant(losses.pose_loss)(np.zeros(pred_shape), np.zeros(target_shape),
-                                     np.zeros(s_shape), 0.0)
+      self.variant(losses.pose_loss)(
+        np.zeros(pred_shape), np.zeros(target_shape), np.zeros(s_shape), 0.0
+      )
 
 
 @PROPERTY
@@ -229,8 +235,7 @@ def test_grad_s_r_vanishes_at_log_residual(d):
 
 
 @PROPERTY
-@given(e=st.floats(1e-2, 1e2), s_t=st.floats(-10.0, 10.0),
-       s_r=st.floats(-10.0, 10.0))
+@given(e=st.floats(1e-2, 1e2), s_t=st.floats(-10.0, 10.0), s_r=st.floats(-10.0, 10.0))
 def test_loss_bounded_below_by_one_plus_log_residual(e, s_t, s_r):
   d = 1.0
   e_r = 1.0 - math.cos(np.float32(d))
@@ -309,8 +314,7 @@ def test_gradients_reach_pose_loss_weights():
 
 
 def test_translation_stats_from_poses_known_values():
-  poses = np.array([[0.0, 0.0, 0.0, 0.1, 0.2, 0.3],
-                    [2.0, 4.0, 6.0, -1.0, 5.0, 9.0]])
+  poses = np.array([[0.0, 0.0, 0.0, 0.1, 0.2, 0.3], [2.0, 4.0, 6.0, -1.0, 5.0, 9.0]])
   stats = losses.TranslationStats.from_poses(poses)
   np.testing.assert_allclose(stats.mean, [1.0, 2.0, 3.0])
   np.testing.assert_allclose(stats.std, [1.0, 2.0, 3.0])  # Population std.
@@ -352,9 +356,9 @@ class NormalizationTest(chex.TestCase):
 
     @PROPERTY
     @given(
-        t=hnp.arrays(np.float32, (4, 3), elements=st.floats(-500, 500, width=32)),
-        mean=hnp.arrays(np.float32, (3,), elements=st.floats(-100, 100, width=32)),
-        std=hnp.arrays(np.float32, (3,), elements=st.floats(0.125, 100, width=32)),
+      t=hnp.arrays(np.float32, (4, 3), elements=st.floats(-500, 500, width=32)),
+      mean=hnp.arrays(np.float32, (3,), elements=st.floats(-100, 100, width=32)),
+      std=hnp.arrays(np.float32, (3,), elements=st.floats(0.125, 100, width=32)),
     )
     def check(t, mean, std):
       normed = normalize(t, mean, std)

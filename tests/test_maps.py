@@ -37,8 +37,10 @@ def test_registered_frames_land_on_one_map():
   rng = np.random.default_rng(0)
   # Points at voxel centres, so float32 pose rounding cannot move one across a voxel face.
   world = np.unique(rng.integers(-40, 40, (500, 3)), axis=0) * 0.5 + 0.25
-  poses = [np.asarray(geometry.pose_to_matrix(np.array(p, np.float32)), np.float64)
-           for p in ([1.0, 2.0, 0.5, 0.01, -0.02, 0.3], [-3.0, 0.0, 0.4, 0.0, 0.03, 2.0])]
+  poses = [
+    np.asarray(geometry.pose_to_matrix(np.array(p, np.float32)), np.float64)
+    for p in ([1.0, 2.0, 0.5, 0.01, -0.02, 0.3], [-3.0, 0.0, 0.4, 0.0, 0.03, 2.0])
+  ]
   frames = [(world - T[:3, 3]) @ T[:3, :3] for T in poses]  # world -> sensor
   merged = build_map(frames, poses, voxel_size=0.5, chunk_frames=1)
   assert len(merged) == len(world)  # the two copies coincide voxel by voxel

@@ -29,8 +29,10 @@ def test_angle_errors_wrap():
 def test_angle_difference_is_in_range_and_periodic(a, b):
   d = metrics.angle_difference(a, b)
   assert -np.pi <= d < np.pi
-  assert metrics.angle_difference(a + 2 * np.pi, b) == pytest.approx(d, abs=1e-9) or \
-      abs(abs(d) - np.pi) < 1e-9
+  assert (
+    metrics.angle_difference(a + 2 * np.pi, b) == pytest.approx(d, abs=1e-9)
+    or abs(abs(d) - np.pi) < 1e-9
+  )
 
 
 def test_localization_metrics_hand_computed():
@@ -69,9 +71,13 @@ def test_geodesic_angle_of_a_combined_rotation():
   # Roll 3° and pitch 4° together: the relative rotation's angle, from its matrix.
   rpy = np.array([[3 * DEG, 4 * DEG, 0.0]])
   c = np.cos
-  r = np.array([[c(4 * DEG), np.sin(4 * DEG) * np.sin(3 * DEG), np.sin(4 * DEG) * c(3 * DEG)],
-                [0, c(3 * DEG), -np.sin(3 * DEG)],
-                [-np.sin(4 * DEG), c(4 * DEG) * np.sin(3 * DEG), c(4 * DEG) * c(3 * DEG)]])
+  r = np.array(
+    [
+      [c(4 * DEG), np.sin(4 * DEG) * np.sin(3 * DEG), np.sin(4 * DEG) * c(3 * DEG)],
+      [0, c(3 * DEG), -np.sin(3 * DEG)],
+      [-np.sin(4 * DEG), c(4 * DEG) * np.sin(3 * DEG), c(4 * DEG) * c(3 * DEG)],
+    ]
+  )
   expected = np.rad2deg(np.arccos((np.trace(r) - 1) / 2))
   got = np.rad2deg(metrics.rotation_angle(rpy, np.zeros((1, 3))))
   assert got[0] == pytest.approx(expected, abs=1e-4)
@@ -98,12 +104,15 @@ def test_classification_metrics_hand_computed():
   assert m["confusion"][0] == [2, 1, 0, 0] and m["confusion"][2] == [1, 0, 1, 0]
 
 
-@pytest.mark.parametrize("pred, true, match", [
+@pytest.mark.parametrize(
+  "pred, true, match",
+  [
     (np.zeros((3, 5)), np.zeros((3, 6)), r"pred must have shape \(N, 6\)"),
     (np.zeros((3, 6)), np.zeros((2, 6)), "same shape"),
     (np.full((2, 6), np.nan), np.zeros((2, 6)), r"non-finite values in rows \[0, 1\]"),
     (np.zeros((0, 6)), np.zeros((0, 6)), "no frames"),
-])
+  ],
+)
 def test_localization_metrics_bad_input(pred, true, match):
   with pytest.raises(ValueError, match=match):
     metrics.localization_metrics(pred, true)

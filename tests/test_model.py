@@ -20,8 +20,11 @@ TINY = model.get_preset("tiny")
 # network, in programs that compile in about half the time. The preset's own 3 pairs are the
 # learning test's, and the quickstart's (tests/test_train.py).
 SHALLOW = TINY.replace(num_pairs=1)
-TASKS = {"pretext": SHALLOW, "classify": SHALLOW.replace(head="classification", num_classes=40),
-         "localize": SHALLOW.replace(head="pose")}
+TASKS = {
+  "pretext": SHALLOW,
+  "classify": SHALLOW.replace(head="classification", num_classes=40),
+  "localize": SHALLOW.replace(head="pose"),
+}
 
 
 @functools.partial(jax.jit, static_argnames=("model_config", "train"))
@@ -40,6 +43,7 @@ def batch(seed=0, b=4, d=TINY.points_per_slice):
 
 # --- initialization --------------------------------------------------------------------------
 
+
 class _Mixed(nn.Module):
   """Every kind of initial value the networks have: the positional embedding's normal, kernels
   with lecun-normal and xavier-uniform draws (three of one shape), biases, BatchNorm."""
@@ -51,8 +55,9 @@ class _Mixed(nn.Module):
       x = layers.dense(x.shape[-1], ("embed", "channels"), dtype=jnp.float32)(x)
     x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=True, name="bn")(x)
     x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=False, name="flax_bn")(x)
-    return layers.dense(5, ("channels", "classes"), dtype=jnp.float32,
-                        kernel_init=nn.initializers.xavier_uniform())(x)
+    return layers.dense(
+      5, ("channels", "classes"), dtype=jnp.float32, kernel_init=nn.initializers.xavier_uniform()
+    )(x)
 
 
 def test_batched_init_draws_flax_s_own_values_and_shards_them():
@@ -67,26 +72,35 @@ def test_batched_init_draws_flax_s_own_values_and_shards_them():
   for shardings in (None, [one] * len(jax.tree_util.tree_leaves(want))):
     got = batched_init.initialize(init_fn, key, sample, shardings)
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
-    for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(got),
-                            jax.tree_util.tree_leaves(want)):
+    for (path, g), w in zip(
+      jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves(want)
+    ):
       assert g.dtype == w.dtype and np.array_equal(g, w), jax.tree_util.keystr(path)
   # Another key draws other values through the same cached programs.
   other = batched_init.initialize(init_fn, jax.random.key(4), sample)
-  assert not np.array_equal(other["params"]["Dense_0"]["kernel"].value,
-                            want["params"]["Dense_0"]["kernel"].value)
+  assert not np.array_equal(
+    other["params"]["Dense_0"]["kernel"].value, want["params"]["Dense_0"]["kernel"].value
+  )
   with pytest.raises(ValueError, match="2 shardings for 17 variables"):
     batched_init.initialize(init_fn, key, sample, [one, one])
   # Under a trace the key is not concrete: flax's init runs as it is.
   traced = jax.jit(lambda k: batched_init.initialize(init_fn, k, sample))(key)
-  np.testing.assert_array_equal(traced["params"]["Dense_2"]["kernel"].value,
-                                want["params"]["Dense_2"]["kernel"].value)
+  np.testing.assert_array_equal(
+    traced["params"]["Dense_2"]["kernel"].value, want["params"]["Dense_2"]["kernel"].value
+  )
 
 
 # --- presets ---------------------------------------------------------------------------------
 
+
 def test_paper_preset_parameter_count():
   paper = model.get_preset("paper")
-  assert (paper.num_slices, paper.points_per_slice, paper.num_heads, paper.head_dim) == (36, 2048, 16, 128)
+  assert (paper.num_slices, paper.points_per_slice, paper.num_heads, paper.head_dim) == (
+    36,
+    2048,
+    16,
+    128,
+  )
   count = model.param_count(paper)  # jax.eval_shape: allocates nothing
   assert count == 203_537_836  # PyTorch-style (BN scale and bias are parameters): about 204 M
   # 12 attention layers of 4 · (D² + D) + LayerNorm hold almost all of it.
@@ -114,9 +128,13 @@ def test_abstract_variables_trace_once_per_config_and_give_a_new_tree_each_call(
     jax.monitoring.unregister_event_duration_listener(listen)
   kernel = again["params"]["classification_head"]["fc2"]["kernel"]
   assert kernel.shape == (512, 7)
-  assert isinstance(boxed["params"]["classification_head"]["fc2"]["kernel"], nn.LogicallyPartitioned)
+  assert isinstance(
+    boxed["params"]["classification_head"]["fc2"]["kernel"], nn.LogicallyPartitioned
+  )
   assert nn.unbox(boxed)["params"]["classification_head"]["fc2"]["kernel"] == kernel
-  assert axes["params"]["classification_head"]["fc2"]["kernel"] == jax.sharding.PartitionSpec("hidden", "classes")
+  assert axes["params"]["classification_head"]["fc2"]["kernel"] == jax.sharding.PartitionSpec(
+    "hidden", "classes"
+  )
 
 
 @pytest.mark.parametrize("name", sorted(model.PRESETS))
@@ -136,13 +154,17 @@ def test_paper_forward_flops():
 def test_analytic_flops_match_xla_cost_analysis(head):
   config = TINY.replace(head=head)
   fn = jax.jit(lambda v, x: model.apply(v, x, model_config=config))
-  cost = fn.lower(model.abstract_variables(config), model.sample_input(config)).compile().cost_analysis()
+  cost = (
+    fn.lower(model.abstract_variables(config), model.sample_input(config)).compile().cost_analysis()
+  )
   cost = cost[0] if isinstance(cost, list) else cost
   # XLA also counts normalization and activations, which the analytic count leaves out.
   assert 0.95 < summary.total_flops(config) / cost["flops"] <= 1.0
 
 
-@pytest.mark.parametrize("kwargs, field", [
+@pytest.mark.parametrize(
+  "kwargs, field",
+  [
     (dict(points_per_slice=100, num_heads=16), "num_heads"),
     (dict(num_slices=30), "num_slices"),
     (dict(head="segment"), "head"),
@@ -151,7 +173,8 @@ def test_analytic_flops_match_xla_cost_analysis(head):
     (dict(dtype="int8"), "dtype"),
     (dict(attention="flash"), "attention"),
     (dict(remat="everything"), "remat"),
-])
+  ],
+)
 def test_bad_presets_raise(kwargs, field):
   with pytest.raises(ValueError, match=f"ModelConfig.{field}"):
     model.ModelConfig(**kwargs)
@@ -160,6 +183,7 @@ def test_bad_presets_raise(kwargs, field):
 
 
 # --- the pure API ----------------------------------------------------------------------------
+
 
 def test_output_shapes_and_dtypes(variables):
   x = batch()
@@ -188,8 +212,9 @@ def test_batch_norm_differs_between_train_and_eval(variables):
   old, new = jax.tree_util.tree_leaves(v["batch_stats"]), jax.tree_util.tree_leaves(stats)
   assert len(old) == len(new) and any(not np.allclose(a, b) for a, b in zip(old, new))
   # Eval mode leaves the statistics alone and does not depend on the rest of the batch.
-  np.testing.assert_allclose(run(v, x[:1], TASKS["localize"])["pose"], eval_out["pose"][:1],
-                             rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(
+    run(v, x[:1], TASKS["localize"])["pose"], eval_out["pose"][:1], rtol=1e-5, atol=1e-5
+  )
 
 
 def test_dropout_needs_a_key_and_uses_it(variables):
@@ -205,8 +230,10 @@ def test_determinism_for_a_key():
   a, b = model.init(TINY, jax.random.key(7)), model.init(TINY, jax.random.key(7))
   jax.tree_util.tree_map(np.testing.assert_array_equal, a, b)
   c = model.init(TINY, jax.random.key(8))
-  assert not np.array_equal(a["params"]["backbone"]["positional_embedding"]["embedding"],
-                            c["params"]["backbone"]["positional_embedding"]["embedding"])
+  assert not np.array_equal(
+    a["params"]["backbone"]["positional_embedding"]["embedding"],
+    c["params"]["backbone"]["positional_embedding"]["embedding"],
+  )
 
 
 def test_quadrant_shuffle_changes_the_logits(variables):
@@ -214,8 +241,9 @@ def test_quadrant_shuffle_changes_the_logits(variables):
   logits = run(variables["pretext"], x, SHALLOW)["logits"]
   for label in (1, 6, 23):
     shuffled = pretext.shuffle_quadrants(x, jnp.array([label]))
-    assert not np.allclose(run(variables["pretext"], shuffled, SHALLOW)["logits"], logits,
-                           atol=1e-4)
+    assert not np.allclose(
+      run(variables["pretext"], shuffled, SHALLOW)["logits"], logits, atol=1e-4
+    )
 
 
 def test_wrong_input_shape_raises(variables):
@@ -228,15 +256,17 @@ def test_jit_vmap_grad(variables):
   x = batch(4, b=2)
   stacked = jnp.stack([x, x * 0.5])  # (2, B, S, D, 3)
   # Under jit: vmap run op by op compiles every batched op on its own (5.3 s against 2.1 s).
-  vmapped = jax.jit(jax.vmap(lambda v, s: model.apply(v, s, model_config=c)["pose"],
-                             in_axes=(None, 0)))(v, stacked)
+  vmapped = jax.jit(
+    jax.vmap(lambda v, s: model.apply(v, s, model_config=c)["pose"], in_axes=(None, 0))
+  )(v, stacked)
   np.testing.assert_allclose(vmapped[0], run(v, x, c)["pose"], rtol=1e-4, atol=1e-4)
 
   target = jnp.zeros((2, 6))
 
   def loss(params):
-    out, _ = model.apply({"params": params, "batch_stats": v["batch_stats"]}, x,
-                         model_config=c, train=True)
+    out, _ = model.apply(
+      {"params": params, "batch_stats": v["batch_stats"]}, x, model_config=c, train=True
+    )
     return losses.pose_loss(out["pose"], target, out["s_t"], out["s_r"])[0]
 
   grads = jax.jit(jax.grad(loss))(v["params"])
@@ -260,17 +290,25 @@ def test_kernels_carry_logical_axis_names():
   assert tuple(mha["query"]["kernel"]) == ("embed", "heads")
   assert tuple(mha["out"]["kernel"]) == ("heads", "embed")
   flat = jax.tree_util.tree_flatten_with_path(
-      specs, is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))[0]
+    specs, is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec)
+  )[0]
   for path, spec in flat:
     name = jax.tree_util.keystr(path)
     if "kernel" in name:
       assert len(spec) == 2 and spec[0] is not None, name  # every kernel is named
   # Logical rules alone map heads and wide layers onto a 'model' mesh axis, for every leaf.
   rules = (("heads", "model"), ("hidden", "model"))
-  assert nn.logical_to_mesh_axes(mha["query"]["kernel"], rules) == jax.sharding.PartitionSpec(None, "model")
-  mesh_specs = jax.tree_util.tree_map(lambda s: nn.logical_to_mesh_axes(s, rules), specs,
-                                      is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
-  assert mesh_specs["localization_head"]["rotation_fc1"]["kernel"] == jax.sharding.PartitionSpec(None, "model")
+  assert nn.logical_to_mesh_axes(mha["query"]["kernel"], rules) == jax.sharding.PartitionSpec(
+    None, "model"
+  )
+  mesh_specs = jax.tree_util.tree_map(
+    lambda s: nn.logical_to_mesh_axes(s, rules),
+    specs,
+    is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec),
+  )
+  assert mesh_specs["localization_head"]["rotation_fc1"]["kernel"] == jax.sharding.PartitionSpec(
+    None, "model"
+  )
 
 
 # --- learning --------------------------------------------------------------------------------
@@ -287,14 +325,20 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
   # op, each frame's own length compiled every slicing op again (~12 s).
   scans = [street_frame(seed) for seed in range(NUM_FRAMES)]
   slice_one = jax.jit(slice_frame, static_argnames="config")
-  frames = jnp.stack([slice_one(*pad(scan, max(map(len, scans))), config=slicing)[0]
-                      for scan in scans])
+  frames = jnp.stack(
+    [slice_one(*pad(scan, max(map(len, scans))), config=slicing)[0] for scan in scans]
+  )
   v = model.init(config, jax.random.key(0))
   tx = optax.adam(1e-3)
 
   def loss_fn(params, stats, x, labels, key):
-    out, stats = model.apply({"params": params, "batch_stats": stats}, x, model_config=config,
-                             train=True, rngs={"dropout": key})
+    out, stats = model.apply(
+      {"params": params, "batch_stats": stats},
+      x,
+      model_config=config,
+      train=True,
+      rngs={"dropout": key},
+    )
     return losses.softmax_cross_entropy(out["logits"], labels), stats
 
   @jax.jit
@@ -303,12 +347,15 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
       params, stats, opt_state = carry
       k_labels, k_drop = jax.random.split(key)
       shuffled, labels = pretext.make_pretext_batch(k_labels, frames)
-      (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, stats, shuffled,
-                                                                       labels, k_drop)
+      (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        params, stats, shuffled, labels, k_drop
+      )
       updates, opt_state = tx.update(grads, opt_state, params)
       return (optax.apply_updates(params, updates), stats, opt_state), loss
-    (params, stats, opt_state), loss = jax.lax.scan(step, (params, stats, opt_state),
-                                                   jax.random.split(key, 100))
+
+    (params, stats, opt_state), loss = jax.lax.scan(
+      step, (params, stats, opt_state), jax.random.split(key, 100)
+    )
     return params, stats, opt_state, loss
 
   @jax.jit
@@ -332,15 +379,20 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
 
 def test_docs_model_md_is_current():
   import pathlib
+
   doc = pathlib.Path(__file__).resolve().parents[1] / "docs" / "model.md"
-  assert doc.read_text() == summary.markdown(), "regenerate: python -m slicetr_jax.model.summary > docs/model.md"
+  assert doc.read_text() == summary.markdown(), (
+    "regenerate: python -m slicetr_jax.model.summary > docs/model.md"
+  )
 
 
 # --- wiring: the residual structure of DESIGN.md's table ------------------------------------
 
+
 def _zero(params, predicate):
   return jax.tree_util.tree_map_with_path(
-      lambda path, x: jnp.zeros_like(x) if predicate(jax.tree_util.keystr(path)) else x, params)
+    lambda path, x: jnp.zeros_like(x) if predicate(jax.tree_util.keystr(path)) else x, params
+  )
 
 
 def test_slice_transformer_residuals(variables):
@@ -362,13 +414,23 @@ def test_local_feature_block_and_backbone_residuals(variables):
   v = variables["pretext"]
   x = batch(6)
   zeroed = dict(v["params"])
-  zeroed["backbone"] = _zero(v["params"]["backbone"], lambda p: "'out'" in p or (
-      "'local_features'" in p and "transformer" not in p and "'conv5'" in p))
+  zeroed["backbone"] = _zero(
+    v["params"]["backbone"],
+    lambda p: (
+      "'out'" in p or ("'local_features'" in p and "transformer" not in p and "'conv5'" in p)
+    ),
+  )
   features = model.Backbone(TINY.num_heads, num_pairs=SHALLOW.num_pairs).apply(
-      {"params": zeroed["backbone"], "batch_stats": v["batch_stats"]["backbone"]}, x, train=False)
+    {"params": zeroed["backbone"], "batch_stats": v["batch_stats"]["backbone"]}, x, train=False
+  )
   embedded = model.InputEmbedding().apply(
-      {"params": v["params"]["backbone"]["input_embedding"],
-       "batch_stats": v["batch_stats"]["backbone"]["input_embedding"]}, x, train=False)
+    {
+      "params": v["params"]["backbone"]["input_embedding"],
+      "batch_stats": v["batch_stats"]["backbone"]["input_embedding"],
+    },
+    x,
+    train=False,
+  )
   table = v["params"]["backbone"]["positional_embedding"]["embedding"]
   np.testing.assert_allclose(features, embedded + table, rtol=1e-5, atol=1e-5)
 
@@ -392,10 +454,16 @@ def test_one_frame_and_batch_of_one_rules(variables):
   x = batch(7, b=2)
   one = run(variables["pretext"], x[0], SHALLOW)["logits"]
   assert one.shape == (24,)
-  np.testing.assert_allclose(one, run(variables["pretext"], x, SHALLOW)["logits"][0], rtol=1e-5,
-                             atol=1e-5)
+  np.testing.assert_allclose(
+    one, run(variables["pretext"], x, SHALLOW)["logits"][0], rtol=1e-5, atol=1e-5
+  )
   with pytest.raises(ValueError, match="batch of 2 or more"):
-    model.apply(variables["pretext"], x[:1], model_config=SHALLOW, train=True,
-                rngs={"dropout": jax.random.key(0)})
+    model.apply(
+      variables["pretext"],
+      x[:1],
+      model_config=SHALLOW,
+      train=True,
+      rngs={"dropout": jax.random.key(0)},
+    )
   with pytest.raises(ValueError, match="ModelConfig.attention"):
     TINY.replace(attention="cudnn")  # needs fp16/bf16

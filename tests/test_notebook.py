@@ -26,19 +26,28 @@ def _text(output) -> str:
 
 def test_quickstart_notebook_runs(tmp_path, monkeypatch):
   if not data_paths.kitti_fixture_scans():
-    pytest.skip(f"KITTI fixture scans not found under {data_paths.data_dir()} "
-                f"(set {data_paths.ENV_VAR})")
+    pytest.skip(
+      f"KITTI fixture scans not found under {data_paths.data_dir()} (set {data_paths.ENV_VAR})"
+    )
 
   workdir = tmp_path / "run"
   make_checkpoint(workdir, recipe.load("pretext:tiny", ROOT / "configs"))
   monkeypatch.setenv("SLICETR_WORKDIR", str(workdir))
   monkeypatch.setenv("SLICETR_RECIPE", "pretext:tiny")
-  monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-      [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+  monkeypatch.setenv(
+    "PYTHONPATH",
+    os.pathsep.join(
+      [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    ),
+  )
 
   nb = nbformat.read(NOTEBOOK, as_version=4)
-  client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                                   resources={"metadata": {"path": str(ROOT / "notebooks")}})
+  client = nbclient.NotebookClient(
+    nb,
+    timeout=300,
+    kernel_name="python3",
+    resources={"metadata": {"path": str(ROOT / "notebooks")}},
+  )
   client.execute()  # raises CellExecutionError, with the cell and traceback, on any error
 
   code_cells = [c for c in nb.cells if c.cell_type == "code"]

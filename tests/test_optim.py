@@ -25,19 +25,23 @@ def test_weight_decay_is_added_to_the_gradient_before_adam():
   tx = optim.make_optimizer({"learning_rate": 1e-2, "weight_decay": wd}, steps_per_epoch=1)
   updates, _ = tx.update(grads, tx.init(params), params)
   adam = optax.adam(1e-2)
-  want, _ = adam.update(jax.tree_util.tree_map(lambda g, p: g + wd * p, grads, params),
-                        adam.init(params))
+  want, _ = adam.update(
+    jax.tree_util.tree_map(lambda g, p: g + wd * p, grads, params), adam.init(params)
+  )
   np.testing.assert_allclose(updates["w"], want["w"], rtol=1e-6)
   # With the decay the parameter whose gradient is 0 still moves toward 0.
   assert float(updates["w"][1]) > 0
 
 
-@pytest.mark.parametrize("config, message", [
+@pytest.mark.parametrize(
+  "config, message",
+  [
     ({"learning_rate": 0.0}, "learning_rate"),
     ({"learning_rate": 1e-3, "decay_rate": 1.5}, "decay_rate"),
     ({"learning_rate": 1e-3, "weight_decay": -1.0}, "weight_decay"),
     ({"learning_rate": 1e-3, "name": "sgd"}, "only 'adam'"),
-])
+  ],
+)
 def test_bad_optimizer_settings_are_refused(config, message):
   with pytest.raises(ValueError, match=message):
     optim.make_optimizer(config, steps_per_epoch=1)

@@ -39,8 +39,11 @@ def prepare(cfg, manual, data_dir, policy="strict"):
 
 
 # frame -> (points, translation offset, roll, pitch, yaw in degrees)
-TRAIN = {0: (scan(0), 0.0, 0.0, 0.0, 0.0), 1: (scan(1), 1.0, 10.0, -5.0, 90.0),
-         2: (scan(2, 120), 2.0, 0.0, 0.0, 180.0)}
+TRAIN = {
+  0: (scan(0), 0.0, 0.0, 0.0, 0.0),
+  1: (scan(1), 1.0, 10.0, -5.0, 90.0),
+  2: (scan(2, 120), 2.0, 0.0, 0.0, 180.0),
+}
 TEST = {100: (scan(3), 0.5, -3.0, 2.0, -45.0), 105: (scan(4), 7.0, 0.0, 0.0, 270.0)}
 
 
@@ -54,11 +57,18 @@ def manual(tmp_path_factory) -> pathlib.Path:
   poses.csv (a header, commas)."""
   root = tmp_path_factory.mktemp("perth")
   write_scans(root / "train" / "pcds", {f: v[0] for f, v in TRAIN.items()})
-  (root / "train" / "poses.txt").write_text("".join(
-      f"{f} {' '.join(map(str, t_of(d)))} {r} {p} {y}\n" for f, (_, d, r, p, y) in TRAIN.items()))
+  (root / "train" / "poses.txt").write_text(
+    "".join(
+      f"{f} {' '.join(map(str, t_of(d)))} {r} {p} {y}\n" for f, (_, d, r, p, y) in TRAIN.items()
+    )
+  )
   write_scans(root / "test" / "frames", {f: v[0] for f, v in TEST.items()})
-  (root / "test" / "poses.csv").write_text("frame,x,y,z,roll,pitch,yaw\n" + "".join(
-      f"{f},{','.join(map(str, t_of(d)))},{r},{p},{y}\n" for f, (_, d, r, p, y) in TEST.items()))
+  (root / "test" / "poses.csv").write_text(
+    "frame,x,y,z,roll,pitch,yaw\n"
+    + "".join(
+      f"{f},{','.join(map(str, t_of(d)))},{r},{p},{y}\n" for f, (_, d, r, p, y) in TEST.items()
+    )
+  )
   return root
 
 
@@ -108,14 +118,30 @@ def test_custom_layout_and_named_columns(tmp_path):
   root = tmp_path / "m"
   write_scans(root / "Test" / "clouds", {7: scan(7), 8: scan(8)}, name="scan_{:04d}.xyz.pcd")
   (root / "Test" / "gt.csv").write_text(
-      "# exported by someone\n"
-      "stamp, Yaw, Pitch, Roll, tz, ty, tx, file\n"
-      "1.0, 0.5, 0.0, 0.0, 3, 2, 1, clouds/0007.xyz.pcd\n"
-      "2.0, -1.0, 0.1, 0.2, 6, 5, 4, 0008.xyz.pcd\n")
-  cfg = config("custom", test_dir="Test", frames_subdir="clouds", frame_ext=".xyz.pcd",
-               poses_file="gt.csv", angles_in="rad", splits=("test",), origin=(0, 0, 0),
-               pose_columns={"frame": "file", "x": "TX", "y": "ty", "z": "tz", "roll": "roll",
-                             "pitch": "pitch", "yaw": "yaw"})
+    "# exported by someone\n"
+    "stamp, Yaw, Pitch, Roll, tz, ty, tx, file\n"
+    "1.0, 0.5, 0.0, 0.0, 3, 2, 1, clouds/0007.xyz.pcd\n"
+    "2.0, -1.0, 0.1, 0.2, 6, 5, 4, 0008.xyz.pcd\n"
+  )
+  cfg = config(
+    "custom",
+    test_dir="Test",
+    frames_subdir="clouds",
+    frame_ext=".xyz.pcd",
+    poses_file="gt.csv",
+    angles_in="rad",
+    splits=("test",),
+    origin=(0, 0, 0),
+    pose_columns={
+      "frame": "file",
+      "x": "TX",
+      "y": "ty",
+      "z": "tz",
+      "roll": "roll",
+      "pitch": "pitch",
+      "yaw": "yaw",
+    },
+  )
   # Files named scan_0007.xyz.pcd: not integers, so this layout needs plain names.
   with pytest.raises(BadInputError, match="scan_0007.xyz.pcd"):
     prepare(cfg, root, tmp_path / "tfds")
@@ -132,9 +158,15 @@ def test_index_columns_without_header(tmp_path):
   root = tmp_path / "m"
   write_scans(root / "a" / "pcds", {3: scan(3)})
   (root / "a" / "poses.txt").write_text("0.25,3,90,0,0,30,20,10\n")  # stamp,frame,yaw,..,x
-  cfg = config("idx", train_dir="a", splits=("train",), delimiter=",", has_header=False,
-               origin=(0, 0, 0), pose_columns={"frame": 1, "x": 7, "y": 6, "z": 5, "roll": 4,
-                                               "pitch": 3, "yaw": 2})
+  cfg = config(
+    "idx",
+    train_dir="a",
+    splits=("train",),
+    delimiter=",",
+    has_header=False,
+    origin=(0, 0, 0),
+    pose_columns={"frame": 1, "x": 7, "y": 6, "z": 5, "roll": 4, "pitch": 3, "yaw": 2},
+  )
   (e,) = list(prepare(cfg, root, tmp_path / "tfds").as_data_source()["train"])
   np.testing.assert_allclose(e["pose"], [10, 20, 30, 0, 0, math.pi / 2], atol=1e-6)
 
@@ -161,8 +193,9 @@ def test_layout_errors_name_the_path(tmp_path):
   with pytest.raises(FileNotFoundError, match=re.escape(str(root / "train"))):
     prepare("default", root, tmp_path / "tfds")
   (root / "train").mkdir()
-  with pytest.raises(FileNotFoundError, match=re.escape(f"{root / 'train' / 'pcds'} or "
-                                                        f"{root / 'train' / 'frames'}")):
+  with pytest.raises(
+    FileNotFoundError, match=re.escape(f"{root / 'train' / 'pcds'} or {root / 'train' / 'frames'}")
+  ):
     prepare("default", root, tmp_path / "tfds")
   write_scans(root / "train" / "pcds", {0: scan(0)})
   with pytest.raises(FileNotFoundError, match=re.escape(str(root / "train" / "poses.csv"))):
@@ -175,8 +208,9 @@ def test_layout_errors_name_the_path(tmp_path):
   with pytest.raises(ValueError, match="no header line"):
     prepare(named, root, tmp_path / "tfds", policy="skip")
   (root / "train" / "poses.txt").write_text("frame tx y z roll pitch yaw\n0 1 2 3 0 0 0\n")
-  with pytest.raises(ValueError, match=re.escape(f"{root / 'train' / 'poses.txt'}:1: no column "
-                                                 "'x'")):
+  with pytest.raises(
+    ValueError, match=re.escape(f"{root / 'train' / 'poses.txt'}:1: no column 'x'")
+  ):
     prepare(named, root, tmp_path / "tfds", policy="skip")
 
 
@@ -184,18 +218,21 @@ def bad_manual(root: pathlib.Path) -> pathlib.Path:
   """Every kind of bad input; train keeps frames 0 and 1, test frame 10."""
   nan_scan = scan(1)
   nan_scan[[0, 7], 2] = np.nan
-  write_scans(root / "train" / "pcds", {0: scan(0), 1: nan_scan, 2: scan(2), 3: scan(3),
-                                        4: scan(4), 5: scan(5)})
+  write_scans(
+    root / "train" / "pcds",
+    {0: scan(0), 1: nan_scan, 2: scan(2), 3: scan(3), 4: scan(4), 5: scan(5)},
+  )
   (root / "train" / "pcds" / "000002.pcd").write_bytes(b"\x00garbage\xff" * 20)
   save_pcd(root / "train" / "pcds" / "frame_a.pcd", scan(9))
   (root / "train" / "poses.txt").write_text(
-      "0 1 2 3 0 0 0\n"
-      "1 1 2 3 0 0 10\n"
-      "2 1 2 3 0 0 0\n"          # its scan is garbage
-      "4 1 2 3 0 0\n"            # 6 fields
-      "5 1 2 3 0 0 0\n"
-      "5 1 2 3 0 0 5\n"          # twice
-      "9 1 2 3 0 0 0\n")         # no scan; frame 3 has no pose
+    "0 1 2 3 0 0 0\n"
+    "1 1 2 3 0 0 10\n"
+    "2 1 2 3 0 0 0\n"  # its scan is garbage
+    "4 1 2 3 0 0\n"  # 6 fields
+    "5 1 2 3 0 0 0\n"
+    "5 1 2 3 0 0 5\n"  # twice
+    "9 1 2 3 0 0 0\n"
+  )  # no scan; frame 3 has no pose
   write_scans(root / "test" / "pcds", {10: scan(10), 11: scan(11)})
   (root / "test" / "poses.txt").write_text("10 1 2 3 0 0 0\n11 1 2 nan 0 0 0\n12 1 2 3 0 0 0\n")
   return root
@@ -209,15 +246,25 @@ def test_skip_leaves_out_and_counts(tmp_path):
   assert set(frames) == {0, 1} and frames[1]["num_points"] == 58
   tally = json.loads((pathlib.Path(b.data_dir) / "bad_input.json").read_text())
   assert tally["policy"] == "skip"
-  assert tally["counts"] == {"nan_rows": 2, "unreadable_pcd": 1, "scan_without_pose": 1,
-                             "bad_pose_line": 2, "pose_without_scan": 2, "duplicate_pose": 1,
-                             "bad_frame_name": 1}
+  assert tally["counts"] == {
+    "nan_rows": 2,
+    "unreadable_pcd": 1,
+    "scan_without_pose": 1,
+    "bad_pose_line": 2,
+    "pose_without_scan": 2,
+    "duplicate_pose": 1,
+    "bad_frame_name": 1,
+  }
 
 
 def test_cli(tmp_path, capsys):
   bad_manual(tmp_path / "m")
-  assert pwa.main([f"--manual_dir={tmp_path / 'm'}", f"--data_dir={tmp_path / 'tfds'}",
-                   "--bad_input=skip"]) == 0
+  assert (
+    pwa.main(
+      [f"--manual_dir={tmp_path / 'm'}", f"--data_dir={tmp_path / 'tfds'}", "--bad_input=skip"]
+    )
+    == 0
+  )
   out = capsys.readouterr().out
   assert "perth_wa/default" in out and "train 2" in out and "test 1" in out
   assert "bad input (policy 'skip'): 1 bad_frame_name, 2 bad_pose_line" in out
@@ -241,10 +288,15 @@ def single_problem(root: pathlib.Path, kind: str) -> str:
   (root / "test" / "poses.txt").write_text("0 1 2 3 0 0 0\n")
   scans, lines = {0: scan(1)}, ["0 1 2 3 0 0 0"]
   poses, pcds = root / "train" / "poses.txt", root / "train" / "pcds"
-  where = {"scan_without_pose": pcds / "000001.pcd", "pose_without_scan": f"{poses}:2",
-           "bad_pose_line": f"{poses}:2", "duplicate_pose": f"{poses}:2",
-           "bad_frame_name": pcds / "1b.pcd", "unreadable_pcd": pcds / "000000.pcd",
-           "nan_rows": pcds / "000000.pcd"}[kind]
+  where = {
+    "scan_without_pose": pcds / "000001.pcd",
+    "pose_without_scan": f"{poses}:2",
+    "bad_pose_line": f"{poses}:2",
+    "duplicate_pose": f"{poses}:2",
+    "bad_frame_name": pcds / "1b.pcd",
+    "unreadable_pcd": pcds / "000000.pcd",
+    "nan_rows": pcds / "000000.pcd",
+  }[kind]
   if kind == "scan_without_pose":
     scans[1] = scan(2)
   elif kind == "pose_without_scan":
@@ -284,7 +336,8 @@ def test_unreadable_scan_file_is_counted(tmp_path):
   b = prepare("default", tmp_path / "m", tmp_path / "skip", policy="skip")
   assert [int(e["frame_id"]) for e in b.as_data_source()["train"]] == [0]
   assert json.loads((pathlib.Path(b.data_dir) / "bad_input.json").read_text())["counts"] == {
-      "unreadable_pcd": 1}
+    "unreadable_pcd": 1
+  }
 
 
 def test_poses_file_not_utf8_is_named(tmp_path):
@@ -296,6 +349,7 @@ def test_poses_file_not_utf8_is_named(tmp_path):
 
 
 # --- relative poses (the paper's chained ground truth) and the widespread split ---------------
+
 
 def absolute_walk(frames, seed=0) -> dict[int, np.ndarray]:
   """A drive at UTM scale: frame -> (4, 4) float64 pose, each a few meters and degrees on."""
@@ -321,21 +375,30 @@ def pose_line(frame: int, matrix: np.ndarray) -> str:
 RELATIVE_TRAIN, RELATIVE_TEST = (0, 1, 2, 4, 5, 7), (3, 6)  # test frames skipped in the drive
 
 
-def relative_manual(root: pathlib.Path, poses: dict[int, np.ndarray], relative: bool,
-                    start: np.ndarray = np.eye(4), per_split: bool = False) -> pathlib.Path:
+def relative_manual(
+  root: pathlib.Path,
+  poses: dict[int, np.ndarray],
+  relative: bool,
+  start: np.ndarray = np.eye(4),
+  per_split: bool = False,
+) -> pathlib.Path:
   """Writes ``poses`` as absolute lines, or as T_i = T_g(i-1)^-1 T_g(i) chained over the whole
   recording (or over each split when ``per_split``) from ``start``."""
   for split, frames in (("train", RELATIVE_TRAIN), ("test", RELATIVE_TEST)):
     write_scans(root / split / "pcds", {f: scan(f) for f in frames})
   order = {"train": RELATIVE_TRAIN, "test": RELATIVE_TEST}
-  chains = ([order["train"], order["test"]] if per_split
-            else [tuple(sorted(RELATIVE_TRAIN + RELATIVE_TEST))])
+  chains = (
+    [order["train"], order["test"]]
+    if per_split
+    else [tuple(sorted(RELATIVE_TRAIN + RELATIVE_TEST))]
+  )
   lines: dict[int, str] = {}
   for chain in chains:
     previous = start
     for frame in chain:
-      lines[frame] = pose_line(frame, np.linalg.solve(previous, poses[frame]) if relative
-                               else poses[frame])
+      lines[frame] = pose_line(
+        frame, np.linalg.solve(previous, poses[frame]) if relative else poses[frame]
+      )
       previous = poses[frame]
   for split, frames in order.items():
     (root / split / "poses.txt").write_text("".join(lines[f] for f in frames))
@@ -354,20 +417,29 @@ def test_relative_poses_chain_to_the_absolute_ones_they_came_from(tmp_path, per_
     start = np.eye(4)
     start[:3, 3] = np.round(T0, -3)
   absolute = prepare("default", relative_manual(tmp_path / "a", poses, False), tmp_path / "ta")
-  cfg = config("rel", poses_are="relative", chain="split" if per_split else "recording",
-               initial_pose=(*start[:3, 3], 0, 0, 0) if per_split else None)
-  chained = prepare(cfg, relative_manual(tmp_path / "r", poses, True, start, per_split),
-                    tmp_path / "tr")
+  cfg = config(
+    "rel",
+    poses_are="relative",
+    chain="split" if per_split else "recording",
+    initial_pose=(*start[:3, 3], 0, 0, 0) if per_split else None,
+  )
+  chained = prepare(
+    cfg, relative_manual(tmp_path / "r", poses, True, start, per_split), tmp_path / "tr"
+  )
   np.testing.assert_array_equal(pwa.world_origin(chained), pwa.world_origin(absolute))
   for split in ("train", "test"):
     got, want = frame_poses(chained, split), frame_poses(absolute, split)
-    assert sorted(got) == sorted(want) == sorted(dict(train=RELATIVE_TRAIN, test=RELATIVE_TEST)[split])
+    assert (
+      sorted(got) == sorted(want) == sorted(dict(train=RELATIVE_TRAIN, test=RELATIVE_TEST)[split])
+    )
     for frame in want:  # millimeters at UTM scale: the chain is float64
       np.testing.assert_allclose(got[frame][:3, 3], want[frame][:3, 3], atol=1e-3)
       np.testing.assert_allclose(got[frame][:3, :3], want[frame][:3, :3], atol=1e-6)
   # The named config is the recording-wide chain from the identity.
   assert (pwa.CONFIGS["relative"].poses_are, pwa.CONFIGS["relative"].chain) == (
-      "relative", "recording")
+    "relative",
+    "recording",
+  )
 
 
 def test_a_bad_relative_line_breaks_the_rest_of_its_chain(tmp_path):
@@ -391,7 +463,8 @@ def test_widespread_split_from_a_list_or_a_distance(tmp_path):
   (root / "train" / "poses.txt").write_text("0 0 0 0 0 0 0\n1 10 0 0 0 0 0\n2 20 0 0 0 0 0\n")
   write_scans(root / "test" / "pcds", {f: scan(f) for f in (10, 11, 12)})
   (root / "test" / "poses.txt").write_text(
-      "10 5 1 0 0 0 0\n11 20 80 0 0 0 90\n12 300 0 0 0 0 0\n")  # 1 m, 80 m, 280 m away
+    "10 5 1 0 0 0 0\n11 20 80 0 0 0 90\n12 300 0 0 0 0 0\n"
+  )  # 1 m, 80 m, 280 m away
   b = prepare("default", root, tmp_path / "none")
   assert sorted(b.info.splits) == ["test", "train"]  # no list: no widespread split
   (root / "test" / "widespread.txt").write_text("# far from the training drives\n11\n000012.pcd\n")

@@ -31,8 +31,10 @@ def ids(batches):
 
 
 def test_batches_have_static_shapes_and_masks():
-  loader = make_loader(FrameSource(20), PipelineConfig(batch_size=4, max_points=128, num_epochs=1,
-                                                       shard_index=0, shard_count=1))
+  loader = make_loader(
+    FrameSource(20),
+    PipelineConfig(batch_size=4, max_points=128, num_epochs=1, shard_index=0, shard_count=1),
+  )
   batches = list(loader)
   assert len(batches) == 5
   for b in batches:
@@ -68,14 +70,26 @@ def test_zero_row_frame_is_all_padding():
 
 
 def test_shuffle_is_seeded_and_covers_each_record_once_per_epoch():
-  run = lambda seed: ids(make_loader(FrameSource(24), PipelineConfig(
-      batch_size=4, max_points=32, seed=seed, num_epochs=2, shard_index=0, shard_count=1)))
+  run = lambda seed: ids(
+    make_loader(
+      FrameSource(24),
+      PipelineConfig(
+        batch_size=4, max_points=32, seed=seed, num_epochs=2, shard_index=0, shard_count=1
+      ),
+    )
+  )
   a, b, c = run(0), run(0), run(1)
   assert a == b and a != c
   assert sorted(a[:24]) == list(range(24)) and sorted(a[24:]) == list(range(24))
   assert a[:24] != a[24:]  # reshuffled each epoch
-  ordered = ids(make_loader(FrameSource(8), PipelineConfig(batch_size=2, max_points=8, shuffle=False,
-                                                           num_epochs=1, shard_index=0, shard_count=1)))
+  ordered = ids(
+    make_loader(
+      FrameSource(8),
+      PipelineConfig(
+        batch_size=2, max_points=8, shuffle=False, num_epochs=1, shard_index=0, shard_count=1
+      ),
+    )
+  )
   assert ordered == list(range(8))
 
 
@@ -89,9 +103,15 @@ def test_subsampling_is_deterministic_per_seed():
 
 @pytest.mark.parametrize("records, count", [(24, 3), (25, 4), (7, 2)])
 def test_process_shards_partition_the_records(records, count):
-  shards = [ids(make_loader(FrameSource(records), PipelineConfig(
-      batch_size=1, max_points=8, num_epochs=1, shard_index=i, shard_count=count)))
-      for i in range(count)]
+  shards = [
+    ids(
+      make_loader(
+        FrameSource(records),
+        PipelineConfig(batch_size=1, max_points=8, num_epochs=1, shard_index=i, shard_count=count),
+      )
+    )
+    for i in range(count)
+  ]
   seen = [i for s in shards for i in s]
   assert len(seen) == len(set(seen))  # no example twice
   assert len({len(s) for s in shards}) == 1  # equal work per process: lock-step hosts

@@ -53,8 +53,9 @@ def test_trajectory_without_map(tmp_path):
 def test_trajectory_with_map_creates_parent_folders_and_accepts_str(tmp_path):
   true_xy, pred_xy, error = _drive()
   map_xy = np.random.default_rng(2).uniform(-60.0, 60.0, size=(5_000, 2))
-  out = plots.trajectory(str(tmp_path / "a" / "b" / "traj.png"), true_xy, pred_xy, error,
-                         map_xy=map_xy, title="seq 00")
+  out = plots.trajectory(
+    str(tmp_path / "a" / "b" / "traj.png"), true_xy, pred_xy, error, map_xy=map_xy, title="seq 00"
+  )
   assert isinstance(out, pathlib.Path)
   _read_png(out)
 
@@ -62,10 +63,12 @@ def test_trajectory_with_map_creates_parent_folders_and_accepts_str(tmp_path):
 def test_trajectory_map_larger_than_max_map_points(tmp_path):
   true_xy, pred_xy, error = _drive()
   map_xy = np.random.default_rng(3).uniform(-60.0, 60.0, size=(20_000, 2))
-  first = plots.trajectory(tmp_path / "1.png", true_xy, pred_xy, error, map_xy=map_xy,
-                           max_map_points=1_000)
-  second = plots.trajectory(tmp_path / "2.png", true_xy, pred_xy, error, map_xy=map_xy,
-                            max_map_points=1_000)
+  first = plots.trajectory(
+    tmp_path / "1.png", true_xy, pred_xy, error, map_xy=map_xy, max_map_points=1_000
+  )
+  second = plots.trajectory(
+    tmp_path / "2.png", true_xy, pred_xy, error, map_xy=map_xy, max_map_points=1_000
+  )
   # The subsample is seeded, so the same inputs render the same picture.
   np.testing.assert_array_equal(_read_png(first), _read_png(second))
 
@@ -75,17 +78,25 @@ def test_trajectory_single_frame_and_nan_error(tmp_path):
   _read_png(plots.trajectory(tmp_path / "one.png", np.zeros((1, 2)), np.ones((1, 2)), error))
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(pred_xy=np.zeros((59, 2))), r"pred_xy must have shape \(N, 2\) like true_xy \(N=60\), "
-                                      r"got \(59, 2\)"),
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (
+      dict(pred_xy=np.zeros((59, 2))),
+      r"pred_xy must have shape \(N, 2\) like true_xy \(N=60\), "
+      r"got \(59, 2\)",
+    ),
     (dict(true_xy=np.zeros((60, 3))), r"true_xy must have shape \(N, 2\), got \(60, 3\)"),
     (dict(error=np.zeros((60, 1))), r"error must have shape \(N,\) .*got \(60, 1\)"),
     (dict(map_xy=np.zeros((10, 3))), r"map_xy must have shape \(M, 2\), got \(10, 3\)"),
     (dict(map_xy=np.zeros((0, 2))), r"map_xy is empty"),
-    (dict(true_xy=np.zeros((0, 2)), pred_xy=np.zeros((0, 2)), error=np.zeros(0)),
-     r"true_xy is empty"),
+    (
+      dict(true_xy=np.zeros((0, 2)), pred_xy=np.zeros((0, 2)), error=np.zeros(0)),
+      r"true_xy is empty",
+    ),
     (dict(max_map_points=0), r"max_map_points"),
-])
+  ],
+)
 def test_trajectory_rejects_bad_inputs(tmp_path, kwargs, match):
   true_xy, pred_xy, error = _drive()
   args = dict(true_xy=true_xy, pred_xy=pred_xy, error=error) | kwargs
@@ -108,11 +119,15 @@ def test_error_cdf(tmp_path):
 
 
 def test_error_cdf_rejects_bad_shapes(tmp_path):
-  with pytest.raises(ValueError, match=r"rotation_error_deg must have shape \(N,\) like "
-                                       r"translation_error_m \(N=10\), got \(9,\)"):
+  with pytest.raises(
+    ValueError,
+    match=r"rotation_error_deg must have shape \(N,\) like "
+    r"translation_error_m \(N=10\), got \(9,\)",
+  ):
     plots.error_cdf(tmp_path / "cdf.png", np.ones(10), np.ones(9))
-  with pytest.raises(ValueError,
-                     match=r"translation_error_m must have shape \(N,\), got \(10, 1\)"):
+  with pytest.raises(
+    ValueError, match=r"translation_error_m must have shape \(N,\), got \(10, 1\)"
+  ):
     plots.error_cdf(tmp_path / "cdf.png", np.ones((10, 1)), np.ones(10))
   with pytest.raises(ValueError, match="translation_error_m is empty"):
     plots.error_cdf(tmp_path / "cdf.png", np.ones(0), np.ones(0))
@@ -128,8 +143,11 @@ def test_axis_histograms(tmp_path):
 
 
 def test_axis_histograms_rejects_bad_shapes(tmp_path):
-  with pytest.raises(ValueError, match=r"rotation_errors_deg must have shape \(N, 3\) like "
-                                       r"translation_errors \(N=8\), got \(8, 2\)"):
+  with pytest.raises(
+    ValueError,
+    match=r"rotation_errors_deg must have shape \(N, 3\) like "
+    r"translation_errors \(N=8\), got \(8, 2\)",
+  ):
     plots.axis_histograms(tmp_path / "h.png", np.zeros((8, 3)), np.zeros((8, 2)))
   with pytest.raises(ValueError, match=r"translation_errors must have shape \(N, 3\), got \(8,\)"):
     plots.axis_histograms(tmp_path / "h.png", np.zeros(8), np.zeros((8, 3)))
@@ -142,11 +160,19 @@ def _records() -> list[dict]:
   """metrics.jsonl-like lines: train every 5 steps, eval every 20, one NaN loss."""
   records = []
   for step in range(5, 101, 5):
-    records.append({"step": step, "loss": 2.0 / step ** 0.5, "accuracy": 1.0 - 1.0 / step,
-                    "grad_norm": 1.0, "frames_per_s": 30.0})
+    records.append(
+      {
+        "step": step,
+        "loss": 2.0 / step**0.5,
+        "accuracy": 1.0 - 1.0 / step,
+        "grad_norm": 1.0,
+        "frames_per_s": 30.0,
+      }
+    )
     if step % 20 == 0:
-      records.append({"step": step, "eval_loss": 2.2 / step ** 0.5,
-                      "eval_accuracy": 0.9 - 1.0 / step})
+      records.append(
+        {"step": step, "eval_loss": 2.2 / step**0.5, "eval_accuracy": 0.9 - 1.0 / step}
+      )
   records[3]["loss"] = math.nan
   return records
 
@@ -162,8 +188,17 @@ def test_training_curves_eval_only_metric_gets_a_panel(tmp_path):
 
 
 def test_training_curves_many_panels(tmp_path):
-  records = [{"step": s, "loss": 1.0 / s, "accuracy": 0.5, "translation_error_m": 3.0 / s,
-              "eval_rotation_error_deg": 2.0 / s, "eval_class_accuracy": 0.7} for s in range(1, 6)]
+  records = [
+    {
+      "step": s,
+      "loss": 1.0 / s,
+      "accuracy": 0.5,
+      "translation_error_m": 3.0 / s,
+      "eval_rotation_error_deg": 2.0 / s,
+      "eval_class_accuracy": 0.7,
+    }
+    for s in range(1, 6)
+  ]
   _read_png(plots.training_curves(tmp_path / "five.png", records))
 
 
@@ -200,8 +235,9 @@ def test_confusion_matrix_8_classes_with_labels_and_zero_row(tmp_path):
   with np.errstate(all="raise"):
     out = plots.confusion_matrix(tmp_path / "cm8.png", matrix, labels=labels)
   _read_png(out)
-  _read_png(plots.confusion_matrix(tmp_path / "cm8_counts.png", matrix, labels=labels,
-                                   normalize=False))
+  _read_png(
+    plots.confusion_matrix(tmp_path / "cm8_counts.png", matrix, labels=labels, normalize=False)
+  )
 
 
 def test_confusion_matrix_many_classes(tmp_path):

@@ -24,6 +24,7 @@ init = jax.jit(model.init, static_argnums=0)
 
 # --- sampling and grouping -------------------------------------------------------------------
 
+
 def test_sample_points_draws_valid_rows_stratified_and_per_frame():
   points = np.arange(2 * 10 * 4, dtype=np.float32).reshape(2, 10, 4)
   valid = np.zeros((2, 10), bool)
@@ -56,7 +57,7 @@ def _fps_reference(xyz, m):
 
 
 def _ball_reference(xyz, center, radius, k):
-  inside = np.flatnonzero(np.sum((xyz - center) ** 2, -1) <= radius ** 2)[:k]
+  inside = np.flatnonzero(np.sum((xyz - center) ** 2, -1) <= radius**2)[:k]
   return np.concatenate([inside, np.full(k - len(inside), inside[0])])
 
 
@@ -76,14 +77,14 @@ def test_farthest_point_sampling_and_ball_query_match_brute_force():
       np.testing.assert_array_equal(balls[b, j], _ball_reference(xyz[b], centers[b, j], 1.0, 8))
   # Far from the sensor the distances keep the precision a small radius needs.
   far = xyz + np.float32([70.0, -70.0, 0.0])
-  np.testing.assert_array_equal(ball_query(far, centers + np.float32([70, -70, 0]), 1.0, 8),
-                                balls)
+  np.testing.assert_array_equal(ball_query(far, centers + np.float32([70, -70, 0]), 1.0, 8), balls)
   # Duplicates (a frame with fewer points than N) are harmless: FPS repeats the first point.
   twice = np.asarray(fps(np.repeat(xyz[:, :3], 2, axis=1), 5))
   assert set(twice[0, :3] % 3) == {0, 1, 2} and twice[0, 3] == twice[0, 4] == 0
 
 
 # --- the network through slicetr_jax.model's API ---------------------------------------------
+
 
 @functools.partial(jax.jit, static_argnames=("model_config", "train"))
 def run(variables, points, model_config, train=False):
@@ -138,21 +139,29 @@ def test_gradients_of_the_pose_loss_are_finite(tiny):
   @jax.jit
   def grads(params):
     def loss_fn(p):
-      out, stats = model.apply({"params": p, "batch_stats": variables["batch_stats"]}, points,
-                               model_config=TINY, train=True)
+      out, stats = model.apply(
+        {"params": p, "batch_stats": variables["batch_stats"]},
+        points,
+        model_config=TINY,
+        train=True,
+      )
       return losses.pose_loss(out["pose"], target, out["s_t"], out["s_r"])[0], stats
+
     return jax.grad(loss_fn, has_aux=True)(params)
 
   g, stats = grads(variables["params"])
   assert jax.tree_util.tree_structure(stats) == jax.tree_util.tree_structure(
-      variables["batch_stats"])  # train mode returns the new BatchNorm statistics
+    variables["batch_stats"]
+  )  # train mode returns the new BatchNorm statistics
   leaves = jax.tree_util.tree_leaves(g)
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
   first = g["backbone"]["sa0"]["mlp"]["conv0"]["kernel"]
   assert float(jnp.abs(first).sum()) > 0  # gradients reach the first layer through the balls
 
 
-@pytest.mark.parametrize("changes, field", [
+@pytest.mark.parametrize(
+  "changes, field",
+  [
     (dict(centers=(600, 64, 32, 16)), "centers"),
     (dict(centers=(128, 256, 32, 16)), "centers"),
     (dict(radii=(1.0, 2.0)), "radii"),
@@ -160,13 +169,15 @@ def test_gradients_of_the_pose_loss_are_finite(tiny):
     (dict(sa_widths=((32,), (), (8,), (8,))), "sa_widths"),
     (dict(sampling="random"), "sampling"),
     (dict(dtype="int8"), "dtype"),
-])
+  ],
+)
 def test_invalid_configs_name_the_field(changes, field):
   with pytest.raises(ValueError, match=f"PointLocConfig.{field}"):
     TINY.replace(**changes)
 
 
 # --- a train.py run and its eval, through localize's code ------------------------------------
+
 
 def test_pointloc_trains_and_evaluates_with_the_localize_reports(tfds_dir, tmp_path):
   task = tasks.get("pointloc")
@@ -193,6 +204,7 @@ def test_points_used_is_the_task_s_own_count():
   """eval.py --scans counts the rows the network reads: the slicer's radii for the Slice
   Transformer, every valid row for PointLoc (no range cut-off)."""
   from slicetr_jax.slicing import SliceConfig
+
   points = np.zeros((4, 4), np.float32)
   points[:, 0] = [1.0, 50.0, 80.0, 200.0]  # two beyond max_radius = 70 m
   valid = np.array([True, True, True, False])

@@ -81,15 +81,21 @@ class SlowCounter(Counter):
 
 
 def _state(step: int) -> TrainState:
-  return TrainState(step=jnp.int32(step), params={"w": jnp.arange(3.0)}, batch_stats={},
-                    opt_state={}, rng=jax.random.key_data(jax.random.key(0)))
+  return TrainState(
+    step=jnp.int32(step),
+    params={"w": jnp.arange(3.0)},
+    batch_stats={},
+    opt_state={},
+    rng=jax.random.key_data(jax.random.key(0)),
+  )
 
 
 def _restore(mngr, iterator, step=None):
   state = _state(0)
   device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  return checkpoint.restore(mngr, state, jax.tree_util.tree_map(lambda _: device, state),
-                            iterator, step)
+  return checkpoint.restore(
+    mngr, state, jax.tree_util.tree_map(lambda _: device, state), iterator, step
+  )
 
 
 def test_the_saved_position_is_the_one_at_save_time(tmp_path):
@@ -110,8 +116,10 @@ def test_the_saved_position_is_the_one_at_save_time(tmp_path):
 
 def test_meta_keeps_a_nested_config_and_refuses_what_json_cannot_write(tmp_path):
   mngr = checkpoint.manager(tmp_path)
-  meta = {"task": "pretext", "config": {"mesh": {"data": -1, "rules": (("heads", "model"),)},
-                                        "init_from": None, "lr": 1e-3}}
+  meta = {
+    "task": "pretext",
+    "config": {"mesh": {"data": -1, "rules": (("heads", "model"),)}, "init_from": None, "lr": 1e-3},
+  }
   checkpoint.save(mngr, _state(1), Counter(), meta)
   mngr.wait_until_finished()
   assert checkpoint.read_meta(mngr) == json.loads(json.dumps(meta))  # tuples come back as lists
@@ -126,9 +134,14 @@ def test_a_checkpoint_from_before_grain_s_handler_still_resumes(tmp_path):
   for _ in range(4):
     next(old)
   # What checkpoint.save wrote until Grain's handler: the position as Orbax JSON item "data".
-  mngr.save(4, args=ocp.args.Composite(
-      state=ocp.args.StandardSave(_state(4)), data=ocp.args.JsonSave(json.loads(old.get_state())),
-      meta=ocp.args.JsonSave({"task": "pretext"})))
+  mngr.save(
+    4,
+    args=ocp.args.Composite(
+      state=ocp.args.StandardSave(_state(4)),
+      data=ocp.args.JsonSave(json.loads(old.get_state())),
+      meta=ocp.args.JsonSave({"task": "pretext"}),
+    ),
+  )
   mngr.wait_until_finished()
   resumed = Prefetcher(Counter(), lambda x: x, depth=2)
   assert int(_restore(checkpoint.manager(tmp_path), resumed).step) == 4

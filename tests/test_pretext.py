@@ -39,7 +39,7 @@ class ShuffleTest(chex.TestCase):
     def check(label):
       out = np.asarray(shuffle(x, label))
       for j, src in enumerate(pretext.PERMUTATIONS[label]):
-        np.testing.assert_array_equal(out[9 * j:9 * (j + 1)], x[9 * src:9 * (src + 1)])
+        np.testing.assert_array_equal(out[9 * j : 9 * (j + 1)], x[9 * src : 9 * (src + 1)])
 
     check()
 
@@ -88,8 +88,9 @@ class ShuffleTest(chex.TestCase):
       self.variant(pretext.shuffle_quadrants)(np.zeros((2, 6, 3)), np.zeros(2, int))
     with pytest.raises(ValueError, match="label.shape"):
       self.variant(pretext.shuffle_quadrants)(np.zeros((2, 36, 3)), np.zeros(3, int))
-    with pytest.raises(ValueError,
-                       match=r"make_pretext_batch expects slices of shape \(B, S, \.\.\.\)"):
+    with pytest.raises(
+      ValueError, match=r"make_pretext_batch expects slices of shape \(B, S, \.\.\.\)"
+    ):
       self.variant(pretext.make_pretext_batch)(jax.random.key(0), np.zeros((36,)))
 
   @chex.variants(with_jit=True, without_jit=True)
@@ -105,13 +106,15 @@ class ShuffleTest(chex.TestCase):
   @chex.variants(with_jit=True, without_jit=True)
   def test_random_yaw_keeps_radius_and_intensity(self):
     pts = np.random.default_rng(2).normal(size=(3, 50, 4)).astype(np.float32)
-    rotated, angles = self.variant(pretext.random_yaw)(jax.random.key(3), jnp.asarray(pts),
-                                                       max_angle=0.3)
+    rotated, angles = self.variant(pretext.random_yaw)(
+      jax.random.key(3), jnp.asarray(pts), max_angle=0.3
+    )
     assert rotated.shape == pts.shape and angles.shape == (3,)
     assert np.all(np.abs(np.asarray(angles)) <= 0.3)
     np.testing.assert_array_equal(rotated[..., 2:], pts[..., 2:])
-    np.testing.assert_allclose(np.linalg.norm(rotated[..., :2], axis=-1),
-                               np.linalg.norm(pts[..., :2], axis=-1), rtol=1e-5)
+    np.testing.assert_allclose(
+      np.linalg.norm(rotated[..., :2], axis=-1), np.linalg.norm(pts[..., :2], axis=-1), rtol=1e-5
+    )
     az = np.arctan2(pts[..., 1], pts[..., 0])
     raz = np.arctan2(rotated[..., 1], rotated[..., 0])
     delta = np.mod(raz - az, 2 * np.pi)
@@ -162,5 +165,6 @@ def test_a_quarter_turn_of_the_scan_is_a_cyclic_quadrant_shuffle():
   turned = np.asarray(geometry.rotate_z(points, -np.pi / 2))
   label = int(np.flatnonzero((pretext.PERMUTATIONS == [1, 2, 3, 0]).all(axis=1))[0])
   slices = slice_frame(points, None, config)[0]
-  np.testing.assert_allclose(slice_frame(turned, None, config)[0],
-                             pretext.shuffle_quadrants(slices, label), atol=1e-4)
+  np.testing.assert_allclose(
+    slice_frame(turned, None, config)[0], pretext.shuffle_quadrants(slices, label), atol=1e-4
+  )

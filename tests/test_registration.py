@@ -25,8 +25,8 @@ def _pad(frames, rows=ROWS):
   points = np.zeros((len(frames), rows, 3), np.float32)
   valid = np.zeros((len(frames), rows), bool)
   for i, f in enumerate(frames):
-    points[i, :len(f)] = f[:rows, :3]
-    valid[i, :len(f)] = np.all(np.isfinite(f[:rows, :3]), axis=1)
+    points[i, : len(f)] = f[:rows, :3]
+    valid[i, : len(f)] = np.all(np.isfinite(f[:rows, :3]), axis=1)
   return points, valid
 
 
@@ -41,8 +41,12 @@ def town(tfds_dir):
   vmap = refine.dataset_map(builder, "train")
   test = builder.as_data_source(split="test")
   frames = [test[i] for i in (0, 7, 21, 33)]
-  return {"builder": builder, "map": vmap, "points": [f["points"] for f in frames],
-          "pose": np.stack([f["pose"] for f in frames]).astype(np.float64)}
+  return {
+    "builder": builder,
+    "map": vmap,
+    "points": [f["points"] for f in frames],
+    "pose": np.stack([f["pose"] for f in frames]).astype(np.float64),
+  }
 
 
 def _perturbed(pose, dx, dy, dyaw):
@@ -57,14 +61,22 @@ def _perturbed(pose, dx, dy, dyaw):
 def town_solved(town):
   """The four town frames from starts 2.5 m and 12° off, as one batch and one by one."""
   offsets = np.array([[2.5, 0.0, 0.21], [-1.5, 2.0, -0.21], [0.0, -2.5, 0.15], [1.8, 1.8, -0.1]])
-  priors = np.stack([_perturbed(town["pose"][i:i + 1], *o)[0] for i, o in enumerate(offsets)])
+  priors = np.stack([_perturbed(town["pose"][i : i + 1], *o)[0] for i, o in enumerate(offsets)])
   points, valid = _pad(town["points"])
   batch = jax.device_get(reg.prepare_and_register(town["map"], points, valid, priors, CONFIG))
-  single = [jax.device_get(reg.prepare_and_register(town["map"], points[i:i + 1],
-                                                    valid[i:i + 1], priors[i:i + 1], CONFIG))
-            for i in range(len(priors))]
-  vmapped = jax.device_get(reg.prepare_and_register(
-      town["map"], points, valid, priors, dataclasses.replace(CONFIG, batching="vmap")))
+  single = [
+    jax.device_get(
+      reg.prepare_and_register(
+        town["map"], points[i : i + 1], valid[i : i + 1], priors[i : i + 1], CONFIG
+      )
+    )
+    for i in range(len(priors))
+  ]
+  vmapped = jax.device_get(
+    reg.prepare_and_register(
+      town["map"], points, valid, priors, dataclasses.replace(CONFIG, batching="vmap")
+    )
+  )
   return batch, single, priors, vmapped
 
 
@@ -79,8 +91,9 @@ def test_the_solver_recovers_known_transforms_of_ray_cast_scans(town, town_solve
   assert np.all(out["fitness"] > 0.6) and np.all(out["structure_fitness"] > 0.5)
   assert np.all(out["rmse"] < 0.1)
   assert out["information"].shape == (4, 6, 6)
-  np.testing.assert_allclose(out["information"], np.swapaxes(out["information"], 1, 2),
-                             rtol=1e-4, atol=1e-2)
+  np.testing.assert_allclose(
+    out["information"], np.swapaxes(out["information"], 1, 2), rtol=1e-4, atol=1e-2
+  )
   assert np.all(np.linalg.eigvalsh(out["information"].astype(np.float64)) > -1e-3)
 
 
@@ -112,24 +125,36 @@ def test_bad_input_is_flagged_and_leaves_the_rest_of_the_batch_alone(town, town_
   nan_rows[::3, :3] = np.nan
   start = _perturbed(town["pose"][:1], 2.5, 0.0, 0.21)[0]
   # Two batches of four (the shape the other tests compiled): a good frame first in each.
-  frames = [good, np.zeros((0, 4), np.float32), np.full((50, 4), np.nan, np.float32), good,
-            good, nan_rows, good, good]
+  frames = [
+    good,
+    np.zeros((0, 4), np.float32),
+    np.full((50, 4), np.nan, np.float32),
+    good,
+    good,
+    nan_rows,
+    good,
+    good,
+  ]
   priors = np.repeat(start[None], len(frames), axis=0)
-  priors[3, :2] += 10_000.0          # a start far outside the map
-  priors[6, :3] = np.nan             # a non-finite prior
+  priors[3, :2] += 10_000.0  # a start far outside the map
+  priors[6, :3] = np.nan  # a non-finite prior
   out = {}
   for half in (slice(0, 4), slice(4, 8)):
     points, valid = _pad(frames[half])
-    part = jax.device_get(reg.prepare_and_register(town["map"], points, valid, priors[half],
-                                                   CONFIG))
+    part = jax.device_get(
+      reg.prepare_and_register(town["map"], points, valid, priors[half], CONFIG)
+    )
     out = {k: np.concatenate([out[k], v]) if k in out else v for k, v in part.items()}
   for key, value in out.items():
     assert np.all(np.isfinite(value)), key
-  for i in (1, 2, 3, 6):             # empty, all-NaN, far away, NaN prior
+  for i in (1, 2, 3, 6):  # empty, all-NaN, far away, NaN prior
     assert not out["converged"][i] and out["fitness"][i] == 0.0, i
-  alone = jax.device_get(reg.prepare_and_register(
-      town["map"], *_pad([good] * 4), np.repeat(start[None], 4, axis=0), CONFIG))
-  for i in (0, 4, 7):                # the good frames: as if the bad ones were not there
+  alone = jax.device_get(
+    reg.prepare_and_register(
+      town["map"], *_pad([good] * 4), np.repeat(start[None], 4, axis=0), CONFIG
+    )
+  )
+  for i in (0, 4, 7):  # the good frames: as if the bad ones were not there
     np.testing.assert_allclose(out["matrix"][i], alone["matrix"][0], atol=2e-5)
     assert out["converged"][i]
   t, r = _errors({"pose": out["pose"][5:6]}, town["pose"][:1])  # NaN rows are dropped
@@ -140,8 +165,9 @@ def test_bad_input_is_flagged_and_leaves_the_rest_of_the_batch_alone(town, town_
 def test_a_scan_with_no_overlap_is_flagged(town):
   # A scan of empty space: a ring of points at 30 m, with the map nowhere near it.
   az = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
-  ring = np.stack([30 * np.cos(az), 30 * np.sin(az), np.full_like(az, 5.0),
-                   np.zeros_like(az)], 1).astype(np.float32)
+  ring = np.stack(
+    [30 * np.cos(az), 30 * np.sin(az), np.full_like(az, 5.0), np.zeros_like(az)], 1
+  ).astype(np.float32)
   prior = _perturbed(town["pose"][:1], 0, 0, 0)
   prior[0, 2] += 40.0  # floating above the town: nothing of the map within reach
   points, valid = _pad([ring])
@@ -156,12 +182,13 @@ def _walls(length, rng, end_wall):
   faces splits between voxels by rounding, which single-voxel correspondences miss."""
   n = 4000
   x = rng.uniform(-length / 2, length / 2, n)
-  parts = [np.stack([x, rng.uniform(-4, 4, n), np.zeros(n)], 1),
-           np.stack([x, np.full(n, -4.0), rng.uniform(0, 4, n)], 1),
-           np.stack([x, np.full(n, 4.0), rng.uniform(0, 4, n)], 1)]
+  parts = [
+    np.stack([x, rng.uniform(-4, 4, n), np.zeros(n)], 1),
+    np.stack([x, np.full(n, -4.0), rng.uniform(0, 4, n)], 1),
+    np.stack([x, np.full(n, 4.0), rng.uniform(0, 4, n)], 1),
+  ]
   if end_wall:
-    parts.append(np.stack([np.full(n, length / 2), rng.uniform(-4, 4, n), rng.uniform(0, 4, n)],
-                          1))
+    parts.append(np.stack([np.full(n, length / 2), rng.uniform(-4, 4, n), rng.uniform(0, 4, n)], 1))
   return (np.concatenate(parts) + [0.37, 0.29, -1.61]).astype(np.float32)
 
 
@@ -212,18 +239,21 @@ def test_prepare_scan_is_a_fixed_size_voxel_downsample():
   pts[:, 2] *= 0.1
   valid = np.ones(5000, bool)
   valid[-100:] = False
-  out = reg.prepare_scan(jnp.asarray(pts), jnp.asarray(valid), num_points=8192, voxel=2.0,
-                         min_range=0.0)
+  out = reg.prepare_scan(
+    jnp.asarray(pts), jnp.asarray(valid), num_points=8192, voxel=2.0, min_range=0.0
+  )
   assert out["xyz"].shape == (8192, 3) and out["valid"].shape == (8192,)
   kept = np.asarray(out["xyz"])[np.asarray(out["valid"])]
   expected = maps.voxel_downsample(pts[:-100], 2.0)  # all voxels fit: the same centroids
   assert len(kept) == len(expected)
   np.testing.assert_allclose(np.sort(kept, axis=0), np.sort(expected, axis=0), atol=1e-4)
-  few = reg.prepare_scan(jnp.asarray(pts), jnp.asarray(valid), num_points=64, voxel=2.0,
-                         min_range=0.0)
+  few = reg.prepare_scan(
+    jnp.asarray(pts), jnp.asarray(valid), num_points=64, voxel=2.0, min_range=0.0
+  )
   assert int(np.sum(few["valid"])) == 64
-  again = reg.prepare_scan(jnp.asarray(pts), jnp.asarray(valid), num_points=64, voxel=2.0,
-                           min_range=0.0)
+  again = reg.prepare_scan(
+    jnp.asarray(pts), jnp.asarray(valid), num_points=64, voxel=2.0, min_range=0.0
+  )
   np.testing.assert_array_equal(np.asarray(few["xyz"]), np.asarray(again["xyz"]))
   # The 64 kept voxels are spread over the scan, not one corner of it.
   xy = np.asarray(few["xyz"])[:, :2]
@@ -232,8 +262,9 @@ def test_prepare_scan_is_a_fixed_size_voxel_downsample():
 
 def test_scan_covariances_are_planar_where_the_scan_is_a_surface():
   rng = np.random.default_rng(3)
-  plane = np.stack([rng.uniform(2, 12, 4000), rng.uniform(-5, 5, 4000),
-                    np.full(4000, -1.5)], 1).astype(np.float32)
+  plane = np.stack(
+    [rng.uniform(2, 12, 4000), rng.uniform(-5, 5, 4000), np.full(4000, -1.5)], 1
+  ).astype(np.float32)
   out = reg.prepare_scan(jnp.asarray(plane), num_points=256, voxel=1.0, min_range=0.0)
   covs = np.asarray(out["covs"])[np.asarray(out["has_cov"])]
   assert len(covs) >= 90  # of the 100 voxels of the plane
@@ -307,8 +338,9 @@ def test_refine_frames_pads_batches_and_keeps_the_order(town):
   priors = _perturbed(town["pose"][:3], 1.0, -1.0, 0.05)
   frames = town["points"][:3] + town["points"][:2]  # five frames: a full batch and a short one
   priors = np.concatenate([priors, priors[:2]])
-  out = refine.refine_frames(town["map"], frames, priors, CONFIG, batch_size=4,
-                             max_points=ROWS, show_progress=False)
+  out = refine.refine_frames(
+    town["map"], frames, priors, CONFIG, batch_size=4, max_points=ROWS, show_progress=False
+  )
   assert out["pose"].shape == (5, 6) and out["converged"].shape == (5,)
   np.testing.assert_allclose(out["matrix"][3:], out["matrix"][:2], atol=2e-5)
   t, r = _errors(out, np.concatenate([town["pose"][:3], town["pose"][:2]]))

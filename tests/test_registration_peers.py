@@ -44,6 +44,7 @@ SYNTHETIC_STARTS = ((0, (1.5, -1.0, 8.0)), (2, (-2.0, 1.0, -10.0)))
 def synthetic(tfds_dir):
   from slicetr_jax.data import datasets
   from slicetr_jax.data.synthetic import synthetic_town
+
   source = datasets.open_split(datasets.prepare("synthetic_town/tiny", tfds_dir), "test")
   world = synthetic_town.load_map(tfds_dir)
   frames, truths, priors = [], [], []
@@ -65,9 +66,11 @@ def test_synthetic_pair_agrees_with_small_gicp(synthetic):
     pose, converged, _ = ours.register_batch([frame], [prior])
     reference, _ = gicp.register(frame, prior)
     assert converged[0]
-    for name, a, b in (("ours vs truth", pose[0], truth), ("small_gicp vs truth", reference,
-                                                           truth),
-                       ("ours vs small_gicp", pose[0], reference)):
+    for name, a, b in (
+      ("ours vs truth", pose[0], truth),
+      ("small_gicp vs truth", reference, truth),
+      ("ours vs small_gicp", pose[0], reference),
+    ):
       cm, deg = bench.pose_error(a, b)
       assert cm < 2.0 and deg < 0.1, f"{name}: {cm:.2f} cm, {deg:.3f} deg"
 
@@ -91,8 +94,9 @@ def test_kitti_every_start_agrees_with_small_gicp(kitti_case):
   """On the self-consistent map (000001 and 000015 aligned to 000000), every start of +-3 m and
   +-20 deg lands on one pose, within 2 cm and 0.05 deg of small_gicp's."""
   world, query, starts, gicp, reference = kitti_case
-  poses, converged = bench.kitti_ours(world, query, starts, bench.KITTI_RESOLUTIONS,
-                                      bench.KITTI_CONFIG)
+  poses, converged = bench.kitti_ours(
+    world, query, starts, bench.KITTI_RESOLUTIONS, bench.KITTI_CONFIG
+  )
   assert converged.all()
   cm, deg = bench.spread(poses)
   assert cm < 2.0 and deg < 0.05, f"spread over the starts: {cm:.2f} cm, {deg:.3f} deg"
@@ -106,10 +110,19 @@ def test_kitti_every_start_agrees_with_small_gicp(kitti_case):
 
 
 def test_bench_quick_prints_the_table(tfds_dir, compilation_cache):
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
-  run = subprocess.run([sys.executable, str(BENCH), "--quick", "--data-dir", str(tfds_dir)],
-                       capture_output=True, text=True, timeout=180, cwd=ROOT, env=env)
+  env = dict(
+    os.environ,
+    JAX_COMPILATION_CACHE_DIR=str(compilation_cache),
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
+  )
+  run = subprocess.run(
+    [sys.executable, str(BENCH), "--quick", "--data-dir", str(tfds_dir)],
+    capture_output=True,
+    text=True,
+    timeout=180,
+    cwd=ROOT,
+    env=env,
+  )
   assert run.returncode == 0, run.stderr[-3000:]
   out = run.stdout
   assert "| method | frames/s b1 | frames/s b8 |" in out

@@ -59,10 +59,13 @@ class Position:
 
 def toy_state() -> TrainState:
   rng = np.random.default_rng(0)
-  return TrainState(step=np.int32(0), params={"w": rng.standard_normal(_SHAPE, np.float32)},
-                    batch_stats={"m": np.zeros(_SHAPE[1], np.float32)},
-                    opt_state={"mu": np.zeros(_SHAPE, np.float32)},
-                    rng=np.array([0, 17], np.uint32))
+  return TrainState(
+    step=np.int32(0),
+    params={"w": rng.standard_normal(_SHAPE, np.float32)},
+    batch_stats={"m": np.zeros(_SHAPE[1], np.float32)},
+    opt_state={"mu": np.zeros(_SHAPE, np.float32)},
+    rng=np.array([0, 17], np.uint32),
+  )
 
 
 def advance(state: TrainState) -> TrainState:
@@ -71,8 +74,13 @@ def advance(state: TrainState) -> TrainState:
   w = np.asarray(state.params["w"]) * np.float32(0.999) + np.float32(np.sin(step))
   mu = np.asarray(state.opt_state["mu"]) * np.float32(0.9) + np.float32(0.1) * w
   m = np.asarray(state.batch_stats["m"]) + w[0]
-  return TrainState(step=step, params={"w": w}, batch_stats={"m": m}, opt_state={"mu": mu},
-                    rng=np.asarray(state.rng) + np.uint32(1))
+  return TrainState(
+    step=step,
+    params={"w": w},
+    batch_stats={"m": m},
+    opt_state={"mu": mu},
+    rng=np.asarray(state.rng) + np.uint32(1),
+  )
 
 
 def loss(state: TrainState) -> float:
@@ -82,13 +90,17 @@ def loss(state: TrainState) -> float:
 def toy_abstract() -> tuple[TrainState, TrainState]:
   device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
   state = toy_state()
-  return (jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state),
-          jax.tree_util.tree_map(lambda _: device, state))
+  return (
+    jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state),
+    jax.tree_util.tree_map(lambda _: device, state),
+  )
 
 
 def same(a: TrainState, b: TrainState) -> bool:
-  return all(np.array_equal(np.asarray(x), np.asarray(y))
-             for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+  return all(
+    np.array_equal(np.asarray(x), np.asarray(y))
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+  )
 
 
 def states_up_to(n: int) -> list[TrainState]:
@@ -105,9 +117,13 @@ def random_checkpoint(workdir: pathlib.Path, config, step: int, **task_meta) -> 
   from slicetr_jax import model as model_lib, tasks
   from slicetr_jax.training import recipe
 
-  meta = {"task": config.task, "dataset": config.dataset, "model": config.model,
-          **{k: np.asarray(v).tolist() for k, v in task_meta.items()},
-          "config": recipe.to_json(config)}
+  meta = {
+    "task": config.task,
+    "dataset": config.dataset,
+    "model": config.model,
+    **{k: np.asarray(v).tolist() for k, v in task_meta.items()},
+    "config": recipe.to_json(config),
+  }
   abstract = model_lib.abstract_variables(tasks.get(config.task).model_config(config, meta))
   rng = np.random.default_rng(step)
 
@@ -117,10 +133,15 @@ def random_checkpoint(workdir: pathlib.Path, config, step: int, **task_meta) -> 
       return np.full(a.shape, float(name == "var"), a.dtype)
     noise = np.float32(0.05) * rng.standard_normal(a.shape, np.float32)
     return (noise + np.float32(name == "scale")).astype(a.dtype)
+
   variables = jax.tree_util.tree_map_with_path(fill, abstract)
-  state = TrainState(step=np.int32(step), params=variables["params"],
-                     batch_stats=variables.get("batch_stats", {}), opt_state={},
-                     rng=np.zeros(2, np.uint32))
+  state = TrainState(
+    step=np.int32(step),
+    params=variables["params"],
+    batch_stats=variables.get("batch_stats", {}),
+    opt_state={},
+    rng=np.zeros(2, np.uint32),
+  )
   mngr = checkpoint.manager(workdir)
   checkpoint.save(mngr, jax.device_put(state), Position(), meta)
   mngr.wait_until_finished()
@@ -132,11 +153,21 @@ def random_checkpoint(workdir: pathlib.Path, config, step: int, **task_meta) -> 
 # Every file of an Orbax step directory, by kind; the test checks that this covers them all, so
 # a new Orbax layout shows up here. Some are not read on restore (the per-process OCDBT files,
 # once merged; _sharding; the commit markers): damaging them must change nothing.
-FILE_KINDS = ("_CHECKPOINT_METADATA", "commit_success.txt", "*/commit_success.txt",
-              "data/process_0-of-1.json", "meta/metadata", "state/_METADATA", "state/_sharding",
-              "state/array_metadatas/process_0", "state/manifest.ocdbt", "state/d/*",
-              "state/ocdbt.process_0/manifest.ocdbt", "state/ocdbt.process_0/d/*",
-              "sums/metadata")
+FILE_KINDS = (
+  "_CHECKPOINT_METADATA",
+  "commit_success.txt",
+  "*/commit_success.txt",
+  "data/process_0-of-1.json",
+  "meta/metadata",
+  "state/_METADATA",
+  "state/_sharding",
+  "state/array_metadatas/process_0",
+  "state/manifest.ocdbt",
+  "state/d/*",
+  "state/ocdbt.process_0/manifest.ocdbt",
+  "state/ocdbt.process_0/d/*",
+  "sums/metadata",
+)
 
 
 def damage(path: pathlib.Path, how: str) -> None:
@@ -145,7 +176,7 @@ def damage(path: pathlib.Path, how: str) -> None:
     return
   data = bytearray(path.read_bytes())
   if how == "truncate":  # a partial copy
-    path.write_bytes(bytes(data[:len(data) // 2]))
+    path.write_bytes(bytes(data[: len(data) // 2]))
   else:  # garble: a bad disk, flipped bits spread over the file
     for i in range(0, len(data), max(1, len(data) // 50)):
       data[i] ^= 0x5A
@@ -159,8 +190,9 @@ def saved(tmp_path_factory):
   mngr = checkpoint.manager(workdir)
   states = states_up_to(3)
   for step in (1, 2, 3):  # device arrays, as train.py saves (their sharding is saved too)
-    checkpoint.save(mngr, jax.device_put(states[step]), Position(step),
-                    {"task": "toy", "step": step})
+    checkpoint.save(
+      mngr, jax.device_put(states[step]), Position(step), {"task": "toy", "step": step}
+    )
   mngr.wait_until_finished()
   mngr.close()
   return workdir, states
@@ -169,16 +201,19 @@ def saved(tmp_path_factory):
 def test_the_file_kinds_cover_every_file_of_a_step(saved):
   step_dir = saved[0] / "checkpoints" / "3"
   files = {p.relative_to(step_dir) for p in step_dir.rglob("*") if p.is_file()}
+
   def kind_of(f):
     return [k for k in FILE_KINDS if f.match(k) and len(f.parts) == len(pathlib.PurePath(k).parts)]
+
   assert all(kind_of(f) for f in files), sorted(str(f) for f in files if not kind_of(f))
   assert {k for f in files for k in kind_of(f)} == set(FILE_KINDS)
 
 
 @pytest.mark.parametrize("how", ["truncate", "delete", "garble"])
 @pytest.mark.parametrize("kind", FILE_KINDS)
-def test_a_damaged_step_is_named_and_the_resume_goes_on_from_the_next_older(saved, tmp_path,
-                                                                             kind, how):
+def test_a_damaged_step_is_named_and_the_resume_goes_on_from_the_next_older(
+  saved, tmp_path, kind, how
+):
   source, states = saved
   shutil.copytree(source / "checkpoints", tmp_path / "checkpoints")
   step_dir = tmp_path / "checkpoints" / "3"
@@ -189,9 +224,12 @@ def test_a_damaged_step_is_named_and_the_resume_goes_on_from_the_next_older(save
   # eval.py's readers: the state and meta of step 3 are right, or the error names step and file.
   def named(e):
     return e.step == 3 and e.path.is_relative_to(step_dir) and str(e.path) in str(e)
+
   readable = True
-  for read in (lambda m: checkpoint.read_meta(m),
-               lambda m: checkpoint.restore(m, abstract, shardings, Position())):
+  for read in (
+    lambda m: checkpoint.read_meta(m),
+    lambda m: checkpoint.restore(m, abstract, shardings, Position()),
+  ):
     mngr = checkpoint.manager(tmp_path)
     try:
       got = read(mngr)
@@ -210,16 +248,16 @@ def test_a_damaged_step_is_named_and_the_resume_goes_on_from_the_next_older(save
   # The resume: step 3 whole, or step 2 with step 3 reported and moved aside.
   reports, position = [], Position()
   mngr = checkpoint.manager(tmp_path)
-  state, meta, step = checkpoint.resume(mngr, abstract, shardings, position,
-                                        report=reports.append)
+  state, meta, step = checkpoint.resume(mngr, abstract, shardings, position, report=reports.append)
   assert (step, meta["step"], position.position) == (int(state.step),) * 3
   assert same(state, states[step])
   if step == 3:
     assert not reports and readable
   else:
     assert step == 2 and not readable, reports
-    assert reports[0].startswith(f"checkpoint step 3: {step_dir}") and "trying step 2" in \
-        reports[0], reports
+    assert (
+      reports[0].startswith(f"checkpoint step 3: {step_dir}") and "trying step 2" in reports[0]
+    ), reports
     assert f"moved to {tmp_path / 'checkpoints_damaged' / '3'}" in reports[1], reports
     assert mngr.all_steps() == [1, 2] and mngr.latest_step() == 2
     assert (tmp_path / "checkpoints_damaged" / "3").is_dir()  # kept, not deleted
@@ -241,12 +279,16 @@ def test_an_array_that_reads_back_other_numbers_is_named_by_its_crc(saved, tmp_p
   sums.write_text(json.dumps(saved_sums))
   abstract, shardings = toy_abstract()
   variables = {"params": abstract.params, "batch_stats": abstract.batch_stats}
-  with pytest.raises(checkpoint.CheckpointError, match=r"checkpoint step 3: .*3/state: array "
-                     r"'params/w' reads back other numbers than were saved \(CRC-32 mismatch\)"):
+  with pytest.raises(
+    checkpoint.CheckpointError,
+    match=r"checkpoint step 3: .*3/state: array "
+    r"'params/w' reads back other numbers than were saved \(CRC-32 mismatch\)",
+  ):
     checkpoint.load_variables(tmp_path, variables)
   reports = []
-  state, _, step = checkpoint.resume(checkpoint.manager(tmp_path), abstract, shardings,
-                                     Position(), report=reports.append)
+  state, _, step = checkpoint.resume(
+    checkpoint.manager(tmp_path), abstract, shardings, Position(), report=reports.append
+  )
   assert step == 2 and same(state, saved[1][2]) and "CRC-32 mismatch" in reports[0], reports
   # Only the arrays read are checked: with the optimizer state's CRC wrong, the variables load.
   shutil.rmtree(tmp_path / "checkpoints")
@@ -255,20 +297,23 @@ def test_an_array_that_reads_back_other_numbers_is_named_by_its_crc(saved, tmp_p
   saved_sums["crc32"]["opt_state/mu"] = "00000000"
   sums.write_text(json.dumps(saved_sums))
   got, step = checkpoint.load_variables(tmp_path, variables)
-  assert step == 3 and same(got, {"params": saved[1][3].params,
-                                  "batch_stats": saved[1][3].batch_stats})
+  assert step == 3 and same(
+    got, {"params": saved[1][3].params, "batch_stats": saved[1][3].batch_stats}
+  )
 
 
 def test_the_checksums_take_every_dtype_of_a_state(tmp_path):
   import ml_dtypes
+
   state = toy_state().replace(params={"w": np.arange(6, dtype=ml_dtypes.bfloat16)})
   mngr = checkpoint.manager(tmp_path)
   checkpoint.save(mngr, jax.device_put(state), Position())
   mngr.wait_until_finished()
   abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
   device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  restored = checkpoint.restore(mngr, abstract, jax.tree_util.tree_map(lambda _: device, state),
-                                Position())
+  restored = checkpoint.restore(
+    mngr, abstract, jax.tree_util.tree_map(lambda _: device, state), Position()
+  )
   assert same(restored, state) and restored.params["w"].dtype == ml_dtypes.bfloat16
   sums = json.loads((tmp_path / "checkpoints" / "0" / "sums" / "metadata").read_text())["crc32"]
   assert set(sums) == {"step", "params/w", "batch_stats/m", "opt_state/mu", "rng"}
@@ -276,12 +321,14 @@ def test_the_checksums_take_every_dtype_of_a_state(tmp_path):
 
 def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_nothing(tmp_path):
   # Shapes no other test uses: a per-leaf XLA copy would have to compile here.
-  state = toy_state().replace(params={"w": np.full((13, 7), 2.0, np.float32)},
-                              opt_state={"mu": np.ones((11,), np.float32)})
+  state = toy_state().replace(
+    params={"w": np.full((13, 7), 2.0, np.float32)}, opt_state={"mu": np.ones((11,), np.float32)}
+  )
   on_device = jax.device_put(state)
   compiles = []
-  listener = lambda event, duration, **kw: (event.endswith("backend_compile_duration")
-                                           and compiles.append(kw.get("fun_name")))
+  listener = lambda event, duration, **kw: (
+    event.endswith("backend_compile_duration") and compiles.append(kw.get("fun_name"))
+  )
   jax.monitoring.register_event_duration_secs_listener(listener)
   try:
     mngr = checkpoint.manager(tmp_path)
@@ -297,8 +344,9 @@ def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_not
   mngr.wait_until_finished()
   abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
   device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  restored = checkpoint.restore(mngr, abstract, jax.tree_util.tree_map(lambda _: device, state),
-                                Position())
+  restored = checkpoint.restore(
+    mngr, abstract, jax.tree_util.tree_map(lambda _: device, state), Position()
+  )
   assert same(restored, state)
 
 
@@ -314,8 +362,11 @@ def test_when_no_step_restores_the_error_names_each_and_nothing_moves(saved, tmp
   for step in (1, 2, 3):
     (tmp_path / "checkpoints" / str(step) / "state" / "manifest.ocdbt").unlink()
   mngr = checkpoint.manager(tmp_path)
-  with pytest.raises(checkpoint.CheckpointError, match=r"no saved step restores \(step 3: "
-                     r".*manifest.ocdbt: missing; step 2: .*; step 1: "):
+  with pytest.raises(
+    checkpoint.CheckpointError,
+    match=r"no saved step restores \(step 3: "
+    r".*manifest.ocdbt: missing; step 2: .*; step 1: ",
+  ):
     checkpoint.resume(mngr, *toy_abstract(), Position(), report=lambda _: None)
   assert mngr.all_steps() == [1, 2, 3] and not (tmp_path / "checkpoints_damaged").exists()
   mngr.close()
@@ -326,6 +377,7 @@ def test_a_run_of_another_task_is_not_taken_for_damage(saved, tmp_path):
 
   def refuse(meta):
     raise LookupError(f"holds a {meta['task']} run")
+
   mngr = checkpoint.manager(tmp_path)
   with pytest.raises(LookupError, match="holds a toy run"):
     checkpoint.resume(mngr, *toy_abstract(), Position(), check_meta=refuse)
@@ -335,8 +387,10 @@ def test_a_run_of_another_task_is_not_taken_for_damage(saved, tmp_path):
 
 # --- the training loop on a damaged workdir ----------------------------------------------------
 
-def test_train_resumes_from_the_newest_good_step_and_drops_the_later_log_rows(tfds_dir, tmp_path,
-                                                                            capfd):
+
+def test_train_resumes_from_the_newest_good_step_and_drops_the_later_log_rows(
+  tfds_dir, tmp_path, capfd
+):
   """A pretext workdir with steps 5 (good) and 7 (its state's metadata truncated: the issue's
   raw JSONDecodeError) and a log up to step 8: the run reports step 7, goes on from 5, and
   keeps the log rows up to 5. Its budget is 5 steps, so it trains none (nothing to compile),
@@ -347,28 +401,34 @@ def test_train_resumes_from_the_newest_good_step_and_drops_the_later_log_rows(tf
   from slicetr_jax.training import loop, mesh as mesh_lib, optim, recipe, state as state_lib
 
   c = config("pretext:tiny", tfds_dir, num_steps=5, tensorboard=False)
-  abstract, _ = state_lib.state_shardings(tasks.get("pretext").model_config(c),
-                                          optim.make_optimizer(c.optimizer, 1),
-                                          mesh_lib.make_mesh())
+  abstract, _ = state_lib.state_shardings(
+    tasks.get("pretext").model_config(c), optim.make_optimizer(c.optimizer, 1), mesh_lib.make_mesh()
+  )
   zeros = jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), abstract)
   source = datasets.open_split(datasets.prepare(c.dataset, c.data_dir), c.train_split)
   position = iter(loop._loader(c, source, c.batch_size, c.seed, None))  # train.py's loader
   mngr = checkpoint.manager(tmp_path)
-  checkpoint.save(mngr, zeros.replace(step=np.int32(5)), position,
-                  {"task": "pretext", "dataset": c.dataset, "model": "tiny",
-                   "config": recipe.to_json(c)})
+  checkpoint.save(
+    mngr,
+    zeros.replace(step=np.int32(5)),
+    position,
+    {"task": "pretext", "dataset": c.dataset, "model": "tiny", "config": recipe.to_json(c)},
+  )
   mngr.wait_until_finished()
   mngr.close()
   shutil.copytree(tmp_path / "checkpoints" / "5", tmp_path / "checkpoints" / "7")
   damage(tmp_path / "checkpoints" / "7" / "state" / "_METADATA", "truncate")
   (tmp_path / "metrics.jsonl").write_text(
-      "".join(json.dumps({"step": s, "loss": 1.0 / s}) + "\n" for s in (1, 2, 3, 4, 5, 6, 7, 8)))
+    "".join(json.dumps({"step": s, "loss": 1.0 / s}) + "\n" for s in (1, 2, 3, 4, 5, 6, 7, 8))
+  )
 
   summary = loop.train_and_evaluate(c, tmp_path)
   err = capfd.readouterr().err
   assert summary["resumed_at"] == 5 and summary["steps"] == 5
-  assert f"checkpoint step 7: {tmp_path / 'checkpoints' / '7' / 'state' / '_METADATA'}: not " \
-      "valid JSON" in err, err[-2000:]
+  assert (
+    f"checkpoint step 7: {tmp_path / 'checkpoints' / '7' / 'state' / '_METADATA'}: not "
+    "valid JSON" in err
+  ), err[-2000:]
   assert "trying step 5" in err and "at step 5" in err
   assert (tmp_path / "checkpoints_damaged" / "7" / "state").is_dir()
   assert [m["step"] for m in metrics(tmp_path)] == [1, 2, 3, 4, 5]
@@ -376,6 +436,7 @@ def test_train_resumes_from_the_newest_good_step_and_drops_the_later_log_rows(tf
 
 
 # --- the metrics log ---------------------------------------------------------------------------
+
 
 def test_a_resumed_writer_drops_the_rows_past_its_step_and_a_cut_line(tmp_path):
   rows = "".join(json.dumps({"step": s, "loss": float(s)}) + "\n" for s in (5, 10, 15, 20))
@@ -385,8 +446,11 @@ def test_a_resumed_writer_drops_the_rows_past_its_step_and_a_cut_line(tmp_path):
   writer.write(15, {"loss": -15.0})
   writer.close()
   logged = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-  assert logged == [{"step": 5, "loss": 5.0}, {"step": 10, "loss": 10.0},
-                    {"step": 15, "loss": -15.0}]
+  assert logged == [
+    {"step": 5, "loss": 5.0},
+    {"step": 10, "loss": 10.0},
+    {"step": 15, "loss": -15.0},
+  ]
   # None leaves a log as it is (a reader, or a writer that is not resuming).
   monitor.MetricWriter(tmp_path, tensorboard=False).close()
   assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 3
@@ -397,11 +461,19 @@ def test_the_reader_keeps_each_step_once_from_a_log_written_before_the_fix(tmp_p
   run's rows supersede the earlier ones from their step on."""
   steps = [5, 10, 15, 20, 20, 25, 30, 25, 30]
   (tmp_path / "metrics.jsonl").write_text(
-      "".join(json.dumps({"step": s, "run": i}) + "\n" for i, s in enumerate(steps)) + "{bad\n")
+    "".join(json.dumps({"step": s, "run": i}) + "\n" for i, s in enumerate(steps)) + "{bad\n"
+  )
   got = monitor.read_metrics(tmp_path)
-  assert [(r["step"], r["run"]) for r in got] == [(5, 0), (10, 1), (15, 2), (20, 4), (25, 7),
-                                                  (30, 8)]
+  assert [(r["step"], r["run"]) for r in got] == [
+    (5, 0),
+    (10, 1),
+    (15, 2),
+    (20, 4),
+    (25, 7),
+    (30, 8),
+  ]
   from slicetr_jax.evaluation import runner
+
   assert runner.read_log(tmp_path) == got  # what the reports plot
   assert monitor.read_metrics(tmp_path / "nothing") == []
 
@@ -419,8 +491,9 @@ def save_worker(workdir: str, num_steps: int) -> None:
   background, the kill came before its row was written, and the run resumed at step 19."""
   mngr = checkpoint.manager(workdir)
   position = Position()
-  resumed = checkpoint.resume(mngr, *toy_abstract(), position,
-                              report=lambda m: print("REPORT", m, flush=True))
+  resumed = checkpoint.resume(
+    mngr, *toy_abstract(), position, report=lambda m: print("REPORT", m, flush=True)
+  )
   state, first = (toy_state(), 0) if resumed is None else (resumed[0], resumed[2])
   assert position.position == first
   print(f"RESUMED {first}", flush=True)
@@ -440,6 +513,7 @@ def zygote() -> None:
   restart costs a fork, not the imports (JAX is imported, not started, before forking); prints
   ``PID n`` (the child's, to kill) and ``EXIT code`` when it ends."""
   import traceback
+
   for request in sys.stdin:
     workdir, num_steps = request.split()
     sys.stdout.flush()
@@ -462,17 +536,27 @@ def zygote() -> None:
 def test_kill_9_during_saves_always_resumes_and_logs_each_step_once(tmp_path):
   rng = np.random.default_rng(17)
   log = open(tmp_path / "worker.log", "a")
-  proc = subprocess.Popen([sys.executable, __file__, "zygote"], stdin=subprocess.PIPE,
-                          stdout=subprocess.PIPE, stderr=log, text=True,
-                          env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  proc = subprocess.Popen(
+    [sys.executable, __file__, "zygote"],
+    stdin=subprocess.PIPE,
+    stdout=subprocess.PIPE,
+    stderr=log,
+    text=True,
+    env=dict(os.environ, JAX_PLATFORMS="cpu"),
+  )
   watchdog = threading.Timer(300, proc.kill)
   watchdog.start()
 
   def run(num_steps, saves_before_kill=None):
     """Starts a worker; kills it after that many SAVE lines and a random pause. Returns
     (resumed from, newest finalized step before it started, exit code)."""
-    complete = max((int(p.name) for p in (tmp_path / "checkpoints").glob("*")
-                    if p.name.isdigit()), default=0) if (tmp_path / "checkpoints").is_dir() else 0
+    complete = (
+      max(
+        (int(p.name) for p in (tmp_path / "checkpoints").glob("*") if p.name.isdigit()), default=0
+      )
+      if (tmp_path / "checkpoints").is_dir()
+      else 0
+    )
     proc.stdin.write(f"{tmp_path} {num_steps}\n")
     proc.stdin.flush()
     pid, resumed, saves = None, None, 0
@@ -508,7 +592,8 @@ def test_kill_9_during_saves_always_resumes_and_logs_each_step_once(tmp_path):
   lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
   states = states_up_to(last)
   assert [json.loads(line) for line in lines] == [
-      {"step": s, "loss": loss(states[s])} for s in range(1, last + 1)]  # once each, bit-exact
+    {"step": s, "loss": loss(states[s])} for s in range(1, last + 1)
+  ]  # once each, bit-exact
   abstract, shardings = toy_abstract()
   mngr = checkpoint.manager(tmp_path)
   assert same(checkpoint.restore(mngr, abstract, shardings, Position()), states[last])
@@ -516,6 +601,7 @@ def test_kill_9_during_saves_always_resumes_and_logs_each_step_once(tmp_path):
 
 
 # --- eval.py --scans, each scan on its own -----------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def localize_run(tfds_dir, tmp_path_factory):
@@ -527,14 +613,14 @@ def localize_run(tfds_dir, tmp_path_factory):
 
   town = datasets.prepare("synthetic_town/tiny", tfds_dir)
   train = datasets.open_split(town, "train")
-  stats = losses.TranslationStats.from_poses(np.stack([train[i]["pose"]
-                                                       for i in range(len(train))]))
+  stats = losses.TranslationStats.from_poses(
+    np.stack([train[i]["pose"] for i in range(len(train))])
+  )
   root = tmp_path_factory.mktemp("localize")
   c = recipe.load("localize:tiny", ROOT / "configs")
   c.data_dir = str(tfds_dir)
   c.num_pairs = 1  # one (transformer, MLP) pair: eval.py's programs compile faster
-  random_checkpoint(root / "run", c, step=7, translation_mean=stats.mean,
-                    translation_std=stats.std)
+  random_checkpoint(root / "run", c, step=7, translation_mean=stats.mean, translation_std=stats.std)
   test = datasets.open_split(town, "test")
   frames = [np.asarray(test[i]["points"], np.float32) for i in range(5)]
   scans = root / "scans"
@@ -545,13 +631,24 @@ def localize_run(tfds_dir, tmp_path_factory):
   with_nan[::3, 1] = np.nan
   all_nan = frames[4].copy()
   all_nan[:, 0] = np.nan
-  for name, points in [("000000", frames[0]), ("000001", frames[1]), ("000002", frames[2]),
-                       ("000003", np.zeros((0, 4), np.float32)), ("000004", far),
-                       ("000005", with_nan), ("000006", all_nan)]:
+  for name, points in [
+    ("000000", frames[0]),
+    ("000001", frames[1]),
+    ("000002", frames[2]),
+    ("000003", np.zeros((0, 4), np.float32)),
+    ("000004", far),
+    ("000005", with_nan),
+    ("000006", all_nan),
+  ]:
     (scans / f"{name}.bin").write_bytes(np.asarray(points, "<f4").tobytes())
   (scans / "000007.bin").write_bytes(b"\0" * 20)
-  return {"workdir": root / "run", "scans": scans, "config": c, "frames": frames,
-          "with_nan": with_nan}
+  return {
+    "workdir": root / "run",
+    "scans": scans,
+    "config": c,
+    "frames": frames,
+    "with_nan": with_nan,
+  }
 
 
 def test_scans_get_a_status_and_the_points_they_used(localize_run, tmp_path):
@@ -563,18 +660,28 @@ def test_scans_get_a_status_and_the_points_they_used(localize_run, tmp_path):
   run = localize_run
   with pytest.raises(bad_input.BadInputError, match=r"000007.bin: size 20 bytes"):
     runner.localize_scans(None, run["workdir"], run["scans"], tmp_path / "strict.csv")
-  out = runner.localize_scans(None, run["workdir"], run["scans"], tmp_path / "poses.csv",
-                              bad_input="skip")
+  out = runner.localize_scans(
+    None, run["workdir"], run["scans"], tmp_path / "poses.csv", bad_input="skip"
+  )
   rows = list(csv.DictReader(open(out)))
   assert [(r["file"], r["status"]) for r in rows] == [
-      ("000000.bin", "ok"), ("000001.bin", "ok"), ("000002.bin", "ok"),
-      ("000003.bin", "no_points"), ("000004.bin", "no_points"), ("000005.bin", "ok"),
-      ("000006.bin", "no_points"), ("000007.bin", "truncated_scan")]
+    ("000000.bin", "ok"),
+    ("000001.bin", "ok"),
+    ("000002.bin", "ok"),
+    ("000003.bin", "no_points"),
+    ("000004.bin", "no_points"),
+    ("000005.bin", "ok"),
+    ("000006.bin", "no_points"),
+    ("000007.bin", "truncated_scan"),
+  ]
   for r in rows:  # no pose where nothing was sliced
     assert (r["x"] != "") == (r["status"] == "ok"), r
   kept = run["with_nan"][np.isfinite(run["with_nan"]).all(axis=1)]
-  assert [r["nan_rows"] for r in rows] == ["0"] * 5 + [str(len(run["with_nan"]) - len(kept)),
-                                                      str(len(run["with_nan"])), ""]
+  assert [r["nan_rows"] for r in rows] == ["0"] * 5 + [
+    str(len(run["with_nan"]) - len(kept)),
+    str(len(run["with_nan"])),
+    "",
+  ]
   # The points column is what the slicer keeps of the frame inference feeds it.
   variables, infer = inference.load(run["workdir"], run["config"])
   good = [*run["frames"][:3], kept]
@@ -583,13 +690,20 @@ def test_scans_get_a_status_and_the_points_they_used(localize_run, tmp_path):
     assert int(r["points"]) == int(np.sum(slicing.keep_mask(p, v, infer.slice_config))) > 0
   assert [r["points"] for r in rows[3:5]] == ["0", "0"]
   # Each pose is the scan's own: a bad scan beside it changes nothing.
-  expected = inference.predict_poses(variables, infer, good, batch_size=run["config"].eval_batch_size)
-  got = np.array([[float(r[k]) for k in ("x", "y", "z", "roll", "pitch", "yaw")]
-                  for r in (rows[0], rows[1], rows[2], rows[5])])
+  expected = inference.predict_poses(
+    variables, infer, good, batch_size=run["config"].eval_batch_size
+  )
+  got = np.array(
+    [
+      [float(r[k]) for k in ("x", "y", "z", "roll", "pitch", "yaw")]
+      for r in (rows[0], rows[1], rows[2], rows[5])
+    ]
+  )
   np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
 
 # --- usage errors: one line each ---------------------------------------------------------------
+
 
 def cli_driver(cases_file: str) -> None:
   """Runs ``main`` of train.py, then eval.py, on each case's argv in this one process (absl's
@@ -627,14 +741,16 @@ def cli_driver(cases_file: str) -> None:
   print("RESULTS " + json.dumps(results, default=str))
 
 
-def test_usage_errors_of_train_py_and_eval_py_are_one_line_each(tfds_dir, localize_run,
-                                                                  compilation_cache, tmp_path):
+def test_usage_errors_of_train_py_and_eval_py_are_one_line_each(
+  tfds_dir, localize_run, compilation_cache, tmp_path
+):
   from train_runs import process_env
 
   (tmp_path / "file").write_text("")
   (tmp_path / "empty").mkdir()
   every_step_damaged = tmp_path / "pretext"
   from slicetr_jax.training import recipe
+
   c = recipe.load("pretext:tiny", ROOT / "configs")
   c.data_dir = str(tfds_dir)
   random_checkpoint(every_step_damaged, c, step=3)
@@ -644,50 +760,77 @@ def test_usage_errors_of_train_py_and_eval_py_are_one_line_each(tfds_dir, locali
   damage(damaged / "checkpoints" / "7" / "meta" / "metadata", "garble")
   loc, scans = localize_run["workdir"], localize_run["scans"]
   data = f"--config.data_dir={tfds_dir}"
-  train = [(["--config=pretext:tiny", f"--workdir={tmp_path / 'file'}", data],
-            "is a file, not a directory"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'file' / 'run'}", data],
-            "is inside"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data,
-             "--config.batch_size=0"], "batch_size=0 must be a positive multiple"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data,
-             "--config.log_every=0"], "log_every=0 must be a positive integer"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data,
-             "--config.train_split=val"], "no split 'val'"),
-           (["--config=pretext:tiny", f"--workdir={every_step_damaged}", data],
-            "checkpoint step 3: .*no saved step restores \\(step 3: .*meta/metadata: not valid "
-            "JSON"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--num_processes=2"],
-            "coordinator_address, process_id missing"),
-           (["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data,
-             "--config.batch_size=abc"], "batch_size")]
-  evaluate = [([f"--workdir={tmp_path / 'file'}"], "is a file, not a train.py --workdir"),
-              ([f"--workdir={tmp_path / 'empty'}"], "no checkpoint in"),
-              ([f"--workdir={damaged}"], "checkpoint step 7: .*/checkpoints/7/meta/metadata: "
-               "not valid JSON"),
-              ([f"--workdir={loc}", "--step=3"], "no step 3 .* holds steps 7"),
-              ([f"--workdir={loc}", "--batch_size=0"], "--batch_size=0 must be a positive"),
-              ([f"--workdir={loc}", "--split=val"], "no split 'val'"),
-              ([f"--workdir={loc}", f"--out_dir={tmp_path / 'file' / 'x'}"], "is a file, not a"),
-              ([f"--workdir={loc}", "--out=x.csv"], "--out and --bad_input go with --scans"),
-              ([f"--workdir={loc}", f"--scans={tmp_path / 'nothing'}"], "no such folder"),
-              ([f"--workdir={loc}", f"--scans={tmp_path / 'file'}"], "is a file; give the"),
-              ([f"--workdir={loc}", f"--scans={tmp_path / 'empty'}"], "no \\*.bin files"),
-              ([f"--workdir={loc}", f"--scans={scans}", f"--out={tmp_path}"], "is a folder"),
-              ([f"--workdir={loc}", f"--scans={scans}"], "000007.bin: size 20 bytes"),
-              ([f"--workdir={loc}", f"--scans={scans}", "--bad_input=skip",
-                f"--map={tmp_path / 'nothing.npz'}"], "nothing.npz: no such file"),
-              ([f"--workdir={loc}", "--config=pretext:tiny", data], "holds a localize run")]
+  train = [
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'file'}", data],
+      "is a file, not a directory",
+    ),
+    (["--config=pretext:tiny", f"--workdir={tmp_path / 'file' / 'run'}", data], "is inside"),
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--config.batch_size=0"],
+      "batch_size=0 must be a positive multiple",
+    ),
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--config.log_every=0"],
+      "log_every=0 must be a positive integer",
+    ),
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--config.train_split=val"],
+      "no split 'val'",
+    ),
+    (
+      ["--config=pretext:tiny", f"--workdir={every_step_damaged}", data],
+      "checkpoint step 3: .*no saved step restores \\(step 3: .*meta/metadata: not valid JSON",
+    ),
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--num_processes=2"],
+      "coordinator_address, process_id missing",
+    ),
+    (
+      ["--config=pretext:tiny", f"--workdir={tmp_path / 'w'}", data, "--config.batch_size=abc"],
+      "batch_size",
+    ),
+  ]
+  evaluate = [
+    ([f"--workdir={tmp_path / 'file'}"], "is a file, not a train.py --workdir"),
+    ([f"--workdir={tmp_path / 'empty'}"], "no checkpoint in"),
+    ([f"--workdir={damaged}"], "checkpoint step 7: .*/checkpoints/7/meta/metadata: not valid JSON"),
+    ([f"--workdir={loc}", "--step=3"], "no step 3 .* holds steps 7"),
+    ([f"--workdir={loc}", "--batch_size=0"], "--batch_size=0 must be a positive"),
+    ([f"--workdir={loc}", "--split=val"], "no split 'val'"),
+    ([f"--workdir={loc}", f"--out_dir={tmp_path / 'file' / 'x'}"], "is a file, not a"),
+    ([f"--workdir={loc}", "--out=x.csv"], "--out and --bad_input go with --scans"),
+    ([f"--workdir={loc}", f"--scans={tmp_path / 'nothing'}"], "no such folder"),
+    ([f"--workdir={loc}", f"--scans={tmp_path / 'file'}"], "is a file; give the"),
+    ([f"--workdir={loc}", f"--scans={tmp_path / 'empty'}"], "no \\*.bin files"),
+    ([f"--workdir={loc}", f"--scans={scans}", f"--out={tmp_path}"], "is a folder"),
+    ([f"--workdir={loc}", f"--scans={scans}"], "000007.bin: size 20 bytes"),
+    (
+      [
+        f"--workdir={loc}",
+        f"--scans={scans}",
+        "--bad_input=skip",
+        f"--map={tmp_path / 'nothing.npz'}",
+      ],
+      "nothing.npz: no such file",
+    ),
+    ([f"--workdir={loc}", "--config=pretext:tiny", data], "holds a localize run"),
+  ]
   cases = {"train": [argv for argv, _ in train], "eval": [argv for argv, _ in evaluate]}
   (tmp_path / "cases.json").write_text(json.dumps(cases))
-  proc = subprocess.run([sys.executable, __file__, "cli", str(tmp_path / "cases.json")],
-                        capture_output=True, text=True, timeout=300,
-                        env=process_env(compilation_cache))
+  proc = subprocess.run(
+    [sys.executable, __file__, "cli", str(tmp_path / "cases.json")],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env=process_env(compilation_cache),
+  )
   line = [x for x in proc.stdout.splitlines() if x.startswith("RESULTS ")]
   assert proc.returncode == 0 and line, proc.stderr[-3000:]
-  results = json.loads(line[0][len("RESULTS "):])
+  results = json.loads(line[0][len("RESULTS ") :])
   for (script, (argv, expected)), got in zip(
-      [("train", case) for case in train] + [("eval", case) for case in evaluate], results):
+    [("train", case) for case in train] + [("eval", case) for case in evaluate], results
+  ):
     message = got["message"]
     assert isinstance(message, str), (argv, got["stderr"][-2000:])
     assert "Traceback" not in got["stderr"], (argv, got["stderr"][-2000:])

@@ -44,14 +44,23 @@ def local_azimuth_deg(slices: np.ndarray) -> np.ndarray:
 
 # --- SliceConfig -------------------------------------------------------------------------------
 
+
 def test_default_config_is_the_paper_geometry():
   c = SliceConfig()
-  assert (c.num_slices, c.width, c.stride, c.points_per_slice, c.max_radius) == (36, 30, 10, 2048, 70)
+  assert (c.num_slices, c.width, c.stride, c.points_per_slice, c.max_radius) == (
+    36,
+    30,
+    10,
+    2048,
+    70,
+  )
   assert c.slices_per_window == 3
   assert hash(c) == hash(SliceConfig())  # static under jit
 
 
-@pytest.mark.parametrize("kwargs, field", [
+@pytest.mark.parametrize(
+  "kwargs, field",
+  [
     (dict(num_slices=30, stride=12.0), "num_slices"),
     (dict(stride=12.0), "stride"),
     (dict(width=25.0), "width"),
@@ -63,7 +72,8 @@ def test_default_config_is_the_paper_geometry():
     (dict(min_radius=-1.0), "min_radius"),
     (dict(max_radius=float("nan")), "max_radius"),
     (dict(azimuth_bins_per_stride=0), "azimuth_bins_per_stride"),
-])
+  ],
+)
 def test_bad_config_names_the_field(kwargs, field):
   with pytest.raises(ValueError, match=f"SliceConfig.{field}"):
     SliceConfig(**kwargs)
@@ -81,6 +91,7 @@ def test_other_valid_geometries():
 
 # --- shapes, dtypes, bad input ---------------------------------------------------------------
 
+
 class SliceFrameTest(chex.TestCase):
   """Bad input and small frames, with and without jit (eager runs every op on its own)."""
 
@@ -88,8 +99,12 @@ class SliceFrameTest(chex.TestCase):
     return self.variant(fn, static_argnames="config")
 
   @chex.variants(with_jit=True, without_jit=True)
-  @parameterized.named_parameters(("two_columns", (100, 2)), ("rank1", (100,)),
-                                  ("five_columns", (100, 5)), ("batched", (2, 100, 3)))
+  @parameterized.named_parameters(
+    ("two_columns", (100, 2)),
+    ("rank1", (100,)),
+    ("five_columns", (100, 5)),
+    ("batched", (2, 100, 3)),
+  )
   def test_wrong_shape_raises_at_trace_time(self, shape):
     with pytest.raises(ValueError, match=r"\(N, 3\) or \(N, 4\)"):
       self.slicer()(jnp.zeros(shape), None, config=CFG)
@@ -103,11 +118,13 @@ class SliceFrameTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_empty_and_fully_filtered_frames_give_zeros(self):
-    for points, valid in [(np.zeros((0, 3), np.float32), None),
-                          (np.zeros((0, 4), np.float32), None),
-                          pad(np.zeros((0, 4), np.float32)),
-                          pad(random_frame(4, 50) * 100.0),  # all beyond max_radius
-                          (np.full((20, 3), np.nan, np.float32), None)]:
+    for points, valid in [
+      (np.zeros((0, 3), np.float32), None),
+      (np.zeros((0, 4), np.float32), None),
+      pad(np.zeros((0, 4), np.float32)),
+      pad(random_frame(4, 50) * 100.0),  # all beyond max_radius
+      (np.full((20, 3), np.nan, np.float32), None),
+    ]:
       slices, counts = self.slicer()(points, valid, config=CFG)
       assert slices.shape == (36, 64, 3)
       assert not np.any(np.asarray(slices)) and not np.any(np.asarray(counts))
@@ -117,9 +134,11 @@ class SliceFrameTest(chex.TestCase):
     slicer = self.slicer()
     points = random_frame(7, 300)
     want = slicer(points, None, config=CFG)
-    for variant in [slicer(points[:, :3], None, config=CFG),
-                    slicer(points.astype(np.float64), None, config=CFG),
-                    slicer(*pad(points, 1000), config=CFG)]:
+    for variant in [
+      slicer(points[:, :3], None, config=CFG),
+      slicer(points.astype(np.float64), None, config=CFG),
+      slicer(*pad(points, 1000), config=CFG),
+    ]:
       np.testing.assert_array_equal(variant[0], want[0])
       np.testing.assert_array_equal(variant[1], want[1])
 
@@ -127,8 +146,9 @@ class SliceFrameTest(chex.TestCase):
   def test_sparse_slices_repeat_members_in_order(self):
     # Three points, all in slice 0's first stride bin (so also in slices 34 and 35).
     points = np.array([[10, 1, 0], [10, 0.5, 0], [10, 1.5, 0]], np.float32)
-    slices, counts = map(np.asarray, self.slicer()(points, None,
-                                                   config=SliceConfig(points_per_slice=6)))
+    slices, counts = map(
+      np.asarray, self.slicer()(points, None, config=SliceConfig(points_per_slice=6))
+    )
     assert counts.tolist() == [3] + [0] * 33 + [3, 3]
     np.testing.assert_allclose(slices[0, :, 1], [0.5, 0.5, 1, 1, 1.5, 1.5], atol=1e-6)
     assert not slices[1:34].any()
@@ -137,7 +157,9 @@ class SliceFrameTest(chex.TestCase):
 def test_too_many_rows_for_the_key_raises():
   c = SliceConfig(points_per_slice=8, azimuth_bins_per_stride=2**20)
   with pytest.raises(ValueError, match="packed sort key"):
-    jax.eval_shape(lambda p: slice_frame(p, None, c), jax.ShapeDtypeStruct((c.max_points + 1, 3), jnp.float32))
+    jax.eval_shape(
+      lambda p: slice_frame(p, None, c), jax.ShapeDtypeStruct((c.max_points + 1, 3), jnp.float32)
+    )
 
 
 def test_shapes_dtypes_and_static_under_jit_and_vmap():
@@ -145,7 +167,10 @@ def test_shapes_dtypes_and_static_under_jit_and_vmap():
   slices, counts = slice_jit(points, valid, config=CFG)
   assert slices.shape == (36, 64, 3) and slices.dtype == jnp.float32
   assert counts.shape == (36,) and counts.dtype == jnp.int32
-  batch = np.stack([points, pad(random_frame(2, 100))[0]]), np.stack([valid, pad(random_frame(2, 100))[1]])
+  batch = (
+    np.stack([points, pad(random_frame(2, 100))[0]]),
+    np.stack([valid, pad(random_frame(2, 100))[1]]),
+  )
   b_slices, b_counts = slice_batch_jit(*batch, config=CFG)
   assert b_slices.shape == (2, 36, 64, 3) and b_counts.shape == (2, 36)
   np.testing.assert_array_equal(b_slices[0], slices)
@@ -160,8 +185,17 @@ def test_shapes_dtypes_and_static_under_jit_and_vmap():
 def test_bad_rows_are_dropped_and_not_counted():
   rng = np.random.default_rng(5)
   clean = random_frame(5, 300)
-  bad = np.array([[np.nan, 1, 1, 0], [1, np.inf, 1, 0], [1, 1, -np.inf, 0], [1, 2, 0, np.nan],
-                  [80, 0, 0, 0.5], [0, 0, 200, 0.5]], np.float32)
+  bad = np.array(
+    [
+      [np.nan, 1, 1, 0],
+      [1, np.inf, 1, 0],
+      [1, 1, -np.inf, 0],
+      [1, 2, 0, np.nan],
+      [80, 0, 0, 0.5],
+      [0, 0, 200, 0.5],
+    ],
+    np.float32,
+  )
   dirty = clean.copy()
   for row in bad:  # insert at random places: the survivors keep their relative order
     dirty = np.insert(dirty, rng.integers(0, len(dirty) + 1), row, axis=0)
@@ -175,12 +209,15 @@ def test_min_radius_drops_near_points():
   c = SliceConfig(points_per_slice=64, min_radius=5.0)
   points = random_frame(6, 300)
   far = points[np.linalg.norm(points[:, :3], axis=1) >= 5.0]
-  np.testing.assert_array_equal(slice_jit(*pad(points), config=c)[1], slice_jit(*pad(far), config=c)[1])
+  np.testing.assert_array_equal(
+    slice_jit(*pad(points), config=c)[1], slice_jit(*pad(far), config=c)[1]
+  )
   slices = np.asarray(slice_jit(*pad(points), config=c)[0])
   assert np.linalg.norm(slices, axis=-1).min() >= 5.0 - 1e-4
 
 
 # --- invariants ------------------------------------------------------------------------------
+
 
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, NMAX))
@@ -209,8 +246,10 @@ def test_every_output_point_is_a_member_inside_its_window(seed, n, train):
   # Rotating slice k back by +k·stride recovers input points exactly (up to rounding).
   angle = np.deg2rad(CFG.stride) * np.arange(CFG.num_slices)[:, None]
   x, y = slices[..., 0], slices[..., 1]
-  back = np.stack([np.cos(angle) * x - np.sin(angle) * y, np.sin(angle) * x + np.cos(angle) * y,
-                   slices[..., 2]], -1)[full].reshape(-1, 3)
+  back = np.stack(
+    [np.cos(angle) * x - np.sin(angle) * y, np.sin(angle) * x + np.cos(angle) * y, slices[..., 2]],
+    -1,
+  )[full].reshape(-1, 3)
   dist = np.abs(back[:, None, :] - points[None, :, :3]).max(-1).min(-1)
   assert dist.max() < 1e-3
 
@@ -240,8 +279,12 @@ def test_rotating_by_m_strides_shifts_the_slices_by_m(seed, n, m):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, NMAX), train=st.booleans(),
-       d=st.sampled_from([1, 7, 64, 700]))
+@given(
+  seed=st.integers(0, 2**32 - 1),
+  n=st.integers(0, NMAX),
+  train=st.booleans(),
+  d=st.sampled_from([1, 7, 64, 700]),
+)
 def test_matches_the_per_slice_numpy_reference(seed, n, train, d):
   """Exact agreement with the straightforward loop, in both modes, for n_k above and below D."""
   config = SliceConfig(points_per_slice=d)
@@ -257,21 +300,26 @@ def test_matches_the_per_slice_numpy_reference(seed, n, train, d):
 def test_determinism_and_training_jitter():
   points, valid = pad(random_frame(8, NMAX))
   k1, k2 = jax.random.key(1), jax.random.key(2)
-  np.testing.assert_array_equal(slice_jit(points, valid, config=CFG, key=k1)[0],
-                                slice_jit(points, valid, config=CFG, key=k1)[0])
+  np.testing.assert_array_equal(
+    slice_jit(points, valid, config=CFG, key=k1)[0], slice_jit(points, valid, config=CFG, key=k1)[0]
+  )
   eval_slices = slice_jit(points, valid, config=CFG)[0]
   np.testing.assert_array_equal(eval_slices, slice_jit(points, valid, config=CFG)[0])
-  assert not np.array_equal(slice_jit(points, valid, config=CFG, key=k1)[0],
-                            slice_jit(points, valid, config=CFG, key=k2)[0])
+  assert not np.array_equal(
+    slice_jit(points, valid, config=CFG, key=k1)[0], slice_jit(points, valid, config=CFG, key=k2)[0]
+  )
   assert not np.array_equal(slice_jit(points, valid, config=CFG, key=k1)[0], eval_slices)
 
 
 # --- real KITTI scans -------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def kitti_frames(kitti_dir):
-  return [kitti.read_velodyne_bin(kitti_dir / "sequences" / "00" / "velodyne" / f"{s}.bin")
-          for s in KITTI_SCANS]
+  return [
+    kitti.read_velodyne_bin(kitti_dir / "sequences" / "00" / "velodyne" / f"{s}.bin")
+    for s in KITTI_SCANS
+  ]
 
 
 def test_real_scans(kitti_frames):
@@ -279,7 +327,7 @@ def test_real_scans(kitti_frames):
   batch = np.zeros((len(kitti_frames), 131072, 4), np.float32)
   valid = np.zeros(batch.shape[:2], bool)
   for i, frame in enumerate(kitti_frames):
-    batch[i, :len(frame)], valid[i, :len(frame)] = frame, True
+    batch[i, : len(frame)], valid[i, : len(frame)] = frame, True
   slices, counts = map(np.asarray, slice_batch_jit(batch, valid, config=config))
   for frame, s, c in zip(kitti_frames, slices, counts):
     want, ambiguous = brute_force_counts(frame, config)
@@ -304,8 +352,10 @@ def test_sort_backends_are_bit_identical(kitti_frames):
   frame = kitti_frames[0]
   points, valid = pad(frame, 131072)
   hows = ("auto", "xla", "host") + (("native",) if sort_kernel.available() else ())
-  results = {how: slice_jit(points, valid, config=SliceConfig(sort=how), key=jax.random.key(0))
-             for how in hows}
+  results = {
+    how: slice_jit(points, valid, config=SliceConfig(sort=how), key=jax.random.key(0))
+    for how in hows
+  }
   for how in hows[1:]:
     np.testing.assert_array_equal(results[how][0], results["auto"][0])
     np.testing.assert_array_equal(results[how][1], results["auto"][1])
@@ -317,8 +367,12 @@ def test_sort_backends_are_bit_identical(kitti_frames):
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, NMAX))
 def test_sort_backends_agree_on_random_frames(seed, n):
   points, valid = pad(random_frame(seed, n))
-  a = slice_batch_jit(points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="xla"))
-  b = slice_batch_jit(points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="host"))
+  a = slice_batch_jit(
+    points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="xla")
+  )
+  b = slice_batch_jit(
+    points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="host")
+  )
   np.testing.assert_array_equal(a[0], b[0])
   np.testing.assert_array_equal(a[1], b[1])
 
@@ -350,6 +404,7 @@ def test_frames_of_2_to_the_k_plus_1_rows(n):
 
 def test_normalize_objects_centres_and_scales_valid_rows_only():
   from slicetr_jax.slicing import OBJECT_MAX_RADIUS, normalize_objects
+
   rng = np.random.default_rng(0)
   points = np.zeros((2, 50, 4), np.float32)
   points[:, :40, :3] = rng.normal(size=(2, 40, 3)) * 5 + 100.0

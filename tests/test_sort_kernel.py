@@ -38,25 +38,35 @@ def expected(keys, bounds):
 def built():
   if not sort_kernel.available():
     if shutil.which("c++") or shutil.which("g++"):
-      pytest.fail("a C++ compiler is here, but slicetr_jax._sort_kernel was not built: "
-                  "reinstall with pip install -e .")
+      pytest.fail(
+        "a C++ compiler is here, but slicetr_jax._sort_kernel was not built: "
+        "reinstall with pip install -e ."
+      )
     pytest.skip("no C++ compiler: the kernel is not built, slicing sorts on the host")
 
 
 class SortAndSearchTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_every_path_gives_numpys_order_and_positions(self):
     rng = np.random.default_rng(0)
     # 131,072 rows: 15 cell bits, one counting pass; 2,048 rows: 21 bits, two passes;
     # arbitrary keys: std::sort; and the smallest frames.
-    cases = [packed(rng, 131072), packed(rng, 2048), packed(rng, 2048, dropped=0.0),
-             rng.integers(0, 2**32, 5000, dtype=np.uint32), packed(rng, 2), packed(rng, 1),
-             np.full(7, 2**32 - 1, np.uint32)]
+    cases = [
+      packed(rng, 131072),
+      packed(rng, 2048),
+      packed(rng, 2048, dropped=0.0),
+      rng.integers(0, 2**32, 5000, dtype=np.uint32),
+      packed(rng, 2),
+      packed(rng, 1),
+      np.full(7, 2**32 - 1, np.uint32),
+    ]
     run = self.variant(sort_kernel.sort_and_search)
     for keys in cases:
-      bounds = np.sort(np.concatenate([rng.integers(0, 2**32, 30, dtype=np.uint32),
-                                       keys[:3], [0, 0, 2**32 - 1]]).astype(np.uint32))
+      bounds = np.sort(
+        np.concatenate(
+          [rng.integers(0, 2**32, 30, dtype=np.uint32), keys[:3], [0, 0, 2**32 - 1]]
+        ).astype(np.uint32)
+      )
       order, positions = run(jnp.asarray(keys), jnp.asarray(bounds))
       want_order, want_positions = expected(keys, bounds)
       chex.assert_shape(positions, bounds.shape)
@@ -68,16 +78,19 @@ class SortAndSearchTest(chex.TestCase):
   def test_a_vmapped_batch_sorts_each_row_on_its_own(self):
     rng = np.random.default_rng(1)
     # Eight rows, so that the kernel splits them over threads; one breaks the packing.
-    keys = np.stack([packed(rng, 16384) for _ in range(7)] +
-                    [rng.integers(0, 2**32, 16384, dtype=np.uint32)])
+    keys = np.stack(
+      [packed(rng, 16384) for _ in range(7)] + [rng.integers(0, 2**32, 16384, dtype=np.uint32)]
+    )
     bounds = np.sort(rng.integers(0, 2**32, 37, dtype=np.uint32))
     order, positions = self.variant(jax.vmap(lambda k: sort_kernel.sort_and_search(k, bounds)))(
-        jnp.asarray(keys))
+      jnp.asarray(keys)
+    )
     want_order, want_positions = expected(keys, np.broadcast_to(bounds, (8, 37)))
     np.testing.assert_array_equal(order, want_order)
     np.testing.assert_array_equal(positions, want_positions)
     np.testing.assert_array_equal(
-        jax.vmap(lambda k: slicing.sort_keys(k, "native"))(jnp.asarray(keys)), want_order)
+      jax.vmap(lambda k: slicing.sort_keys(k, "native"))(jnp.asarray(keys)), want_order
+    )
 
 
 def test_bounds_must_share_the_keys_leading_axes():
@@ -92,7 +105,8 @@ def test_native_slices_equal_the_xla_sorts(seed, n):
   config = SliceConfig(points_per_slice=64, sort="xla")
   a = jax.jit(slice_frames, static_argnames="config")(points[None], valid[None], config=config)
   b = jax.jit(slice_frames, static_argnames="config")(
-      points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="native"))
+    points[None], valid[None], config=SliceConfig(points_per_slice=64, sort="native")
+  )
   np.testing.assert_array_equal(a[0], b[0])
   np.testing.assert_array_equal(a[1], b[1])
 

@@ -14,13 +14,23 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import study  # noqa: E402
 import study_tables  # noqa: E402
 
-LOCALIZE_KEYS = [k for table in (study_tables.TABLE2, study_tables.TABLE2_MAX, study_tables.TABLE3,
-                                 study_tables.SUMMARY) for k, _ in table]
+LOCALIZE_KEYS = [
+  k
+  for table in (
+    study_tables.TABLE2,
+    study_tables.TABLE2_MAX,
+    study_tables.TABLE3,
+    study_tables.SUMMARY,
+  )
+  for k, _ in table
+]
 
 
 def localize_metrics(scale: float, step: int = 1200) -> dict:
-  overall = {k: scale * (i + 1) / 100 if k.startswith("within") else scale * (i + 1)
-             for i, k in enumerate(LOCALIZE_KEYS)}
+  overall = {
+    k: scale * (i + 1) / 100 if k.startswith("within") else scale * (i + 1)
+    for i, k in enumerate(LOCALIZE_KEYS)
+  }
   return {"task": "localize", "step": step, "metrics": {"overall": overall}}
 
 
@@ -28,9 +38,17 @@ def pretext_metrics(accuracy: float) -> dict:
   names = [f"{i:04d}" for i in range(24)]
   confusion = np.eye(24, dtype=int) * 50
   confusion[3, 7] = 30  # the most confused pair: 30 of 80
-  return {"task": "pretext", "step": 12600, "metrics": {
-      "accuracy": accuracy, "chance": 1 / 24, "num_frames": 60, "confusion": confusion.tolist(),
-      "per_class": {n: {"accuracy": 0.5 + i / 100, "count": 60} for i, n in enumerate(names)}}}
+  return {
+    "task": "pretext",
+    "step": 12600,
+    "metrics": {
+      "accuracy": accuracy,
+      "chance": 1 / 24,
+      "num_frames": 60,
+      "confusion": confusion.tolist(),
+      "per_class": {n: {"accuracy": 0.5 + i / 100, "count": 60} for i, n in enumerate(names)},
+    },
+  }
 
 
 @pytest.fixture
@@ -45,24 +63,52 @@ def runs(tmp_path, monkeypatch) -> pathlib.Path:
   for run in ("pretext", "pretext_quickstart"):
     put(run, "test", pretext_metrics(0.838 if run == "pretext" else 0.41))
     put(run, "test_far", pretext_metrics(0.86))
-    put(run, "train", {"steps": 12600, "wall": "38m 33s", "frames_per_s": 50.2,
-                       "last_eval": {"eval_accuracy": 0.8}})
+    put(
+      run,
+      "train",
+      {
+        "steps": 12600,
+        "wall": "38m 33s",
+        "frames_per_s": 50.2,
+        "last_eval": {"eval_accuracy": 0.8},
+      },
+    )
   for s in study.SEEDS:
     for arm, scale in (("pretrained", 1.0), ("scratch", 3.0), ("quickstart", 2.0)):
       if arm == "quickstart" and s:
         continue
       for split in ("test", "test_far"):
         put(f"localize_{arm}_s{s}", split, localize_metrics(scale + s / 10))
-      put(f"localize_{arm}_s{s}", "test.headings", {"frames": 60, "true_near_0": 20,
-                                                    "true_near_180": 40, "pred_near_180": 60,
-                                                    "pred_near_0": 0})
-      put(f"localize_{arm}_s{s}", "train", {
-          "steps": 1200, "wall": "1h 04m 32s", "frames_per_s": 48.6, "last_eval": {},
-          "eval_curve": [{"step": t, "eval_translation_error_m": scale * 1000 / t}
-                         for t in (600, 750, 900, 1200)]})
+      put(
+        f"localize_{arm}_s{s}",
+        "test.headings",
+        {
+          "frames": 60,
+          "true_near_0": 20,
+          "true_near_180": 40,
+          "pred_near_180": 60,
+          "pred_near_0": 0,
+        },
+      )
+      put(
+        f"localize_{arm}_s{s}",
+        "train",
+        {
+          "steps": 1200,
+          "wall": "1h 04m 32s",
+          "frames_per_s": 48.6,
+          "last_eval": {},
+          "eval_curve": [
+            {"step": t, "eval_translation_error_m": scale * 1000 / t} for t in (600, 750, 900, 1200)
+          ],
+        },
+      )
     for arm, acc in (("pretrained", 0.8), ("scratch", 0.6)):
-      put(f"classify_{arm}_s{s}", "test", {"metrics": {"accuracy": acc + s / 100,
-                                                       "class_accuracy": acc - 0.1}})
+      put(
+        f"classify_{arm}_s{s}",
+        "test",
+        {"metrics": {"accuracy": acc + s / 100, "class_accuracy": acc - 0.1}},
+      )
     for prefix in study_tables.ABLATIONS:
       if prefix.startswith("ablation_"):
         put(f"{prefix}_s{s}", "test", localize_metrics(5.0))
@@ -72,9 +118,11 @@ def runs(tmp_path, monkeypatch) -> pathlib.Path:
   put("scale_pretext", "train", {"steps": 2940, "wall": "58m 10s", "frames_per_s": 6.7})
   put("scale_localize_s0", "test", localize_metrics(2.5))
   put("scale_localize_s0", "test_far", localize_metrics(4.0))
-  put("scale_localize_s0", "test.headings", {"frames": 60, "true_near_0": 20,
-                                             "true_near_180": 40, "pred_near_180": 41,
-                                             "pred_near_0": 19})
+  put(
+    "scale_localize_s0",
+    "test.headings",
+    {"frames": 60, "true_near_0": 20, "true_near_180": 40, "pred_near_180": 41, "pred_near_0": 19},
+  )
   put("scale_localize_s0", "train", {"steps": 1200, "wall": "22m 05s", "frames_per_s": 7.2})
   monkeypatch.setattr(study_tables, "RUNS", root)
   return root
@@ -97,20 +145,31 @@ def test_every_block_is_printed_from_the_runs(runs):
   assert "pretext 12,600 steps, 41% pretext accuracy (the README's quickstart)" in text
   assert "| Ours (pre-trained, fine-tuned) | 81.0 ± 0.8% | 70.0 ± 0.0% |" in text
   assert "| rotation loss | vector cosine (CosineEmbeddingLoss) | pretrained | 40.0 ± 0.0 |" in text
-  assert ("- rotation loss, vector cosine (CosineEmbeddingLoss): Trans MAE 40.0 ± 0.0 m (seeds "
-          "40.0 to 40.0) against the pretrained arm's 8.80 ± 0.65 m: worse, beyond both") in text
-  assert "vector cosine loss: Trans MAE 40.0 ± 0.0 m (seeds 40.0 to 40.0) against the vector " \
-         "cosine arm's 40.0 ± 0.0 m: within the seed spreads." in text
+  assert (
+    "- rotation loss, vector cosine (CosineEmbeddingLoss): Trans MAE 40.0 ± 0.0 m (seeds "
+    "40.0 to 40.0) against the pretrained arm's 8.80 ± 0.65 m: worse, beyond both"
+  ) in text
+  assert (
+    "vector cosine loss: Trans MAE 40.0 ± 0.0 m (seeds 40.0 to 40.0) against the vector "
+    "cosine arm's 40.0 ± 0.0 m: within the seed spreads." in text
+  )
   assert "| localize_pretrained_s0 | 1200 | 1h 04m 32s | 48.6 |" in text
-  assert "From step 750 to step 1,200, seed 0's eval error (in training) went\nfrom 1.3 to 0.8 m" in text
-  assert ("| small (D = 512, 4 heads; Adam 3e-4) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | "
-          "62.5% | 1h 20m 15s (58m 10s + 22m 05s) |") in text
-  assert ("At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
-          "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the "
-          "paper's ~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m).") \
-      in text
-  assert ("The tiny run predicts 60 of the 60 headings near ±180° (truth: 40); on `test_far` its "
-          "Trans MAE is 16.0 m. The small run predicts 41 of the 60 headings") in text
+  assert (
+    "From step 750 to step 1,200, seed 0's eval error (in training) went\nfrom 1.3 to 0.8 m" in text
+  )
+  assert (
+    "| small (D = 512, 4 heads; Adam 3e-4) | 62.0% | 50.0% | 20.00 | 55.0 | 2.5 | "
+    "62.5% | 1h 20m 15s (58m 10s + 22m 05s) |"
+  ) in text
+  assert (
+    "At different budgets (pretext, localization steps: 2,940 + 1,200, 12,600 + 1,200; "
+    "one seed), the `small` preset moves pretext accuracy from 41.0% to 62.0% (toward the "
+    "paper's ~95%) and the Trans MAE from 16.00 to 20.00 m (away from the paper's 5.23 m)."
+  ) in text
+  assert (
+    "The tiny run predicts 60 of the 60 headings near ±180° (truth: 40); on `test_far` its "
+    "Trans MAE is 16.0 m. The small run predicts 41 of the 60 headings"
+  ) in text
   assert "PointLoc" not in text  # no pointloc runs collected: no row
   assert study_tables.rewrite(text)[0] == text  # a re-run of the same runs changes nothing
 
@@ -139,15 +198,18 @@ def test_a_worse_pretrained_arm_is_called_so(runs):
   for s in study.SEEDS:  # pretrained 10x the baseline's errors
     for split in ("test", "test_far"):
       (runs / f"localize_pretrained_s{s}" / f"{split}.json").write_text(
-          json.dumps(localize_metrics(30.0 + s / 10)))
+        json.dumps(localize_metrics(30.0 + s / 10))
+      )
   text, _ = study_tables.rewrite(page("per_seed", "verdict"))
   assert "do not overlap: every baseline seed is better." in text
   assert "**no, on `test`**" in text and "m (+871%)**" in text
 
 
 def test_an_empty_block_is_filled_and_its_neighbours_kept(runs):
-  text = ("a\n<!-- study:per_seed -->\n<!-- /study -->\nkept prose\n<!-- study:pointloc -->\n"
-          "<!-- /study -->\nb\n")
+  text = (
+    "a\n<!-- study:per_seed -->\n<!-- /study -->\nkept prose\n<!-- study:pointloc -->\n"
+    "<!-- /study -->\nb\n"
+  )
   new, kept = study_tables.rewrite(text)
   assert len(kept) == 1 and kept[0].startswith("pointloc (missing ")  # no PointLoc runs here
   assert "kept prose" in new and new.count("<!-- /study -->") == 2 and "Per seed:" in new
@@ -177,27 +239,35 @@ def test_the_committed_page_marks_only_known_blocks():
 
 def test_collect_copies_what_the_tables_need(tmp_path):
   out, dest = tmp_path / "out", tmp_path / "runs"
-  r = study.Run("localize_scratch_s0", "reproduction", "localize:tiny", ("seed=0",),
-                ("test",))
+  r = study.Run("localize_scratch_s0", "reproduction", "localize:tiny", ("seed=0",), ("test",))
   work = out / r.name
   (work / "checkpoints" / "1200").mkdir(parents=True)
   (work / "eval" / "test").mkdir(parents=True)
   (work / "eval" / "test" / "metrics.json").write_text(json.dumps(localize_metrics(1.0)))
   (work / "eval" / "test" / "predictions.csv").write_text(
-      "sequence_id,frame_id,true_yaw,pred_yaw\n0,0,0.1,3.1\n0,1,3.0,-3.1\n0,2,-3.1,3.1\n")
+    "sequence_id,frame_id,true_yaw,pred_yaw\n0,0,0.1,3.1\n0,1,3.0,-3.1\n0,2,-3.1,3.1\n"
+  )
   (work / "metrics.jsonl").write_text(json.dumps({"step": 1200, "loss": 1.0}) + "\n")
   # Two sessions (a resume): the wall time is their sum, frames/s the last one's.
-  (out / f"{r.name}.log").write_text("steps       600 / 1200\ntime        1h 59m 50s, 40.0 "
-                                     "frames/s\nsteps       1200 / 1200\ntime        4m 32s, 48.6 "
-                                     "frames/s\n")
+  (out / f"{r.name}.log").write_text(
+    "steps       600 / 1200\ntime        1h 59m 50s, 40.0 "
+    "frames/s\nsteps       1200 / 1200\ntime        4m 32s, 48.6 "
+    "frames/s\n"
+  )
   assert study.collect([r], out, dest) == 1
   assert json.loads((dest / r.name / "test.json").read_text()) == localize_metrics(1.0)
   assert json.loads((dest / r.name / "test.headings.json").read_text()) == {
-      "frames": 3, "true_near_180": 2, "true_near_0": 1, "pred_near_180": 3, "pred_near_0": 0}
+    "frames": 3,
+    "true_near_180": 2,
+    "true_near_0": 1,
+    "pred_near_180": 3,
+    "pred_near_0": 0,
+  }
   train = json.loads((dest / r.name / "train.json").read_text())
   assert (train["steps"], train["wall"], train["frames_per_s"]) == (1200, "2h 04m 22s", 48.6)
-  assert train["command"] == ("python train.py --config=localize:tiny "
-                              "--workdir=$OUT/localize_scratch_s0 --config.seed=0")
+  assert train["command"] == (
+    "python train.py --config=localize:tiny --workdir=$OUT/localize_scratch_s0 --config.seed=0"
+  )
   # An evaluation older than the last checkpoint is not collected.
   (work / "checkpoints" / "1300").mkdir()
   assert study.collect([r], out, tmp_path / "again") == 0
@@ -216,13 +286,22 @@ def test_the_scale_point_says_when_its_budget_is_the_quickstarts(runs):
   (runs / "pretext_quickstart" / "train.json").write_text(json.dumps({**train, "steps": 2940}))
   text = study_tables.scale_block()
   assert text.count("\n| ") == 4  # header rule, tiny, small, paper
-  assert ("At the same budget (2,940 pretext steps, then 1,200 localization steps, one seed), the "
-          "`small` preset") in text
+  assert (
+    "At the same budget (2,940 pretext steps, then 1,200 localization steps, one seed), the "
+    "`small` preset"
+  ) in text
 
 
-@pytest.mark.parametrize("before,after,target,higher,word", [
-    (0.72, 0.84, 0.95, True, "toward"), (0.72, 0.96, 0.95, True, "past"),
-    (0.72, 0.60, 0.95, True, "away from"), (12.7, 4.0, 5.23, False, "past"),
-    (12.7, 8.0, 5.23, False, "toward"), (12.7, 20.0, 5.23, False, "away from")])
+@pytest.mark.parametrize(
+  "before,after,target,higher,word",
+  [
+    (0.72, 0.84, 0.95, True, "toward"),
+    (0.72, 0.96, 0.95, True, "past"),
+    (0.72, 0.60, 0.95, True, "away from"),
+    (12.7, 4.0, 5.23, False, "past"),
+    (12.7, 8.0, 5.23, False, "toward"),
+    (12.7, 20.0, 5.23, False, "away from"),
+  ],
+)
 def test_a_move_is_named_against_the_papers_figure(before, after, target, higher, word):
   assert study_tables._toward(before, after, target, higher) == word

@@ -32,8 +32,12 @@ def poses(town):
 def _scene(town, boxes=None, cylinders=None, ellipsoids=None, ground=None):
   """`town` with its solids and ground replaced (missing kinds are emptied)."""
   return dataclasses.replace(
-      town, boxes=boxes or S.Boxes.empty(), cylinders=cylinders or S.Cylinders.empty(),
-      ellipsoids=ellipsoids or S.Ellipsoids.empty(), ground=ground or S.Ground.flat(-1000.0))
+    town,
+    boxes=boxes or S.Boxes.empty(),
+    cylinders=cylinders or S.Cylinders.empty(),
+    ellipsoids=ellipsoids or S.Ellipsoids.empty(),
+    ground=ground or S.Ground.flat(-1000.0),
+  )
 
 
 def _unit(v):
@@ -56,8 +60,9 @@ def test_ray_box_closed_forms():
   yaw, half = 0.6, np.array([2.0, 1.0, 1.5])
   centre = np.array([3.0, -4.0, 1.0])
   for k, (axis, sign) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1)]):
-    face_n = sign * np.array([[math.cos(yaw), math.sin(yaw), 0], [-math.sin(yaw), math.cos(yaw),
-                                                                0]][axis])
+    face_n = sign * np.array(
+      [[math.cos(yaw), math.sin(yaw), 0], [-math.sin(yaw), math.cos(yaw), 0]][axis]
+    )
     offset = 0.3 * np.array([-face_n[1], face_n[0], 0.0]) + [0, 0, 0.4]  # off-centre on the face
     origin = centre + face_n * (half[axis] + 7.0) + offset
     t, n = S.ray_box(origin, -face_n * 2.0, centre, half, yaw)  # non-unit direction: t halves
@@ -102,8 +107,9 @@ def test_ray_sphere_and_ellipsoid_closed_forms():
   t, n = S.ray_ellipsoid(np.zeros(3), d, [0.0, 10.0, 0.0], [2.0, 2.0, 2.0])
   np.testing.assert_allclose(t, 10 * np.cos(a) - np.sqrt(4 - 100 * np.sin(a) ** 2), rtol=1e-12)
   np.testing.assert_allclose(n, (t[:, None] * d - [0, 10, 0]) / 2, atol=1e-12)
-  assert np.isinf(S.ray_ellipsoid(np.zeros(3), [math.sin(0.21), math.cos(0.21), 0],
-                                  [0, 10, 0], [2, 2, 2])[0])
+  assert np.isinf(
+    S.ray_ellipsoid(np.zeros(3), [math.sin(0.21), math.cos(0.21), 0], [0, 10, 0], [2, 2, 2])[0]
+  )
   # Ellipsoid with semi-axes 1, 2, 3 at the origin, hit along each axis from distance 10.
   for axis, radius in enumerate((1.0, 2.0, 3.0)):
     origin = np.zeros(3)
@@ -156,13 +162,13 @@ def test_ray_ground_finds_the_first_root_of_a_wavy_field(town):
 
 def test_cast_rays_in_a_scene_matches_closed_forms(small_town):
   # One box ahead, one pole to the left, one sphere to the right, flat ground 1.73 m below.
-  scene = _scene(small_town,
-                 boxes=S.Boxes([[20.0, 0, 0]], [[1.0, 3.0, 5.0]], [0.0], [Material.BUILDING],
-                               [0.5]),
-                 cylinders=S.Cylinders([[0.0, 15.0]], [0.5], [-3.0], [6.0], [Material.POLE], [0.6]),
-                 ellipsoids=S.Ellipsoids([[0.0, -12.0, 1.0]], [[2.0, 2.0, 2.0]],
-                                         [Material.VEGETATION], [0.4]),
-                 ground=S.Ground.flat(-1.73))
+  scene = _scene(
+    small_town,
+    boxes=S.Boxes([[20.0, 0, 0]], [[1.0, 3.0, 5.0]], [0.0], [Material.BUILDING], [0.5]),
+    cylinders=S.Cylinders([[0.0, 15.0]], [0.5], [-3.0], [6.0], [Material.POLE], [0.6]),
+    ellipsoids=S.Ellipsoids([[0.0, -12.0, 1.0]], [[2.0, 2.0, 2.0]], [Material.VEGETATION], [0.4]),
+    ground=S.Ground.flat(-1.73),
+  )
   d = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], _unit([1, 1, -1]), [-1.0, 0, 0]])
   hits = S.cast_rays(scene, np.zeros(3), d, 100.0)
   expected = [19.0, 14.5, 12 - math.sqrt(3), 1.73 * math.sqrt(3), np.inf]
@@ -200,8 +206,10 @@ def test_culling_does_not_change_hits(small_town, tilt):
 
 
 def _digest(arrays: dict) -> dict:
-  return {k: (np.asarray(v).dtype, np.asarray(v).shape, np.asarray(v).tobytes())
-          for k, v in arrays.items()}
+  return {
+    k: (np.asarray(v).dtype, np.asarray(v).shape, np.asarray(v).tobytes())
+    for k, v in arrays.items()
+  }
 
 
 def test_same_seed_same_bytes_different_seed_different(small_town):
@@ -261,6 +269,7 @@ def test_intensity_falls_with_incidence(small_town):
 
 def test_noise_free_points_lie_on_the_surfaces(town, poses):
   from slicetr_jax import geometry
+
   pose = poses[100]
   points = S.scan(town, pose, EXACT_LIGHT, rng=3)
   # Through the library's (float32, jnp) transform: the conventions agree end to end.
@@ -278,8 +287,9 @@ def _signed_distances(town, p, centre, reach):
   sel = np.hypot(*(b.center[:, :2] - centre).T) < reach + np.hypot(*b.half_size[:, :2].T)
   rel = p[:, None, :] - b.center[sel]
   cos, sin = np.cos(b.yaw[sel]), np.sin(b.yaw[sel])
-  local = np.stack([cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1],
-                    rel[..., 2]], -1)
+  local = np.stack(
+    [cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1], rel[..., 2]], -1
+  )
   q = np.abs(local) - b.half_size[sel]
   out.append(np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0))
   c = town.cylinders
@@ -291,7 +301,7 @@ def _signed_distances(town, p, centre, reach):
   sel = np.hypot(*(e.center[:, :2] - centre).T) < reach + e.radii[:, :2].max(1)
   u = (p[:, None, :] - e.center[sel]) / e.radii[sel]
   # First-order distance |F| / |∇F| of F = |u|² - 1: exact to O(d²) near the surface.
-  out.append(((u ** 2).sum(-1) - 1) / np.linalg.norm(2 * u / e.radii[sel], axis=-1))
+  out.append(((u**2).sum(-1) - 1) / np.linalg.norm(2 * u / e.radii[sel], axis=-1))
   g = town.ground
   out.append(((p[:, 2] - g.height(p)) / np.sqrt(1 + (g.gradient(p) ** 2).sum(-1)))[:, None])
   return np.concatenate(out, axis=1)
@@ -302,8 +312,10 @@ def test_dynamic_clutter_is_seen_and_moves(town, poses):
   kw = dict(seed=4, cars_per_km=20, pedestrians_per_km=40)
   a0, b0 = S.sample_dynamic(town, 6.0, **kw), S.sample_dynamic(town, 7.0, **kw)
   # Same population, moved by velocity · 1 s (where no wrap-around at a street end happened).
-  for now, later, v in ((a0.boxes.center[:, :2], b0.boxes.center[:, :2], a0.box_velocity),
-                        (a0.cylinders.center, b0.cylinders.center, a0.cylinder_velocity)):
+  for now, later, v in (
+    (a0.boxes.center[:, :2], b0.boxes.center[:, :2], a0.box_velocity),
+    (a0.cylinders.center, b0.cylinders.center, a0.cylinder_velocity),
+  ):
     moved = later - now
     straight = np.abs(np.linalg.norm(moved, axis=1) - np.linalg.norm(v, axis=1)) < 1e-9
     assert straight.mean() > 0.8
@@ -354,8 +366,9 @@ def test_poses_follow_the_streets_and_the_ground(town, poses):
     across = p[1] if ax else p[0]
     s = k[np.argmin(np.abs(streets.street_coord[k] - across))]
     right = np.array([h[1], -h[0]])
-    offset = (p - (np.array([0, streets.street_coord[s]]) if ax else
-                   np.array([streets.street_coord[s], 0]))) @ right
+    offset = (
+      p - (np.array([0, streets.street_coord[s]]) if ax else np.array([streets.street_coord[s], 0]))
+    ) @ right
     assert abs(offset - streets.lane_offset[s]) < 0.3
 
 
@@ -378,23 +391,45 @@ def test_drive_stays_in_its_region(town):
 # Bad input.
 
 
-@pytest.mark.parametrize("field, value", [
-    ("blocks_per_side", (0, 3)), ("blocks_per_side", (4, 3)), ("blocks_per_side", (2.5, 3)),
-    ("block_size", (10.0, 90.0)), ("street_width", (12.0, 8.0)), ("building_height", (0.0, 5.0)),
-    ("lot_size", (10.0, 15.0)), ("building_density", 1.5), ("park_fraction", -0.1),
-    ("max_slope", 0.0), ("ground_relief", float("nan")), ("setback", "wide"),
-])
+@pytest.mark.parametrize(
+  "field, value",
+  [
+    ("blocks_per_side", (0, 3)),
+    ("blocks_per_side", (4, 3)),
+    ("blocks_per_side", (2.5, 3)),
+    ("block_size", (10.0, 90.0)),
+    ("street_width", (12.0, 8.0)),
+    ("building_height", (0.0, 5.0)),
+    ("lot_size", (10.0, 15.0)),
+    ("building_density", 1.5),
+    ("park_fraction", -0.1),
+    ("max_slope", 0.0),
+    ("ground_relief", float("nan")),
+    ("setback", "wide"),
+  ],
+)
 def test_bad_town_config_names_the_field(field, value):
   with pytest.raises(ValueError, match=f"TownConfig.{field}"):
     S.TownConfig(**{field: value})
 
 
-@pytest.mark.parametrize("field, value", [
-    ("beams", 0), ("beams", 2.0), ("columns", -5), ("elevation_max", 95.0),
-    ("elevation_min", 10.0), ("max_range", 0.0), ("min_range", 200.0), ("mount_height", -1.0),
-    ("range_noise", -0.01), ("dropout", 1.0), ("intensity_noise", float("inf")),
+@pytest.mark.parametrize(
+  "field, value",
+  [
+    ("beams", 0),
+    ("beams", 2.0),
+    ("columns", -5),
+    ("elevation_max", 95.0),
+    ("elevation_min", 10.0),
+    ("max_range", 0.0),
+    ("min_range", 200.0),
+    ("mount_height", -1.0),
+    ("range_noise", -0.01),
+    ("dropout", 1.0),
+    ("intensity_noise", float("inf")),
     ("ego_box", (1.0, 0.0, -1, 1, -2, -0.4)),
-])
+  ],
+)
 def test_bad_sensor_config_names_the_field(field, value):
   with pytest.raises(ValueError, match=f"SensorConfig.{field}"):
     S.SensorConfig(**{field: value})

@@ -13,8 +13,16 @@ from slicetr_jax.data.synthetic import synthetic_objects as so
 SPEC = so.ObjectSpec(train_per_class=3, test_per_class=2)
 # Largest bounding-circle radius each class's ranges allow (synthetic_objects' builders), meters.
 # A building's is its box's and its tower's together, up to 13.5 m (the box alone: 12.8 m).
-RADIUS = {"car": 3.7, "pedestrian": 0.32, "light_pole": 0.15, "traffic_sign": 0.33,
-          "tree": 4.9, "bush": 1.2, "wall": 7.6, "building": 13.6}
+RADIUS = {
+  "car": 3.7,
+  "pedestrian": 0.32,
+  "light_pole": 0.15,
+  "traffic_sign": 0.33,
+  "tree": 4.9,
+  "bush": 1.2,
+  "wall": 7.6,
+  "building": 13.6,
+}
 
 
 def micro(name="micro", spec=SPEC):
@@ -134,11 +142,18 @@ def test_redraws_are_bounded():
 def test_bad_input(tmp_path):
   with pytest.raises(ValueError, match="no config 'huge'"):
     so.builder("huge", tmp_path)
-  bad = [({"sensor": "VLP16"}, "sensor"), ({"train_per_class": 0}, "train_per_class"),
-         ({"test_per_class": 2.5}, "test_per_class"), ({"seed": -1}, "seed"),
-         ({"min_points": 0}, "min_points"), ({"max_attempts": True}, "max_attempts"),
-         ({"distance": (0.5, 10.0)}, "distance"), ({"distance": (8.0, 4.0)}, "distance"),
-         ({"distance": (4.0, 500.0)}, "distance"), ({"distance": 10.0}, "distance")]
+  bad = [
+    ({"sensor": "VLP16"}, "sensor"),
+    ({"train_per_class": 0}, "train_per_class"),
+    ({"test_per_class": 2.5}, "test_per_class"),
+    ({"seed": -1}, "seed"),
+    ({"min_points": 0}, "min_points"),
+    ({"max_attempts": True}, "max_attempts"),
+    ({"distance": (0.5, 10.0)}, "distance"),
+    ({"distance": (8.0, 4.0)}, "distance"),
+    ({"distance": (4.0, 500.0)}, "distance"),
+    ({"distance": 10.0}, "distance"),
+  ]
   for kwargs, field in bad:
     with pytest.raises(ValueError, match=f"ObjectSpec.{field}"):
       so.ObjectSpec(**kwargs)

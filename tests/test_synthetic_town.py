@@ -12,8 +12,14 @@ from slicetr_jax import geometry
 from slicetr_jax.data import pipeline, synthetic
 from slicetr_jax.data.synthetic import synthetic_town as st
 
-SPEC = st.WorldSpec(train_sessions=2, frames_per_session=10, test_every=5, far_frames=5,
-                    unlabeled_frames=5, map_voxel=0.05)
+SPEC = st.WorldSpec(
+  train_sessions=2,
+  frames_per_session=10,
+  test_every=5,
+  far_frames=5,
+  unlabeled_frames=5,
+  map_voxel=0.05,
+)
 
 
 def micro(name="micro", spec=SPEC):
@@ -30,8 +36,12 @@ def built(tmp_path_factory):
 
 def test_splits_and_features(built):
   b, source = built
-  assert {k: len(v) for k, v in source.items()} == {"train": 16, "test": 4, "test_far": 5,
-                                                    "unlabeled": 5}
+  assert {k: len(v) for k, v in source.items()} == {
+    "train": 16,
+    "test": 4,
+    "test_far": 5,
+    "unlabeled": 5,
+  }
   ex = source["train"][0]
   assert ex["points"].dtype == np.float32 and ex["points"].shape[1] == 4
   assert ex["pose"].shape == (6,) and ex["pose_matrix"].shape == (4, 4)
@@ -42,8 +52,10 @@ def test_splits_and_features(built):
 
 def test_splits_are_disjoint_by_frame_and_test_is_interleaved(built):
   _, source = built
-  frames = {split: [(int(e["sequence_id"]), int(e["frame_id"])) for e in src]
-            for split, src in source.items()}
+  frames = {
+    split: [(int(e["sequence_id"]), int(e["frame_id"])) for e in src]
+    for split, src in source.items()
+  }
   everything = [f for fs in frames.values() for f in fs]
   assert len(everything) == len(set(everything))
   assert all(f % 5 == 4 for _, f in frames["test"])
@@ -65,8 +77,9 @@ def test_held_out_frames_land_on_the_map(built):
   assert world_map.shape[1] == 4 and len(world_map) > 10_000
   tree = cKDTree(world_map[:, :3])
   for ex in source["test"]:
-    median = lambda pose: np.median(tree.query(
-        ex["points"][:, :3] @ pose[:3, :3].T + pose[:3, 3])[0])
+    median = lambda pose: np.median(
+      tree.query(ex["points"][:, :3] @ pose[:3, :3].T + pose[:3, 3])[0]
+    )
     T = ex["pose_matrix"].astype(np.float64)
     # A few cm: 2 cm range noise, and a map sampled only where 16 training scans hit.
     assert median(T) < 0.06
@@ -80,16 +93,23 @@ def test_same_spec_same_bytes(built, tmp_path):
   again.download_and_prepare()
   for path in pathlib.Path(b.data_dir).glob("*.array_record*"):
     assert filecmp.cmp(path, pathlib.Path(again.data_dir) / path.name, shallow=False), path.name
-  assert filecmp.cmp(pathlib.Path(b.data_dir) / st.MAP_FILE,
-                     pathlib.Path(again.data_dir) / st.MAP_FILE, shallow=False)
+  assert filecmp.cmp(
+    pathlib.Path(b.data_dir) / st.MAP_FILE,
+    pathlib.Path(again.data_dir) / st.MAP_FILE,
+    shallow=False,
+  )
 
 
 def test_pipeline_reads_the_builder_through_tfds_data_source(built):
   b, _ = built
   source = tfds.data_source("synthetic_town/micro", data_dir=pathlib.Path(b.data_dir).parents[2])
   assert len(source["train"]) == 16
-  loader = pipeline.make_loader(source["train"], pipeline.PipelineConfig(
-      batch_size=4, max_points=16384, num_epochs=1, shard_index=0, shard_count=1))
+  loader = pipeline.make_loader(
+    source["train"],
+    pipeline.PipelineConfig(
+      batch_size=4, max_points=16384, num_epochs=1, shard_index=0, shard_count=1
+    ),
+  )
   batches = list(loader)
   assert len(batches) == 4
   assert all(b["points"].shape == (4, 16384, 4) and b["valid"].shape == (4, 16384) for b in batches)
@@ -101,16 +121,20 @@ def test_zero_return_frames_are_stored_and_flagged(tmp_path, monkeypatch):
   def blind_on_frame_3(town, pose, sensor, rng, dynamic, return_labels):
     points, labels = scan(town, pose, sensor, rng=rng, dynamic=dynamic, return_labels=True)
     if abs(pose[0] - blind_on_frame_3.pose_x) < 1e-9:
-      return points[:0], type(labels)(*(getattr(labels, f)[:0] for f in labels.__dataclass_fields__))
+      return points[:0], type(labels)(
+        *(getattr(labels, f)[:0] for f in labels.__dataclass_fields__)
+      )
     return points, labels
 
-  spec = st.WorldSpec(train_sessions=1, frames_per_session=6, far_frames=2, unlabeled_frames=2,
-                      clutter=False)
+  spec = st.WorldSpec(
+    train_sessions=1, frames_per_session=6, far_frames=2, unlabeled_frames=2, clutter=False
+  )
   town = synthetic.make_town(synthetic.TownConfig(), seed=0)
   x_min, y_min, x_max, y_max = town.bounds
   near = (x_min, y_min, x_max - 0.3 * (x_max - x_min), y_max)
-  blind_on_frame_3.pose_x = synthetic.drive(town, 1000, 6, mount_height=synthetic.LIGHT.mount_height,
-                                            region=near)[3, 0]
+  blind_on_frame_3.pose_x = synthetic.drive(
+    town, 1000, 6, mount_height=synthetic.LIGHT.mount_height, region=near
+  )[3, 0]
   monkeypatch.setattr(synthetic, "scan", blind_on_frame_3)
   b = st.builder(micro("micro_blind", spec), tmp_path)
   b.download_and_prepare()
@@ -147,6 +171,9 @@ def test_registered_configs():
   assert {"tiny", "default"} <= set(st.CONFIGS)
   assert st.CONFIGS["default"].spec.sensor == "HDL64"
   default = st.CONFIGS["default"].spec
-  frames = (default.train_sessions * default.frames_per_session + default.far_sessions *
-            default.far_frames + default.unlabeled_sessions * default.unlabeled_frames)
+  frames = (
+    default.train_sessions * default.frames_per_session
+    + default.far_sessions * default.far_frames
+    + default.unlabeled_sessions * default.unlabeled_frames
+  )
   assert frames >= 5000  # "thousands of frames"

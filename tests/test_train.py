@@ -21,15 +21,25 @@ import pytest
 from train_runs import ROOT, command, config, metrics, process_env, steps_saved, train
 
 from slicetr_jax import model, tasks
-from slicetr_jax.training import (checkpoint, host_memory, interrupts, loop, mesh as mesh_lib,
-                                  monitor, optim, recipe, state as state_lib)
+from slicetr_jax.training import (
+  checkpoint,
+  host_memory,
+  interrupts,
+  loop,
+  mesh as mesh_lib,
+  monitor,
+  optim,
+  recipe,
+  state as state_lib,
+)
 
 CONFIGS_DIR = ROOT / "configs"
 
 
 def restore_params(workdir, task="pretext", num_pairs=3):
-  config_ = model.get_preset("tiny", head="pose" if task == "localize" else "classification",
-                             num_pairs=num_pairs)
+  config_ = model.get_preset(
+    "tiny", head="pose" if task == "localize" else "classification", num_pairs=num_pairs
+  )
   tx = optim.make_optimizer(recipe.base(task, "tiny").optimizer, steps_per_epoch=1)
   abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
   mngr = checkpoint.manager(workdir)
@@ -37,10 +47,12 @@ def restore_params(workdir, task="pretext", num_pairs=3):
   class Iterator:
     def set_state(self, s):
       pass
+
   return checkpoint.restore(mngr, abstract, shardings, Iterator())
 
 
 # --- configs ---------------------------------------------------------------------------------
+
 
 def resolve(argv):
   return recipe.resolve_argv(argv, CONFIGS_DIR, "train.py")
@@ -52,10 +64,14 @@ def test_config_names_resolve_to_recipe_files(name):
   assert resolve(["x", f"--config={name}"]) == ["x", f"--config={path}"]
   assert resolve([f"--config={name}:tiny"]) == [f"--config={path}:tiny"]
   assert resolve([f"--config={path}:tiny", "--config.batch_size=4"]) == [
-      f"--config={path}:tiny", "--config.batch_size=4"]
+    f"--config={path}:tiny",
+    "--config.batch_size=4",
+  ]
 
 
-@pytest.mark.parametrize("argv, message", [
+@pytest.mark.parametrize(
+  "argv, message",
+  [
     (["--config=pretxt"], "no recipe 'pretxt'"),
     (["--config=pretext:huge"], "unknown variant 'huge'"),
     (["--config=localize:huge"], "unknown variant 'huge'"),
@@ -64,20 +80,24 @@ def test_config_names_resolve_to_recipe_files(name):
     (["--config=pretext", "--config.optimizer.lr=1"], "optimizer has no field 'lr'"),
     (["--config=classify", "--config.pose_loss.init_s_t=1"], "has no field 'pose_loss'"),
     (["--config=pretext", "--config.model.fused_bn=false"], r"model is a value \('paper'\)"),
-])
+  ],
+)
 def test_bad_configs_fail_before_anything_is_built(argv, message):
   with pytest.raises(SystemExit, match=message):
     resolve(argv)
 
 
-@pytest.mark.parametrize("overrides, message", [
+@pytest.mark.parametrize(
+  "overrides, message",
+  [
     ({"batch_size": 0}, "batch_size=0 must be a positive multiple"),
     ({"batch_size": 4096}, "larger than the"),
     ({"slicing.points_per_slice": 32}, "must equal the 'tiny' preset's D=64"),
     ({"mesh.rules": (("batch", "rows"),)}, r"mesh.rules\[0\]: expected a pair"),
     ({"optimizer.learning_rate": -1.0}, "learning_rate: expected > 0"),
     ({"train_split": "train+val"}, "no split 'val'"),
-])
+  ],
+)
 def test_config_mistakes_are_one_clear_error(tfds_dir, tmp_path, overrides, message):
   with pytest.raises(loop.ConfigError, match=message):
     loop.build(config("pretext:tiny", tfds_dir, **overrides), tmp_path)
@@ -91,7 +111,10 @@ def test_a_workdir_that_is_a_file_is_refused(tfds_dir, tmp_path):
 
 def test_unknown_dataset_or_split_is_refused_with_the_known_ones(tfds_dir):
   from slicetr_jax.data import datasets
-  with pytest.raises(ValueError, match="unknown; expected one of .*synthetic_town/.*kitti_odometry/"):
+
+  with pytest.raises(
+    ValueError, match="unknown; expected one of .*synthetic_town/.*kitti_odometry/"
+  ):
     datasets.prepare("kitty/00", tfds_dir)
   with pytest.raises(ValueError, match="has no config 'huge'"):
     datasets.prepare("synthetic_town/huge", tfds_dir)
@@ -104,11 +127,22 @@ def test_every_task_is_one_object_and_no_entry_point_names_one():
   with pytest.raises(ValueError, match="unknown task 'segment'"):
     tasks.get("segment")
   import re
+
   pattern = re.compile(r"task ==|\[task\]")
-  files = [ROOT / "train.py", ROOT / "eval.py", *ROOT.glob("bench/*.py"),
-           *ROOT.glob("scripts/*.py"), *(ROOT / "slicetr_jax").rglob("*.py")]
-  hits = [f"{f.relative_to(ROOT)}:{i + 1}" for f in files if f.name != "tasks.py"
-          for i, line in enumerate(f.read_text().splitlines()) if pattern.search(line)]
+  files = [
+    ROOT / "train.py",
+    ROOT / "eval.py",
+    *ROOT.glob("bench/*.py"),
+    *ROOT.glob("scripts/*.py"),
+    *(ROOT / "slicetr_jax").rglob("*.py"),
+  ]
+  hits = [
+    f"{f.relative_to(ROOT)}:{i + 1}"
+    for f in files
+    if f.name != "tasks.py"
+    for i, line in enumerate(f.read_text().splitlines())
+    if pattern.search(line)
+  ]
   assert not hits, hits
 
 
@@ -126,20 +160,23 @@ def test_every_task_is_one_object_and_no_entry_point_names_one():
 # passes, which rounds alike on the Xeon but not on the EPYC (its step-1 loss there is 2e-5
 # off, and Adam's lr·sign(g) steps grow that); tests/test_model_options.py compares the two.
 QUICKSTART = {
-    "GenuineIntel avx512": {
-        5: (3.5527470111846924, 0.02500000037252903, 14442.6953125),
-        10: (3.3870697021484375, 0.0, 9645.990234375),
-        15: (3.7989208698272705, 0.02500000037252903, 7291.63134765625),
-        20: (3.6792235374450684, 0.05000000074505806, 5200.2392578125)},
-    "AuthenticAMD avx2": {  # 2026-12-17, AMD EPYC (KVM), 2 cores
-        5: (3.4997916221618652, 0.05000000074505806, 15176.5576171875),
-        10: (3.3614211082458496, 0.05000000074505806, 11708.298828125),
-        15: (3.9553139209747314, 0.0, 8685.0830078125),
-        20: (4.029295921325684, 0.07500000298023224, 6828.5908203125)}}
-QUICKSTART_EVAL = {"GenuineIntel avx512": {10: (4.916006565093994, 0.0),
-                                           20: (5.568742752075195, 0.0)},
-                   "AuthenticAMD avx2": {10: (4.910825252532959, 0.0),
-                                         20: (5.467757940292358, 0.0)}}
+  "GenuineIntel avx512": {
+    5: (3.5527470111846924, 0.02500000037252903, 14442.6953125),
+    10: (3.3870697021484375, 0.0, 9645.990234375),
+    15: (3.7989208698272705, 0.02500000037252903, 7291.63134765625),
+    20: (3.6792235374450684, 0.05000000074505806, 5200.2392578125),
+  },
+  "AuthenticAMD avx2": {  # 2026-12-17, AMD EPYC (KVM), 2 cores
+    5: (3.4997916221618652, 0.05000000074505806, 15176.5576171875),
+    10: (3.3614211082458496, 0.05000000074505806, 11708.298828125),
+    15: (3.9553139209747314, 0.0, 8685.0830078125),
+    20: (4.029295921325684, 0.07500000298023224, 6828.5908203125),
+  },
+}
+QUICKSTART_EVAL = {
+  "GenuineIntel avx512": {10: (4.916006565093994, 0.0), 20: (5.568742752075195, 0.0)},
+  "AuthenticAMD avx2": {10: (4.910825252532959, 0.0), 20: (5.467757940292358, 0.0)},
+}
 
 
 def cpu_kind() -> str:
@@ -158,8 +195,13 @@ def cpu_kind() -> str:
 # The quickstart's recipe as it stands, for the 20 steps above; checkpoints at 10 and 20 (which
 # the resume test needs; saving changes nothing in the run). Every pretext run of this file
 # uses these settings, so they share one compiled train step and eval step.
-QUICKSTART_RUN = {"num_steps": 20, "eval_every": 10, "eval_batches": 2, "checkpoint_every": 10,
-                  "fused_bn": False}
+QUICKSTART_RUN = {
+  "num_steps": 20,
+  "eval_every": 10,
+  "eval_batches": 2,
+  "checkpoint_every": 10,
+  "fused_bn": False,
+}
 
 
 def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(straight):
@@ -176,18 +218,29 @@ def test_the_quickstart_logs_the_losses_it_logged_before_the_redesign(straight):
   assert sorted(logged) == [5, 10, 15, 20]
   kind = cpu_kind()
   if kind not in QUICKSTART:
-    pytest.skip(f"no reference recorded on a {kind or 'unknown'} CPU: run commit 2fe6d1e's "
-                "train.py --config=pretext:tiny with these settings there to record one")
+    pytest.skip(
+      f"no reference recorded on a {kind or 'unknown'} CPU: run commit 2fe6d1e's "
+      "train.py --config=pretext:tiny with these settings there to record one"
+    )
   for step, (loss, accuracy, grad_norm) in QUICKSTART[kind].items():
     got = logged[step]
-    np.testing.assert_allclose([got["loss"], got["accuracy"], got["grad_norm"]],
-                               [loss, accuracy, grad_norm], rtol=1e-6, err_msg=f"step {step}")
+    np.testing.assert_allclose(
+      [got["loss"], got["accuracy"], got["grad_norm"]],
+      [loss, accuracy, grad_norm],
+      rtol=1e-6,
+      err_msg=f"step {step}",
+    )
   for step, (loss, accuracy) in QUICKSTART_EVAL[kind].items():
-    np.testing.assert_allclose([logged[step]["eval_loss"], logged[step]["eval_accuracy"]],
-                               [loss, accuracy], rtol=1e-6, err_msg=f"eval at step {step}")
+    np.testing.assert_allclose(
+      [logged[step]["eval_loss"], logged[step]["eval_accuracy"]],
+      [loss, accuracy],
+      rtol=1e-6,
+      err_msg=f"eval at step {step}",
+    )
 
 
 # --- pretext: logging, resume, divergence ------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def straight(tfds_dir, tmp_path_factory):
@@ -220,8 +273,9 @@ def test_the_checkpoint_keeps_the_resolved_config(straight):
   assert tuple(map(tuple, saved.mesh.rules)) == mesh_lib.DEFAULT_RULES
 
 
-def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, straight,
-                                                                       tmp_path, monkeypatch):
+def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
+  tfds_dir, straight, tmp_path, monkeypatch
+):
   """The straight run's workdir as it stood after step 10 (the step-20 checkpoint and the
   later metrics removed) is a 10-step run; restarting it to 20 must give the same state.
 
@@ -233,6 +287,7 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, 
   def save_and_see(mngr, state, *args, **kwargs):
     seen.append((int(jax.device_get(state.step)), metrics(tmp_path)[-1]["step"]))
     return save(mngr, state, *args, **kwargs)
+
   monkeypatch.setattr(checkpoint, "save", save_and_see)
   shutil.copytree(workdir, tmp_path, dirs_exist_ok=True)
   shutil.rmtree(tmp_path / "checkpoints" / "20")
@@ -243,11 +298,15 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(tfds_dir, 
   assert second["resumed_at"] == 10 and seen == [(20, 20)]
   a, b = restore_params(workdir), restore_params(tmp_path)
   assert int(a.step) == int(b.step) == 20
-  for x, y in zip(jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state, a.rng)),
-                  jax.tree_util.tree_leaves((b.params, b.batch_stats, b.opt_state, b.rng))):
+  for x, y in zip(
+    jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state, a.rng)),
+    jax.tree_util.tree_leaves((b.params, b.batch_stats, b.opt_state, b.rng)),
+  ):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  assert metrics(tmp_path)[-2:] == [dict(m, frames_per_s=n["frames_per_s"])
-                                    for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])]
+  assert metrics(tmp_path)[-2:] == [
+    dict(m, frames_per_s=n["frames_per_s"])
+    for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])
+  ]
 
 
 def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
@@ -263,8 +322,10 @@ def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
 
   def steps(tx=a.tx, mean=0.0, donate=True):
     meta = {"translation_mean": [0.0, 0.0, mean], "translation_std": [1.0, 1.0, 1.0]}
-    return loop.step_functions(tasks.get("localize"), pose, a.slice_config, tx, meta, c,
-                               shardings, a.batch_sharding, donate)[1]
+    return loop.step_functions(
+      tasks.get("localize"), pose, a.slice_config, tx, meta, c, shardings, a.batch_sharding, donate
+    )[1]
+
   assert steps() is steps()
   assert steps(mean=1.0) is not steps() and steps(donate=False) is not steps()
   assert steps(tx=optax.adam(1e-3)) is not steps()
@@ -283,8 +344,14 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, tm
   which compiles for it alone.)"""
   workdir = tmp_path / "run"
   with pytest.raises(interrupts.Diverged, match=r"non-finite.*at step 2\b") as e:
-    train("pretext:tiny", tfds_dir, workdir, num_steps=10, checkpoint_every=1,
-          **{"optimizer.learning_rate": 1e38})
+    train(
+      "pretext:tiny",
+      tfds_dir,
+      workdir,
+      num_steps=10,
+      checkpoint_every=1,
+      **{"optimizer.learning_rate": 1e38},
+    )
   assert "last good checkpoint is step 1" in str(e.value)
   assert steps_saved(workdir) == [1]
   restored = restore_params(workdir, num_pairs=1)
@@ -302,16 +369,25 @@ def _wait_for(predicate, proc, timeout=300):
     time.sleep(0.2)
 
 
-def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds_dir,
-                                                                            compilation_cache,
-                                                                            tmp_path):
+def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
+  tfds_dir, compilation_cache, tmp_path
+):
   # The recipe's own settings on one (transformer, MLP) pair (train_runs.SHALLOW): the first
   # process compiles its steps, the second loads them from the persistent cache.
-  flags = ["--config.num_steps=400", "--config.checkpoint_every=5", "--config.eval_every=1000",
-           "--config.num_pairs=1"]
+  flags = [
+    "--config.num_steps=400",
+    "--config.checkpoint_every=5",
+    "--config.eval_every=1000",
+    "--config.num_pairs=1",
+  ]
   env = process_env(compilation_cache)
-  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
-                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  proc = subprocess.Popen(
+    command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
+    env=env,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
   ckpts = tmp_path / "checkpoints"
   _wait_for(lambda: ckpts.is_dir() and any(s >= 10 for s in steps_saved(tmp_path)), proc)
   # train.py re-executed itself with glibc's huge-page tunable, in the same process (PID).
@@ -322,8 +398,13 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
 
-  proc = subprocess.Popen(command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
-                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  proc = subprocess.Popen(
+    command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
+    env=env,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
   _wait_for(lambda: any(m["step"] > complete[-1] + 5 for m in metrics(tmp_path)), proc)
   proc.send_signal(signal.SIGTERM)
   out, err = proc.communicate(timeout=300)
@@ -334,21 +415,35 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(tfds
   assert stopped_at > complete[-1] + 5 and stopped_at >= metrics(tmp_path)[-1]["step"]
 
 
-@pytest.mark.parametrize("flag, message", [
+@pytest.mark.parametrize(
+  "flag, message",
+  [
     ("--config.batch_size=abc", "batch_size"),  # refused by the flag parser
     ("--config.batch_size=0", "train.py: batch_size=0 must be a positive multiple"),
-])
+  ],
+)
 def test_usage_errors_of_train_py_are_one_line(tfds_dir, tmp_path, flag, message):
-  result = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config=pretext:tiny",
-                           f"--workdir={tmp_path}", f"--config.data_dir={tfds_dir}", flag],
-                          capture_output=True, text=True, timeout=120,
-                          env=process_env(tmp_path / "cache"))
+  result = subprocess.run(
+    [
+      sys.executable,
+      str(ROOT / "train.py"),
+      "--config=pretext:tiny",
+      f"--workdir={tmp_path}",
+      f"--config.data_dir={tfds_dir}",
+      flag,
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+    env=process_env(tmp_path / "cache"),
+  )
   assert result.returncode != 0
   assert "Traceback" not in result.stderr, result.stderr[-2000:]
   assert message in result.stderr, result.stderr[-2000:]
 
 
 # --- fine-tuning -----------------------------------------------------------------------------
+
 
 def test_init_from_loads_the_backbone_and_leaves_fresh_heads(straight):
   workdir, _ = straight
@@ -362,14 +457,15 @@ def test_init_from_loads_the_backbone_and_leaves_fresh_heads(straight):
   params, batch_stats, step = checkpoint.load_backbone(workdir, abstract, shardings)
   assert step == 20
   tuned = state_lib.with_backbone(fresh, params, batch_stats)
-  for got, want in zip(jax.tree_util.tree_leaves((tuned.params["backbone"],
-                                                  tuned.batch_stats["backbone"])),
-                       jax.tree_util.tree_leaves((pretext.params["backbone"],
-                                                  pretext.batch_stats["backbone"]))):
+  for got, want in zip(
+    jax.tree_util.tree_leaves((tuned.params["backbone"], tuned.batch_stats["backbone"])),
+    jax.tree_util.tree_leaves((pretext.params["backbone"], pretext.batch_stats["backbone"])),
+  ):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
   for name in ("localization_head", "pose_loss_weights"):
-    for got, want in zip(jax.tree_util.tree_leaves(tuned.params[name]),
-                         jax.tree_util.tree_leaves(fresh.params[name])):
+    for got, want in zip(
+      jax.tree_util.tree_leaves(tuned.params[name]), jax.tree_util.tree_leaves(fresh.params[name])
+    ):
       np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 

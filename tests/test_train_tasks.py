@@ -48,9 +48,22 @@ def test_localize_selects_a_real_dataset_by_name(tfds_dir, kitti_dir, tmp_path):
   # The shared fixture has 4 scans but all 4,541 poses: the strict default refuses it, before
   # anything compiles; under skip the same dataset name gives its 4 frames.
   with pytest.raises(loop.ConfigError, match="4537 of 4541 poses have no scan"):
-    loop.build(config("localize:tiny", tmp_path / "tfds", dataset="kitti_odometry/seq00",
-                      manual_dir=str(kitti_dir)), tmp_path / "strict")
+    loop.build(
+      config(
+        "localize:tiny",
+        tmp_path / "tfds",
+        dataset="kitti_odometry/seq00",
+        manual_dir=str(kitti_dir),
+      ),
+      tmp_path / "strict",
+    )
   builder = datasets.prepare("kitti_odometry/seq00", tmp_path / "tfds", kitti_dir, "skip")
-  batch = next(iter(pipeline.make_loader(datasets.open_split(builder, "train"),
-                                         pipeline.PipelineConfig(batch_size=4, max_points=2048))))
+  batch = next(
+    iter(
+      pipeline.make_loader(
+        datasets.open_split(builder, "train"),
+        pipeline.PipelineConfig(batch_size=4, max_points=2048),
+      )
+    )
+  )
   assert batch["points"].shape == (4, 2048, 4) and batch["pose"].shape == (4, 6)

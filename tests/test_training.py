@@ -149,9 +149,20 @@ def eight_devices(tfds_dir, tmp_path_factory):
   """The RESULT of SCRIPT, run once on 8 simulated CPU devices. The timeout is a backstop only:
   on a loaded 2-core machine the script took 708 s (231-333 s alone)."""
   env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
-  result = subprocess.run([sys.executable, "-c", SCRIPT, str(tfds_dir), str(ROOT / "tests"),
-                           str(tmp_path_factory.mktemp("eight_devices"))],
-                          capture_output=True, text=True, timeout=1800, env=env)
+  result = subprocess.run(
+    [
+      sys.executable,
+      "-c",
+      SCRIPT,
+      str(tfds_dir),
+      str(ROOT / "tests"),
+      str(tmp_path_factory.mktemp("eight_devices")),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=1800,
+    env=env,
+  )
   assert result.returncode == 0 and "RESULT " in result.stdout, result.stderr[-4000:]
   return json.loads(result.stdout.split("RESULT ", 1)[1])
 
@@ -168,8 +179,7 @@ def test_a_4x2_mesh_step_equals_the_1_device_step_and_restores_onto_another_mesh
   assert _part(eight_devices, "mesh_4x2") == "OK"
 
 
-def test_fsdp_rules_from_the_config_shard_the_parameters_and_give_the_1_device_step(
-    eight_devices):
+def test_fsdp_rules_from_the_config_shard_the_parameters_and_give_the_1_device_step(eight_devices):
   """8 simulated CPU devices: the recipe with the FSDP rule set (one --config.mesh.rules
   override), built as train.py builds it, splits the kernels and their Adam moments over
   'data' (the default rules replicate them over 'data'), and its

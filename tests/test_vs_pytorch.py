@@ -59,12 +59,19 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   finally:
     torch.set_num_threads(threads)
   out = capsys.readouterr().out
-  assert ("| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | "
-          "GFLOP/step | MFU jax / torch | floor ms | ratio bound |") in out
+  assert (
+    "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | "
+    "GFLOP/step | MFU jax / torch | floor ms | ratio bound |"
+  ) in out
   row = next(line for line in out.splitlines() if line.startswith("| tiny |"))
   cells = [c.strip() for c in row.strip("| \n").split("|")]
   assert cells[1] == f"{model_lib.param_count(model_lib.get_preset('tiny')):,}"
-  ratio, gflop, floor, bound = float(cells[4][:-1]), float(cells[5]), float(cells[7]), float(cells[8][:-1])
+  ratio, gflop, floor, bound = (
+    float(cells[4][:-1]),
+    float(cells[5]),
+    float(cells[7]),
+    float(cells[8][:-1]),
+  )
   # The floor is XLA's count at the peak: tiny's train step is ~5 GFLOP at batch 8
   # (docs/performance.md), and no step runs faster than its floor.
   assert 3 < gflop < 8, row

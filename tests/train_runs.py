@@ -11,8 +11,16 @@ from slicetr_jax.training import loop, recipe
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # sort=xla: a step without host callbacks, so the compilation cache can keep it.
-FAST = {"slicing.sort": "xla", "max_points": 2048, "batch_size": 16, "eval_batch_size": 16,
-        "eval_batches": 1, "log_every": 5, "eval_every": 10, "checkpoint_every": 10}
+FAST = {
+  "slicing.sort": "xla",
+  "max_points": 2048,
+  "batch_size": 16,
+  "eval_batch_size": 16,
+  "eval_batches": 1,
+  "log_every": 5,
+  "eval_every": 10,
+  "checkpoint_every": 10,
+}
 # FAST on a Slice Transformer of one (transformer, MLP) pair instead of three: every block of
 # the network, in a program that traces and compiles in about half the time. The tests of the
 # loop's mechanics run it; the quickstart's tests and the learning test keep the recipe's 3.
@@ -40,13 +48,24 @@ def train(name: str, data_dir, workdir, settings=SHALLOW, **overrides) -> dict:
 
 def command(data_dir, name, workdir, *flags, settings=SHALLOW):
   fast = [f"--config.{k}={v}" for k, v in settings.items()]
-  return [sys.executable, str(ROOT / "train.py"), f"--config={name}", f"--workdir={workdir}",
-          f"--config.data_dir={data_dir}", *fast, *flags]
+  return [
+    sys.executable,
+    str(ROOT / "train.py"),
+    f"--config={name}",
+    f"--workdir={workdir}",
+    f"--config.data_dir={data_dir}",
+    *fast,
+    *flags,
+  ]
 
 
 def process_env(cache_dir):
-  return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+  return dict(
+    os.environ,
+    PYTHONPATH=str(ROOT),
+    JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
+  )
 
 
 def metrics(workdir):
@@ -55,5 +74,6 @@ def metrics(workdir):
 
 
 def steps_saved(workdir):
-  return sorted(int(p.name) for p in (pathlib.Path(workdir) / "checkpoints").iterdir()
-                if p.name.isdigit())
+  return sorted(
+    int(p.name) for p in (pathlib.Path(workdir) / "checkpoints").iterdir() if p.name.isdigit()
+  )

@@ -43,9 +43,13 @@ def check_data_dir(data_dir: str | os.PathLike) -> pathlib.Path:
   return path
 
 
-def make(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig],
-         config: str | tfds.core.BuilderConfig, data_dir: str | os.PathLike | None,
-         **kwargs) -> B:
+def make(
+  cls: type[B],
+  configs: Mapping[str, tfds.core.BuilderConfig],
+  config: str | tfds.core.BuilderConfig,
+  data_dir: str | os.PathLike | None,
+  **kwargs,
+) -> B:
   """``cls`` for a config name of ``configs`` (or a custom config), writing array_record.
   ``kwargs`` go to the builder (the real-data builders take ``bad_input``)."""
   if isinstance(config, str) and config not in configs:
@@ -61,14 +65,17 @@ def prepare_manual(builder: B, manual_dir: str | os.PathLike | None) -> B:
   if manual_dir is None:
     if builder.is_prepared():
       return builder
-    raise FileNotFoundError(f"{builder.name}: no manual_dir given; download the data as "
-                            f"{type(builder).__module__}'s docstring says and pass its folder "
-                            "(--config.manual_dir=...)")
+    raise FileNotFoundError(
+      f"{builder.name}: no manual_dir given; download the data as "
+      f"{type(builder).__module__}'s docstring says and pass its folder "
+      "(--config.manual_dir=...)"
+    )
   path = pathlib.Path(manual_dir).expanduser()
   if not path.is_dir():
     raise FileNotFoundError(f"{builder.name}: manual_dir {path} is not a directory")
   builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(manual_dir=str(path.resolve())))
+    download_config=tfds.download.DownloadConfig(manual_dir=str(path.resolve()))
+  )
   return builder
 
 
@@ -83,7 +90,8 @@ def localization_features() -> tfds.features.FeaturesDict:
   """The features of every localization dataset: ``points`` (N, 4) float32 x, y, z, intensity
   in the sensor frame; ``pose`` (6,) [x, y, z, roll, pitch, yaw] and ``pose_matrix`` (4, 4)
   sensor-to-world; ``sequence_id``, ``frame_id``; ``num_points`` and ``empty``."""
-  return tfds.features.FeaturesDict({
+  return tfds.features.FeaturesDict(
+    {
       "points": tfds.features.Tensor(shape=(None, 4), dtype=np.float32),
       "pose": tfds.features.Tensor(shape=(6,), dtype=np.float32),
       "pose_matrix": tfds.features.Tensor(shape=(4, 4), dtype=np.float32),
@@ -91,36 +99,50 @@ def localization_features() -> tfds.features.FeaturesDict:
       "frame_id": np.int32,
       "num_points": np.int32,
       "empty": np.bool_,
-  })
+    }
+  )
 
 
 def object_features(class_names: Sequence[str]) -> tfds.features.FeaturesDict:
   """The features of every object-classification dataset: ``points`` (N, 4) float32 x, y, z,
   intensity; ``label``, a ClassLabel of ``class_names`` in label order; ``object_id``;
   ``num_points``."""
-  return tfds.features.FeaturesDict({
+  return tfds.features.FeaturesDict(
+    {
       "points": tfds.features.Tensor(shape=(None, 4), dtype=np.float32),
       "label": tfds.features.ClassLabel(names=list(class_names)),
       "object_id": np.int32,
       "num_points": np.int32,
-  })
+    }
+  )
 
 
-def localization_info(builder: tfds.core.DatasetBuilder, description: str,
-                      **kwargs) -> tfds.core.DatasetInfo:
+def localization_info(
+  builder: tfds.core.DatasetBuilder, description: str, **kwargs
+) -> tfds.core.DatasetInfo:
   """The DatasetInfo of a localization dataset: :func:`localization_features`, no supervised
   keys; ``kwargs`` (homepage, citation, metadata) go to DatasetInfo."""
-  return tfds.core.DatasetInfo(builder=builder, description=description,
-                               features=localization_features(), supervised_keys=None, **kwargs)
+  return tfds.core.DatasetInfo(
+    builder=builder,
+    description=description,
+    features=localization_features(),
+    supervised_keys=None,
+    **kwargs,
+  )
 
 
-def object_info(builder: tfds.core.DatasetBuilder, description: str, class_names: Sequence[str],
-                **kwargs) -> tfds.core.DatasetInfo:
+def object_info(
+  builder: tfds.core.DatasetBuilder, description: str, class_names: Sequence[str], **kwargs
+) -> tfds.core.DatasetInfo:
   """The DatasetInfo of an object-classification dataset: :func:`object_features`, supervised
   keys ("points", "label"); ``kwargs`` (homepage, citation) go to DatasetInfo."""
-  return tfds.core.DatasetInfo(builder=builder, description=description,
-                               features=object_features(class_names),
-                               supervised_keys=("points", "label"), **kwargs)
+  return tfds.core.DatasetInfo(
+    builder=builder,
+    description=description,
+    features=object_features(class_names),
+    supervised_keys=("points", "label"),
+    **kwargs,
+  )
 
 
 class ManualDataMixin:
@@ -148,12 +170,18 @@ class ManualDataMixin:
       where = getattr(dl_manager, "_manual_dir", None)  # the folder TFDS found empty
       if where is None:
         raise
-      raise FileNotFoundError(f"{self.name}: missing {pathlib.Path(where) / expected} (manual_dir "
-                              f"{where} does not exist or is empty)") from None
+      raise FileNotFoundError(
+        f"{self.name}: missing {pathlib.Path(where) / expected} (manual_dir "
+        f"{where} does not exist or is empty)"
+      ) from None
 
-  def tallied(self, splits: Mapping[str, Iterable[tuple[str, dict]]],
-              checker: bad_input_lib.InputChecker, sources: Mapping[str, str] | None = None,
-              extra: Mapping | None = None) -> dict[str, Iterator[tuple[str, dict]]]:
+  def tallied(
+    self,
+    splits: Mapping[str, Iterable[tuple[str, dict]]],
+    checker: bad_input_lib.InputChecker,
+    sources: Mapping[str, str] | None = None,
+    extra: Mapping | None = None,
+  ) -> dict[str, Iterator[tuple[str, dict]]]:
     """The generators of ``splits`` (split -> its (key, example) pairs), counted.
 
     A split that ends with no examples raises ValueError with the tally (TFDS would only say
@@ -162,31 +190,44 @@ class ManualDataMixin:
     ``extra``: TFDS writes splits one after another, so the last write covers them all.
     """
     sizes: dict[str, int] = {}
-    return {split: self._generate_examples(split, examples, checker, sizes, sources, extra)
-            for split, examples in splits.items()}
+    return {
+      split: self._generate_examples(split, examples, checker, sizes, sources, extra)
+      for split, examples in splits.items()
+    }
 
-  def _generate_examples(self, split: str, examples: Iterable[tuple[str, dict]],
-                         checker: bad_input_lib.InputChecker, sizes: dict[str, int],
-                         sources: Mapping[str, str] | None = None, extra: Mapping | None = None
-                         ) -> Iterator[tuple[str, dict]]:
+  def _generate_examples(
+    self,
+    split: str,
+    examples: Iterable[tuple[str, dict]],
+    checker: bad_input_lib.InputChecker,
+    sizes: dict[str, int],
+    sources: Mapping[str, str] | None = None,
+    extra: Mapping | None = None,
+  ) -> Iterator[tuple[str, dict]]:
     """Yields one split's (key, example) pairs, counting them; see :meth:`tallied`."""
     count = 0
     for example in examples:
       count += 1
       yield example
     if not count:
-      raise ValueError(f"{self.name}: the {split} split has no examples"
-                       + (f" (read from {sources[split]})" if sources else "")
-                       + f"; {checker.summary()}")
+      raise ValueError(
+        f"{self.name}: the {split} split has no examples"
+        + (f" (read from {sources[split]})" if sources else "")
+        + f"; {checker.summary()}"
+      )
     sizes[split] = count
     # The in-progress data_dir, renamed with the records on success.
-    checker.write(self.data_dir, extra={"config": self.builder_config.name,
-                                        "split_sizes": dict(sizes), **(extra or {})})
+    checker.write(
+      self.data_dir,
+      extra={"config": self.builder_config.name, "split_sizes": dict(sizes), **(extra or {})},
+    )
 
 
 def _print_splits(b: tfds.core.DatasetBuilder, config: str) -> None:
-  print(f"{b.name}/{config} is in {b.data_dir}: "
-        + ", ".join(f"{k} {v.num_examples}" for k, v in b.info.splits.items()))
+  print(
+    f"{b.name}/{config} is in {b.data_dir}: "
+    + ", ".join(f"{k} {v.num_examples}" for k, v in b.info.splits.items())
+  )
 
 
 def main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig], argv: list[str]) -> int:
@@ -201,28 +242,36 @@ def main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig], argv: lis
   return 0
 
 
-def manual_main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig],
-                argv: list[str]) -> int:
+def manual_main(
+  cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig], argv: list[str]
+) -> int:
   """``python -m slicetr_jax.data.real.<name> --manual_dir=DIR [--config] [--data_dir]
   [--bad_input]`` for a real-data ``cls``: generates one config from the user's download and
   prints where it went, the split sizes and the bad-input tally. A missing file, or bad input
   under 'strict', prints one line naming it and returns 1."""
   parser = argparse.ArgumentParser(
-      prog=f"python -m slicetr_jax.data.real.{cls.name}",  # the module is named after the dataset
-      description=f"Generate {cls.name} as array_record files from the downloaded data.",
-      epilog=cls.MANUAL_DOWNLOAD_INSTRUCTIONS,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--manual_dir", required=True,
-                      help="the folder holding the downloaded data, laid out as below")
+    prog=f"python -m slicetr_jax.data.real.{cls.name}",  # the module is named after the dataset
+    description=f"Generate {cls.name} as array_record files from the downloaded data.",
+    epilog=cls.MANUAL_DOWNLOAD_INSTRUCTIONS,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
+  parser.add_argument(
+    "--manual_dir", required=True, help="the folder holding the downloaded data, laid out as below"
+  )
   parser.add_argument("--config", default=cls.DEFAULT_CONFIG_NAME, choices=sorted(configs))
   parser.add_argument("--data_dir", default=None, help="TFDS data_dir (default: TFDS's own)")
-  parser.add_argument("--bad_input", default="strict", choices=bad_input_lib.POLICIES,
-                      help="'strict' stops at the first bad file; 'skip' leaves it out and "
-                           "counts it in bad_input.json")
+  parser.add_argument(
+    "--bad_input",
+    default="strict",
+    choices=bad_input_lib.POLICIES,
+    help="'strict' stops at the first bad file; 'skip' leaves it out and "
+    "counts it in bad_input.json",
+  )
   args = parser.parse_args(argv)
   try:
-    b = prepare_manual(make(cls, configs, args.config, args.data_dir, bad_input=args.bad_input),
-                       args.manual_dir)
+    b = prepare_manual(
+      make(cls, configs, args.config, args.data_dir, bad_input=args.bad_input), args.manual_dir
+    )
   except (bad_input_lib.BadInputError, FileNotFoundError) as e:
     # The message names the file; a traceback through TFDS would only bury it.
     print(f"error: {e}", file=sys.stderr)
@@ -231,8 +280,10 @@ def manual_main(cls: type[B], configs: Mapping[str, tfds.core.BuilderConfig],
   # A prepared dataset is not built again: say which policy the existing one was built with.
   tally = bad_input_lib.read(b.data_dir)
   counts = tally.get("counts", {})
-  print(f"bad input (policy {tally.get('policy', '?')!r}): "
-        + (", ".join(f"{n} {kind}" for kind, n in sorted(counts.items())) or "none"))
+  print(
+    f"bad input (policy {tally.get('policy', '?')!r}): "
+    + (", ".join(f"{n} {kind}" for kind, n in sorted(counts.items())) or "none")
+  )
   for kind, places in sorted(tally.get("examples", {}).items()):
     for place in places:
       print(f"  {kind}: {place}")

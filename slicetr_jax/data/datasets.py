@@ -20,28 +20,36 @@ import tensorflow_datasets as tfds
 
 # Importing a builder's module registers it with TFDS (by class name): every one is imported here.
 from slicetr_jax.data import builders
-from slicetr_jax.data.real import (apollo_southbay, kitti_odometry, modelnet40, perth_wa,
-                                   scanobjectnn)
+from slicetr_jax.data.real import (
+  apollo_southbay,
+  kitti_odometry,
+  modelnet40,
+  perth_wa,
+  scanobjectnn,
+)
 from slicetr_jax.data.synthetic import synthetic_objects, synthetic_town
 
 # name -> (config names, builder(config, data_dir)).
 BUILT_IN: dict[str, tuple[tuple[str, ...], Callable[..., Any]]] = {
-    "synthetic_town": (tuple(synthetic_town.CONFIGS), synthetic_town.builder),
-    "synthetic_objects": (tuple(synthetic_objects.CONFIGS), synthetic_objects.builder),
+  "synthetic_town": (tuple(synthetic_town.CONFIGS), synthetic_town.builder),
+  "synthetic_objects": (tuple(synthetic_objects.CONFIGS), synthetic_objects.builder),
 }
 # Read from a user's download (manual_dir); builder(config, data_dir, bad_input).
 REAL: dict[str, tuple[tuple[str, ...], Callable[..., Any]]] = {
-    "kitti_odometry": (tuple(kitti_odometry.CONFIGS), kitti_odometry.builder),
-    "apollo_southbay": (tuple(apollo_southbay.CONFIGS), apollo_southbay.builder),
-    "perth_wa": (tuple(perth_wa.CONFIGS), perth_wa.builder),
-    "modelnet40": (tuple(modelnet40.CONFIGS), modelnet40.builder),
-    "scanobjectnn": (tuple(scanobjectnn.CONFIGS), scanobjectnn.builder),
+  "kitti_odometry": (tuple(kitti_odometry.CONFIGS), kitti_odometry.builder),
+  "apollo_southbay": (tuple(apollo_southbay.CONFIGS), apollo_southbay.builder),
+  "perth_wa": (tuple(perth_wa.CONFIGS), perth_wa.builder),
+  "modelnet40": (tuple(modelnet40.CONFIGS), modelnet40.builder),
+  "scanobjectnn": (tuple(scanobjectnn.CONFIGS), scanobjectnn.builder),
 }
 
 
-def prepare(name: str, data_dir: str | os.PathLike | None = None,
-            manual_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> tfds.core.DatasetBuilder:
+def prepare(
+  name: str,
+  data_dir: str | os.PathLike | None = None,
+  manual_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> tfds.core.DatasetBuilder:
   """The prepared builder of ``name`` (``builder/config``, or ``builder`` for its first config).
 
   A built-in dataset is generated if it is not yet; a real one from ``manual_dir`` under the
@@ -54,13 +62,17 @@ def prepare(name: str, data_dir: str | os.PathLike | None = None,
   builder_name, _, config = name.partition("/")
   known = {**BUILT_IN, **REAL}
   if builder_name not in known:
-    raise ValueError(f"dataset {name!r}: unknown; expected one of "
-                     + ", ".join(f"{b}/{{{','.join(c)}}}" for b, (c, _) in known.items()))
+    raise ValueError(
+      f"dataset {name!r}: unknown; expected one of "
+      + ", ".join(f"{b}/{{{','.join(c)}}}" for b, (c, _) in known.items())
+    )
   configs, make = known[builder_name]
   config = config or configs[0]  # a bare name: the builder's first (default) config
   if config not in configs:
-    raise ValueError(f"dataset {name!r}: {builder_name} has no config {config!r}; expected one "
-                     f"of {', '.join(configs)}")
+    raise ValueError(
+      f"dataset {name!r}: {builder_name} has no config {config!r}; expected one "
+      f"of {', '.join(configs)}"
+    )
   if builder_name in BUILT_IN:
     builder = make(config, data_dir)
     builder.download_and_prepare()  # a no-op once generated
@@ -87,6 +99,8 @@ def open_split(builder: tfds.core.DatasetBuilder, split: str) -> Any:
   for part in split.split("+"):
     base = part.split("[", 1)[0]
     if base not in known:
-      raise ValueError(f"dataset {builder.name}/{builder.builder_config.name} has no split "
-                       f"{base!r}; its splits: {', '.join(sorted(known))}")
+      raise ValueError(
+        f"dataset {builder.name}/{builder.builder_config.name} has no split "
+        f"{base!r}; its splits: {', '.join(sorted(known))}"
+      )
   return builder.as_data_source(split=split)

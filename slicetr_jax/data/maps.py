@@ -77,8 +77,12 @@ class MapBuilder:
     return voxel_downsample(np.concatenate(self._chunks), self.voxel_size)
 
 
-def build_map(frames: Iterable[np.ndarray], poses: Iterable[np.ndarray], voxel_size: float,
-              chunk_frames: int = 64) -> np.ndarray:
+def build_map(
+  frames: Iterable[np.ndarray],
+  poses: Iterable[np.ndarray],
+  voxel_size: float,
+  chunk_frames: int = 64,
+) -> np.ndarray:
   """Registers frames into the world and voxel down-samples the union.
 
   Args:

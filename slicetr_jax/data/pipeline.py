@@ -68,8 +68,9 @@ class PipelineConfig:
       raise ValueError(f"PipelineConfig.num_epochs: expected None or > 0, got {self.num_epochs!r}")
     index, count = self.shard
     if not 0 <= index < count:
-      raise ValueError(f"PipelineConfig.shard_index: expected 0 <= index < shard_count = {count}, "
-                       f"got {index}")
+      raise ValueError(
+        f"PipelineConfig.shard_index: expected 0 <= index < shard_count = {count}, got {index}"
+      )
 
   @property
   def shard(self) -> tuple[int, int]:
@@ -78,8 +79,9 @@ class PipelineConfig:
     return index, count
 
 
-def pad_or_subsample(points: np.ndarray, max_points: int,
-                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+def pad_or_subsample(
+  points: np.ndarray, max_points: int, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
   """Fits a frame to exactly ``max_points`` rows.
 
   Args:
@@ -120,8 +122,9 @@ class _FitFrame(grain.transforms.RandomMap):
     return element
 
 
-def make_loader(source: RandomAccessSource, config: PipelineConfig,
-                operations: Sequence[Any] = ()) -> grain.DataLoader:
+def make_loader(
+  source: RandomAccessSource, config: PipelineConfig, operations: Sequence[Any] = ()
+) -> grain.DataLoader:
   """A Grain DataLoader yielding dicts of numpy arrays with a leading batch axis.
 
   Args:
@@ -133,10 +136,17 @@ def make_loader(source: RandomAccessSource, config: PipelineConfig,
     raise ValueError("make_loader: the source has no records")
   index, count = config.shard
   sampler = grain.samplers.IndexSampler(
-      num_records=len(source),
-      shard_options=grain.sharding.ShardOptions(index, count, drop_remainder=config.drop_remainder),
-      shuffle=config.shuffle, num_epochs=config.num_epochs, seed=config.seed)
-  ops = [_FitFrame(config.max_points), *operations,
-         grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder)]
-  return grain.DataLoader(data_source=source, sampler=sampler, operations=ops,
-                          worker_count=config.worker_count)
+    num_records=len(source),
+    shard_options=grain.sharding.ShardOptions(index, count, drop_remainder=config.drop_remainder),
+    shuffle=config.shuffle,
+    num_epochs=config.num_epochs,
+    seed=config.seed,
+  )
+  ops = [
+    _FitFrame(config.max_points),
+    *operations,
+    grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder),
+  ]
+  return grain.DataLoader(
+    data_source=source, sampler=sampler, operations=ops, worker_count=config.worker_count
+  )

@@ -56,8 +56,7 @@ class InferenceConfig:
     return self.step_args.get("stats")
 
 
-def saved_config(workdir: str | pathlib.Path, step: int | None = None
-                 ) -> ml_collections.ConfigDict:
+def saved_config(workdir: str | pathlib.Path, step: int | None = None) -> ml_collections.ConfigDict:
   """The resolved config a train.py run saved with its checkpoint (default: the latest).
 
   Raises:
@@ -68,16 +67,22 @@ def saved_config(workdir: str | pathlib.Path, step: int | None = None
   return _config_in(checkpoint.read_meta(mngr, step), workdir, step)
 
 
-def _config_in(meta: Mapping[str, Any], workdir: str | pathlib.Path, step: int
-               ) -> ml_collections.ConfigDict:
+def _config_in(
+  meta: Mapping[str, Any], workdir: str | pathlib.Path, step: int
+) -> ml_collections.ConfigDict:
   if "config" not in meta:
-    raise ValueError(f"{workdir}: the checkpoint at step {step} holds no config (written before "
-                     "configs were saved); pass the recipe it was trained with (--config)")
+    raise ValueError(
+      f"{workdir}: the checkpoint at step {step} holds no config (written before "
+      "configs were saved); pass the recipe it was trained with (--config)"
+    )
   return recipe.from_json(meta["config"])
 
 
-def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict | None = None,
-         step: int | None = None) -> tuple[dict[str, Any], InferenceConfig]:
+def load(
+  workdir: str | pathlib.Path,
+  config: ml_collections.ConfigDict | None = None,
+  step: int | None = None,
+) -> tuple[dict[str, Any], InferenceConfig]:
   """Restores the variables of a train.py run for inference (not its optimizer state).
 
   Args:
@@ -97,9 +102,11 @@ def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict | None =
   if config is None:
     config = _config_in(meta, workdir, step)
   if (meta.get("task"), meta.get("model")) != (config.task, config.model):
-    raise ValueError(f"{workdir} holds a {meta.get('task')} run of model {meta.get('model')!r}, "
-                     f"but the config is {config.task} of {config.model!r}; pass the recipe it "
-                     "was trained with")
+    raise ValueError(
+      f"{workdir} holds a {meta.get('task')} run of model {meta.get('model')!r}, "
+      f"but the config is {config.task} of {config.model!r}; pass the recipe it "
+      "was trained with"
+    )
   task = tasks.get(config.task)
   try:
     meta = task.complete_meta(meta, lambda: checkpoint.saved_shapes(workdir, step))
@@ -107,11 +114,17 @@ def load(workdir: str | pathlib.Path, config: ml_collections.ConfigDict | None =
     step_args = task.step_args(meta)
   except ValueError as e:
     raise ValueError(f"{workdir}: {e}") from None
-  variables, step = checkpoint.load_variables(workdir, model_lib.abstract_variables(model_config),
-                                              step=step)
+  variables, step = checkpoint.load_variables(
+    workdir, model_lib.abstract_variables(model_config), step=step
+  )
   return variables, InferenceConfig(
-      task=task.name, model_config=model_config, slice_config=SliceConfig(**config.slicing),
-      max_points=config.max_points, step_args=step_args, step=step)
+    task=task.name,
+    model_config=model_config,
+    slice_config=SliceConfig(**config.slicing),
+    max_points=config.max_points,
+    step_args=step_args,
+    step=step,
+  )
 
 
 def fit_frames(frames: Sequence[Any] | np.ndarray, max_points: int) -> dict[str, np.ndarray]:
@@ -144,12 +157,14 @@ def fit_frames(frames: Sequence[Any] | np.ndarray, max_points: int) -> dict[str,
 
 @functools.partial(jax.jit, static_argnames=("task", "model_config", "slice_config"))
 def _predict(variables, batch, step_args, *, task, model_config, slice_config):
-  return tasks.get(task).predict(variables, batch, model_config=model_config,
-                                 slice_config=slice_config, **step_args)
+  return tasks.get(task).predict(
+    variables, batch, model_config=model_config, slice_config=slice_config, **step_args
+  )
 
 
-def predict_batch(variables: Variables, config: InferenceConfig,
-                  batch: Mapping[str, np.ndarray]) -> np.ndarray:
+def predict_batch(
+  variables: Variables, config: InferenceConfig, batch: Mapping[str, np.ndarray]
+) -> np.ndarray:
   """The task's prediction for a padded batch (``points`` (B, Nmax, 4), ``valid`` (B, Nmax)):
   ``slicetr_jax.tasks.Task.predict``, compiled once per task, network and batch shape.
 
@@ -158,12 +173,21 @@ def predict_batch(variables: Variables, config: InferenceConfig,
     row ``l`` for the frames shuffled by permutation ``l``; classify: (B, C) logits.
   """
   batch = {"points": batch["points"], "valid": batch["valid"]}
-  return np.asarray(_predict(variables, batch, dict(config.step_args), task=config.task,
-                             model_config=config.model_config, slice_config=config.slice_config))
+  return np.asarray(
+    _predict(
+      variables,
+      batch,
+      dict(config.step_args),
+      task=config.task,
+      model_config=config.model_config,
+      slice_config=config.slice_config,
+    )
+  )
 
 
-def fit_batch(frames: Sequence[Any], batch_size: int, max_points: int
-              ) -> tuple[dict[str, np.ndarray], int]:
+def fit_batch(
+  frames: Sequence[Any], batch_size: int, max_points: int
+) -> tuple[dict[str, np.ndarray], int]:
   """(padded batch of exactly ``batch_size`` frames, number of real frames). A short batch is
   filled up by repeating its last frame, so every batch has one shape and compiles once."""
   chunk = list(frames)
@@ -173,15 +197,17 @@ def fit_batch(frames: Sequence[Any], batch_size: int, max_points: int
   return fit_frames(chunk + [chunk[-1]] * (batch_size - real), max_points), real
 
 
-def batches(frames: Sequence[Any], batch_size: int, max_points: int
-            ) -> Iterator[tuple[dict[str, np.ndarray], int]]:
+def batches(
+  frames: Sequence[Any], batch_size: int, max_points: int
+) -> Iterator[tuple[dict[str, np.ndarray], int]]:
   """:func:`fit_batch` over consecutive chunks of ``batch_size`` frames."""
   for start in range(0, len(frames), batch_size):
-    yield fit_batch(frames[start:start + batch_size], batch_size, max_points)
+    yield fit_batch(frames[start : start + batch_size], batch_size, max_points)
 
 
-def predict_poses(variables: Variables, config: InferenceConfig, frames: Sequence[Any],
-                  batch_size: int = 8) -> np.ndarray:
+def predict_poses(
+  variables: Variables, config: InferenceConfig, frames: Sequence[Any], batch_size: int = 8
+) -> np.ndarray:
   """Localizes frames against the map the checkpoint was trained on.
 
   Args:
@@ -196,14 +222,22 @@ def predict_poses(variables: Variables, config: InferenceConfig, frames: Sequenc
   """
   if not tasks.get(config.task).predicts_poses:
     raise ValueError(f"predict_poses needs a localization model, got task {config.task!r}")
-  out = [predict_batch(variables, config, batch)[:real]
-         for batch, real in batches(frames, batch_size, config.max_points)]
+  out = [
+    predict_batch(variables, config, batch)[:real]
+    for batch, real in batches(frames, batch_size, config.max_points)
+  ]
   return np.concatenate(out).astype(np.float32)
 
 
-def localize(variables: Variables, config: InferenceConfig, frames: Sequence[Any],
-             vmap: Any, registration: Any = None, batch_size: int = 8,
-             show_progress: bool = False) -> dict[str, np.ndarray]:
+def localize(
+  variables: Variables,
+  config: InferenceConfig,
+  frames: Sequence[Any],
+  vmap: Any,
+  registration: Any = None,
+  batch_size: int = 8,
+  show_progress: bool = False,
+) -> dict[str, np.ndarray]:
   """Both stages: :func:`predict_poses`, then each pose registered against the map.
 
   Args:
@@ -218,10 +252,16 @@ def localize(variables: Variables, config: InferenceConfig, frames: Sequence[Any
     ``rmse``, ``iterations``, ``condition`` per frame.
   """
   from slicetr_jax.registration import refine  # the second stage, only when asked for
+
   regressed = predict_poses(variables, config, frames, batch_size)
   settings = registration or refine.registration_config(None)
-  out = refine.refine_frames(vmap, list(frames), regressed, settings, batch_size=batch_size,
-                             show_progress=show_progress)
+  out = refine.refine_frames(
+    vmap, list(frames), regressed, settings, batch_size=batch_size, show_progress=show_progress
+  )
   pose = np.where(out["converged"][:, None], out["pose"], regressed).astype(np.float32)
-  return {"regressed": regressed, "pose": pose, "registered": out["pose"],
-          **{k: out[k] for k in refine.OUTPUTS}}
+  return {
+    "regressed": regressed,
+    "pose": pose,
+    "registered": out["pose"],
+    **{k: out[k] for k in refine.OUTPUTS},
+  }

@@ -36,12 +36,15 @@ THRESHOLDS = ((0.1, 0.5), (1.0, 2.0), (5.0, 5.0))
 def _poses(name: str, value: Any) -> np.ndarray:
   array = np.asarray(value, np.float64)
   if array.ndim != 2 or array.shape[1] != 6:
-    raise ValueError(f"{name} must have shape (N, 6) [x, y, z, roll, pitch, yaw], "
-                     f"got {array.shape}")
+    raise ValueError(
+      f"{name} must have shape (N, 6) [x, y, z, roll, pitch, yaw], got {array.shape}"
+    )
   if not np.all(np.isfinite(array)):
     rows = np.flatnonzero(~np.all(np.isfinite(array), axis=1))
-    raise ValueError(f"{name} holds non-finite values in rows {rows[:10].tolist()}"
-                     + (" ..." if len(rows) > 10 else ""))
+    raise ValueError(
+      f"{name} holds non-finite values in rows {rows[:10].tolist()}"
+      + (" ..." if len(rows) > 10 else "")
+    )
   return array
 
 
@@ -93,9 +96,12 @@ def pose_errors(pred: Any, true: Any, geodesic: bool = True) -> PoseErrors:
   if pred.shape != true.shape:
     raise ValueError(f"pred {pred.shape} and true {true.shape} must have the same shape")
   dt = pred[:, :3] - true[:, :3]
-  return PoseErrors(translation=dt, rotation=geometry.wrap_angle(pred[:, 3:] - true[:, 3:]),
-                    translation_norm=xp.linalg.norm(dt, axis=1),
-                    rotation_angle=rotation_angle(pred[:, 3:], true[:, 3:]) if geodesic else None)
+  return PoseErrors(
+    translation=dt,
+    rotation=geometry.wrap_angle(pred[:, 3:] - true[:, 3:]),
+    translation_norm=xp.linalg.norm(dt, axis=1),
+    rotation_angle=rotation_angle(pred[:, 3:], true[:, 3:]) if geodesic else None,
+  )
 
 
 def localization_metrics(pred: Any, true: Any) -> dict[str, float]:
@@ -119,41 +125,47 @@ def localization_metrics(pred: Any, true: Any) -> dict[str, float]:
   for axis, unit, err in columns:
     out[f"mae_{axis}_{unit}"] = float(np.mean(err))
     out[f"max_{axis}_{unit}"] = float(np.max(err))
-    out[f"rmse_{axis}_{unit}"] = float(np.sqrt(np.mean(err ** 2)))
+    out[f"rmse_{axis}_{unit}"] = float(np.sqrt(np.mean(err**2)))
     out[f"median_{axis}_{unit}"] = float(np.median(err))
   frame_t = np.mean(np.abs(e.translation), axis=1)
   frame_r = np.rad2deg(np.mean(np.abs(e.rotation), axis=1))
   out.update(
-      trans_mae_m=float(np.mean(frame_t)), trans_max_m=float(np.max(frame_t)),
-      rot_mae_deg=float(np.mean(frame_r)), rot_max_deg=float(np.max(frame_r)),
-      trans_rmse_m=float(np.mean([out[f"rmse_{a}_m"] for a in TRANSLATION_AXES])),
-      rot_rmse_deg=float(np.mean([out[f"rmse_{a}_deg"] for a in ROTATION_AXES])))
+    trans_mae_m=float(np.mean(frame_t)),
+    trans_max_m=float(np.max(frame_t)),
+    rot_mae_deg=float(np.mean(frame_r)),
+    rot_max_deg=float(np.max(frame_r)),
+    trans_rmse_m=float(np.mean([out[f"rmse_{a}_m"] for a in TRANSLATION_AXES])),
+    rot_rmse_deg=float(np.mean([out[f"rmse_{a}_deg"] for a in ROTATION_AXES])),
+  )
   angle = np.rad2deg(e.rotation_angle)
   out.update(
-      translation_error_m=float(np.mean(e.translation_norm)),
-      translation_error_median_m=float(np.median(e.translation_norm)),
-      translation_error_rmse_m=float(np.sqrt(np.mean(e.translation_norm ** 2))),
-      translation_error_max_m=float(np.max(e.translation_norm)),
-      rotation_error_deg=float(np.mean(frame_r)),
-      rotation_angle_deg=float(np.mean(angle)),
-      rotation_angle_median_deg=float(np.median(angle)),
-      rotation_angle_max_deg=float(np.max(angle)))
+    translation_error_m=float(np.mean(e.translation_norm)),
+    translation_error_median_m=float(np.median(e.translation_norm)),
+    translation_error_rmse_m=float(np.sqrt(np.mean(e.translation_norm**2))),
+    translation_error_max_m=float(np.max(e.translation_norm)),
+    rotation_error_deg=float(np.mean(frame_r)),
+    rotation_angle_deg=float(np.mean(angle)),
+    rotation_angle_median_deg=float(np.median(angle)),
+    rotation_angle_max_deg=float(np.max(angle)),
+  )
   for meters, degrees in THRESHOLDS:
     hit = (e.translation_norm < meters) & (angle < degrees)
     out[f"within_{meters:g}m_{degrees:g}deg"] = float(np.mean(hit))
   return out
 
 
-def grouped_localization_metrics(pred: Any, true: Any, groups: Sequence[Any]
-                                 ) -> dict[str, dict[str, float]]:
+def grouped_localization_metrics(
+  pred: Any, true: Any, groups: Sequence[Any]
+) -> dict[str, dict[str, float]]:
   """:func:`localization_metrics` per group (a sequence or route id per frame), in sorted order,
   plus ``'average'``: the unweighted mean of the groups' figures, as Table III averages routes."""
   pred, true = _poses("pred", pred), _poses("true", true)
   groups = np.asarray(groups)
   if groups.shape != (len(pred),):
     raise ValueError(f"groups must have shape ({len(pred)},), one id per frame, got {groups.shape}")
-  out = {str(g): localization_metrics(pred[groups == g], true[groups == g])
-         for g in np.unique(groups)}
+  out = {
+    str(g): localization_metrics(pred[groups == g], true[groups == g]) for g in np.unique(groups)
+  }
   keys = next(iter(out.values())).keys()
   out["average"] = {k: float(np.mean([m[k] for m in out.values()])) for k in keys}
   out["average"]["num_frames"] = len(pred)
@@ -182,10 +194,13 @@ def classification_metrics(true: Any, pred: Any, class_names: Sequence[str]) -> 
     raise ValueError("classification_metrics: no examples")
   present = counts > 0
   per_class = np.divide(np.diag(matrix), counts, out=np.zeros(len(counts)), where=present)
-  return {"num_examples": int(counts.sum()),
-          "accuracy": float(np.trace(matrix) / counts.sum()),
-          "class_accuracy": float(np.mean(per_class[present])),
-          "per_class": {name: {"accuracy": float(per_class[i]) if present[i] else None,
-                               "count": int(counts[i])}
-                        for i, name in enumerate(class_names)},
-          "confusion": matrix.tolist()}
+  return {
+    "num_examples": int(counts.sum()),
+    "accuracy": float(np.trace(matrix) / counts.sum()),
+    "class_accuracy": float(np.mean(per_class[present])),
+    "per_class": {
+      name: {"accuracy": float(per_class[i]) if present[i] else None, "count": int(counts[i])}
+      for i, name in enumerate(class_names)
+    },
+    "confusion": matrix.tolist(),
+  }

@@ -28,8 +28,9 @@ def _save(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
   return path
 
 
-def _checked(fn: str, name: str, x: np.ndarray, expected: tuple[int | None, ...],
-             spelled: str) -> np.ndarray:
+def _checked(
+  fn: str, name: str, x: np.ndarray, expected: tuple[int | None, ...], spelled: str
+) -> np.ndarray:
   """`x` as a float array whose shape matches `expected` (None: any size), else a ValueError.
 
   `spelled` is the expected shape as the message shows it, e.g. "(N, 2) like true_xy (N=60)".
@@ -46,10 +47,17 @@ def _nonempty(fn: str, name: str, x: np.ndarray, dim: str = "N") -> None:
     raise ValueError(f"{fn}: {name} is empty ({dim}=0); there is nothing to plot")
 
 
-def trajectory(path: str | os.PathLike, true_xy: np.ndarray, pred_xy: np.ndarray,
-               error: np.ndarray, *, map_xy: np.ndarray | None = None, title: str = "Trajectory",
-               max_map_points: int = 200_000, track_ids: np.ndarray | None = None
-               ) -> pathlib.Path:
+def trajectory(
+  path: str | os.PathLike,
+  true_xy: np.ndarray,
+  pred_xy: np.ndarray,
+  error: np.ndarray,
+  *,
+  map_xy: np.ndarray | None = None,
+  title: str = "Trajectory",
+  max_map_points: int = 200_000,
+  track_ids: np.ndarray | None = None,
+) -> pathlib.Path:
   """Top-down view of predicted against ground-truth positions.
 
   Ground truth is a line with markers; predictions are points colored by `error` (colorbar in
@@ -79,8 +87,11 @@ def trajectory(path: str | os.PathLike, true_xy: np.ndarray, pred_xy: np.ndarray
   like = f"like true_xy (N={n})"
   pred_xy = _checked(fn, "pred_xy", pred_xy, (n, 2), f"(N, 2) {like}")
   error = _checked(fn, "error", error, (n,), f"(N,) {like}")
-  if isinstance(max_map_points, bool) or not isinstance(max_map_points, (int, np.integer)) \
-      or max_map_points < 1:
+  if (
+    isinstance(max_map_points, bool)
+    or not isinstance(max_map_points, (int, np.integer))
+    or max_map_points < 1
+  ):
     raise ValueError(f"{fn}: max_map_points must be a positive int, got {max_map_points!r}")
   if map_xy is not None:
     map_xy = _checked(fn, "map_xy", map_xy, (None, 2), "(M, 2)")
@@ -102,20 +113,46 @@ def trajectory(path: str | os.PathLike, true_xy: np.ndarray, pred_xy: np.ndarray
     ax.set_xlim(center[0] - half, center[0] + half)
     ax.set_ylim(center[1] - half, center[1] + half)
   if map_xy is not None:
-    ax.plot(map_xy[:, 0], map_xy[:, 1], linestyle="none", marker=".", markersize=1.0,
-            markeredgewidth=0, color="0.82", zorder=0, label="map")
-  ax.add_collection(LineCollection(np.stack([true_xy, pred_xy], axis=1), colors="0.45",
-                                   linewidths=0.6, zorder=1))
+    ax.plot(
+      map_xy[:, 0],
+      map_xy[:, 1],
+      linestyle="none",
+      marker=".",
+      markersize=1.0,
+      markeredgewidth=0,
+      color="0.82",
+      zorder=0,
+      label="map",
+    )
+  ax.add_collection(
+    LineCollection(np.stack([true_xy, pred_xy], axis=1), colors="0.45", linewidths=0.6, zorder=1)
+  )
   if track_ids is None:
     runs = [np.arange(n)]
   else:
     track_ids = _checked(fn, "track_ids", track_ids, (n,), f"(N,) {like}")
     runs = np.split(np.arange(n), np.flatnonzero(track_ids[1:] != track_ids[:-1]) + 1)
   for i, run in enumerate(runs):
-    ax.plot(true_xy[run, 0], true_xy[run, 1], color="k", linewidth=1.0, marker=".",
-            markersize=3, zorder=2, label="ground truth" if i == 0 else None)
-  points = ax.scatter(pred_xy[:, 0], pred_xy[:, 1], c=error, cmap="viridis", s=14,
-                      linewidths=0, zorder=3, label="prediction")
+    ax.plot(
+      true_xy[run, 0],
+      true_xy[run, 1],
+      color="k",
+      linewidth=1.0,
+      marker=".",
+      markersize=3,
+      zorder=2,
+      label="ground truth" if i == 0 else None,
+    )
+  points = ax.scatter(
+    pred_xy[:, 0],
+    pred_xy[:, 1],
+    c=error,
+    cmap="viridis",
+    s=14,
+    linewidths=0,
+    zorder=3,
+    label="prediction",
+  )
   fig.colorbar(points, ax=ax, label="error (m)", shrink=0.8)
   ax.set_aspect("equal", adjustable="box")
   ax.set_xlabel("x (m)")
@@ -144,8 +181,13 @@ def _cdf_panel(ax, values: np.ndarray, unit: str, quantity: str) -> None:
   ax.legend(loc="lower right")
 
 
-def error_cdf(path: str | os.PathLike, translation_error_m: np.ndarray,
-              rotation_error_deg: np.ndarray, *, title: str = "Error CDF") -> pathlib.Path:
+def error_cdf(
+  path: str | os.PathLike,
+  translation_error_m: np.ndarray,
+  rotation_error_deg: np.ndarray,
+  *,
+  title: str = "Error CDF",
+) -> pathlib.Path:
   """Empirical CDFs of the translation and rotation errors, side by side.
 
   Each panel marks its median with a dashed line stated in the legend. Non-finite errors (a
@@ -163,8 +205,13 @@ def error_cdf(path: str | os.PathLike, translation_error_m: np.ndarray,
   fn = "error_cdf"
   t = _checked(fn, "translation_error_m", translation_error_m, (None,), "(N,)")
   _nonempty(fn, "translation_error_m", t)
-  r = _checked(fn, "rotation_error_deg", rotation_error_deg, (t.shape[0],),
-               f"(N,) like translation_error_m (N={t.shape[0]})")
+  r = _checked(
+    fn,
+    "rotation_error_deg",
+    rotation_error_deg,
+    (t.shape[0],),
+    f"(N,) like translation_error_m (N={t.shape[0]})",
+  )
 
   fig = Figure(figsize=(10, 4), layout="constrained")
   ax_t, ax_r = fig.subplots(1, 2)
@@ -174,10 +221,14 @@ def error_cdf(path: str | os.PathLike, translation_error_m: np.ndarray,
   return _save(fig, path)
 
 
-def refinement_cdf(path: str | os.PathLike, before: tuple[np.ndarray, np.ndarray],
-                   after: tuple[np.ndarray, np.ndarray], *, labels: tuple[str, str] = (
-                       "regressed", "refined"), title: str = "Error CDF before and after "
-                   "registration") -> pathlib.Path:
+def refinement_cdf(
+  path: str | os.PathLike,
+  before: tuple[np.ndarray, np.ndarray],
+  after: tuple[np.ndarray, np.ndarray],
+  *,
+  labels: tuple[str, str] = ("regressed", "refined"),
+  title: str = "Error CDF before and after registration",
+) -> pathlib.Path:
   """Translation and rotation error CDFs of two pose sources on log axes (errors span
   centimeters to hundreds of meters), with the 0.1 m / 0.5° and 1 m / 2° marks.
 
@@ -194,12 +245,18 @@ def refinement_cdf(path: str | os.PathLike, before: tuple[np.ndarray, np.ndarray
     r = _checked(fn, f"{name} rotation", r, (t.shape[0],), f"(N,) (N={t.shape[0]})")
     curves.append((name, t, r))
   fig = Figure(figsize=(10, 4), layout="constrained")
-  for ax, col, unit, marks in zip(fig.subplots(1, 2), (1, 2), ("m", "deg"),
-                                  ((0.1, 1.0), (0.5, 2.0))):
+  for ax, col, unit, marks in zip(
+    fig.subplots(1, 2), (1, 2), ("m", "deg"), ((0.1, 1.0), (0.5, 2.0))
+  ):
     for i, (name, *values) in enumerate(curves):
       v = np.sort(np.maximum(values[col - 1][np.isfinite(values[col - 1])], 1e-4))
-      ax.step(v, np.arange(1, len(v) + 1) / max(len(v), 1), where="post", color=f"C{i}",
-              label=f"{name} (median {np.median(v):.3g} {unit})")
+      ax.step(
+        v,
+        np.arange(1, len(v) + 1) / max(len(v), 1),
+        where="post",
+        color=f"C{i}",
+        label=f"{name} (median {np.median(v):.3g} {unit})",
+      )
     for m in marks:
       ax.axvline(m, color="0.5", linestyle=":", linewidth=1)
     ax.set_xscale("log")
@@ -212,10 +269,15 @@ def refinement_cdf(path: str | os.PathLike, before: tuple[np.ndarray, np.ndarray
   return _save(fig, path)
 
 
-def convergence_basin(path: str | os.PathLike, translation_m: np.ndarray,
-                      success_by_translation: dict[str, np.ndarray], yaw_deg: np.ndarray,
-                      success_by_yaw: dict[str, np.ndarray], *,
-                      title: str = "Convergence basin") -> pathlib.Path:
+def convergence_basin(
+  path: str | os.PathLike,
+  translation_m: np.ndarray,
+  success_by_translation: dict[str, np.ndarray],
+  yaw_deg: np.ndarray,
+  success_by_yaw: dict[str, np.ndarray],
+  *,
+  title: str = "Convergence basin",
+) -> pathlib.Path:
   """Success rate against the initial translation error and against the initial yaw error,
   one curve per method.
 
@@ -229,8 +291,10 @@ def convergence_basin(path: str | os.PathLike, translation_m: np.ndarray,
   y = _checked(fn, "yaw_deg", yaw_deg, (None,), "(Y,)")
   fig = Figure(figsize=(10, 4), layout="constrained")
   ax_t, ax_y = fig.subplots(1, 2)
-  for ax, x, rates, label in ((ax_t, t, success_by_translation, "initial translation error (m)"),
-                              (ax_y, y, success_by_yaw, "initial yaw error (°)")):
+  for ax, x, rates, label in (
+    (ax_t, t, success_by_translation, "initial translation error (m)"),
+    (ax_y, y, success_by_yaw, "initial yaw error (°)"),
+  ):
     for i, (name, rate) in enumerate(rates.items()):
       rate = _checked(fn, name, rate, (x.shape[0],), f"({x.shape[0]},)")
       ax.plot(x, rate, marker="o", color=f"C{i}", label=name)
@@ -243,9 +307,13 @@ def convergence_basin(path: str | os.PathLike, translation_m: np.ndarray,
   return _save(fig, path)
 
 
-def axis_histograms(path: str | os.PathLike, translation_errors: np.ndarray,
-                    rotation_errors_deg: np.ndarray, *,
-                    title: str = "Per-axis errors") -> pathlib.Path:
+def axis_histograms(
+  path: str | os.PathLike,
+  translation_errors: np.ndarray,
+  rotation_errors_deg: np.ndarray,
+  *,
+  title: str = "Per-axis errors",
+) -> pathlib.Path:
   """A 2x3 grid of histograms of the signed per-axis errors.
 
   The top row is x, y, z in meters; the bottom row is yaw, roll, pitch in degrees (the paper's
@@ -264,10 +332,21 @@ def axis_histograms(path: str | os.PathLike, translation_errors: np.ndarray,
   fn = "axis_histograms"
   t = _checked(fn, "translation_errors", translation_errors, (None, 3), "(N, 3)")
   _nonempty(fn, "translation_errors", t)
-  r = _checked(fn, "rotation_errors_deg", rotation_errors_deg, (t.shape[0], 3),
-               f"(N, 3) like translation_errors (N={t.shape[0]})")
-  panels = [("x", t[:, 0], "m"), ("y", t[:, 1], "m"), ("z", t[:, 2], "m"),
-            ("yaw", r[:, 2], "deg"), ("roll", r[:, 0], "deg"), ("pitch", r[:, 1], "deg")]
+  r = _checked(
+    fn,
+    "rotation_errors_deg",
+    rotation_errors_deg,
+    (t.shape[0], 3),
+    f"(N, 3) like translation_errors (N={t.shape[0]})",
+  )
+  panels = [
+    ("x", t[:, 0], "m"),
+    ("y", t[:, 1], "m"),
+    ("z", t[:, 2], "m"),
+    ("yaw", r[:, 2], "deg"),
+    ("roll", r[:, 0], "deg"),
+    ("pitch", r[:, 1], "deg"),
+  ]
 
   fig = Figure(figsize=(12, 6.5), layout="constrained")
   for ax, (axis, values, unit) in zip(fig.subplots(2, 3).ravel(), panels):
@@ -288,12 +367,16 @@ def axis_histograms(path: str | os.PathLike, translation_errors: np.ndarray,
 
 def _finite_number(value) -> bool:
   """Whether `value` is a real finite number (JSON null, strings and NaN/inf are skipped)."""
-  return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-          and math.isfinite(value))
+  return (
+    isinstance(value, (int, float, np.integer, np.floating))
+    and not isinstance(value, bool)
+    and math.isfinite(value)
+  )
 
 
-def training_curves(path: str | os.PathLike, records: list[dict], *,
-                    title: str = "Training curves") -> pathlib.Path:
+def training_curves(
+  path: str | os.PathLike, records: list[dict], *, title: str = "Training curves"
+) -> pathlib.Path:
   """Train and eval metrics against step, one panel per metric, from metrics.jsonl records.
 
   Panels follow the order loss, accuracy, translation_error_m, rotation_error_deg,
@@ -320,8 +403,9 @@ def training_curves(path: str | os.PathLike, records: list[dict], *,
     if not isinstance(record, Mapping):
       raise ValueError(f"{fn}: records[{i}] must be a dict, got {type(record).__name__}")
     if not _finite_number(record.get("step")):
-      raise ValueError(f"{fn}: records[{i}] has no numeric 'step' "
-                       f"(keys: {sorted(map(str, record))})")
+      raise ValueError(
+        f"{fn}: records[{i}] has no numeric 'step' (keys: {sorted(map(str, record))})"
+      )
     steps.append(float(record["step"]))
 
   def series(key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -337,8 +421,10 @@ def training_curves(path: str | os.PathLike, records: list[dict], *,
       panels.append((name, train, evaluation))
   if not panels:
     seen = sorted({str(k) for r in records for k in r})
-    raise ValueError(f"{fn}: no drawable metric with finite values (looked for "
-                     f"{', '.join(_CURVES)}, with or without 'eval_'); keys seen: {seen}")
+    raise ValueError(
+      f"{fn}: no drawable metric with finite values (looked for "
+      f"{', '.join(_CURVES)}, with or without 'eval_'); keys seen: {seen}"
+    )
 
   ncols = min(len(panels), 3)
   nrows = math.ceil(len(panels) / ncols)
@@ -348,21 +434,33 @@ def training_curves(path: str | os.PathLike, records: list[dict], *,
     if train.shape[1]:
       ax.plot(train[0], train[1], color="C0", linewidth=1.0, label="train")
     if evaluation.shape[1]:
-      ax.plot(evaluation[0], evaluation[1], color="C1", marker="o", markersize=3,
-              linewidth=1.2, label="eval")
+      ax.plot(
+        evaluation[0],
+        evaluation[1],
+        color="C1",
+        marker="o",
+        markersize=3,
+        linewidth=1.2,
+        label="eval",
+      )
     ax.set_title(name)
     ax.set_xlabel("step")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
-  for ax in axes[len(panels):]:
+  for ax in axes[len(panels) :]:
     ax.set_visible(False)
   fig.suptitle(title)
   return _save(fig, path)
 
 
-def confusion_matrix(path: str | os.PathLike, matrix: np.ndarray, *,
-                     labels: list[str] | None = None, title: str = "Confusion matrix",
-                     normalize: bool = True) -> pathlib.Path:
+def confusion_matrix(
+  path: str | os.PathLike,
+  matrix: np.ndarray,
+  *,
+  labels: list[str] | None = None,
+  title: str = "Confusion matrix",
+  normalize: bool = True,
+) -> pathlib.Path:
   """A confusion matrix as an image with a colorbar.
 
   With `normalize`, each row is divided by its sum (rows summing to 0 stay 0), so a cell is the
@@ -387,8 +485,9 @@ def confusion_matrix(path: str | os.PathLike, matrix: np.ndarray, *,
   if labels is None:
     labels = [str(i) for i in range(k)]
   elif len(labels) != k:
-    raise ValueError(f"{fn}: labels must have length K={k} like matrix {m.shape}, "
-                     f"got {len(labels)}")
+    raise ValueError(
+      f"{fn}: labels must have length K={k} like matrix {m.shape}, got {len(labels)}"
+    )
   if normalize:
     sums = m.sum(axis=1, keepdims=True)
     m = np.divide(m, sums, out=np.zeros_like(m), where=sums > 0)
@@ -398,12 +497,12 @@ def confusion_matrix(path: str | os.PathLike, matrix: np.ndarray, *,
   ax = fig.add_subplot()
   vmax = 1.0 if normalize else max(float(m.max()), 1.0)
   image = ax.imshow(m, cmap="Blues", interpolation="nearest", vmin=0.0, vmax=vmax)
-  fig.colorbar(image, ax=ax, label="fraction of true class" if normalize else "count",
-               shrink=0.8)
+  fig.colorbar(image, ax=ax, label="fraction of true class" if normalize else "count", shrink=0.8)
   ticks = np.arange(0, k, 5 if k > 30 else 1)
   tick_labels = [str(labels[i]) for i in ticks]
-  ax.set_xticks(ticks, labels=tick_labels, rotation=90 if k > 12 else 45,
-                ha="center" if k > 12 else "right")
+  ax.set_xticks(
+    ticks, labels=tick_labels, rotation=90 if k > 12 else 45, ha="center" if k > 12 else "right"
+  )
   ax.set_yticks(ticks, labels=tick_labels)
   ax.set_xlabel("predicted")
   ax.set_ylabel("true")
@@ -414,6 +513,13 @@ def confusion_matrix(path: str | os.PathLike, matrix: np.ndarray, *,
     integer = not normalize and np.all(m == np.round(m))
     for (row, col), value in np.ndenumerate(m):
       text = f"{value:.0f}" if integer else f"{value:.2f}" if normalize else f"{value:.3g}"
-      ax.text(col, row, text, ha="center", va="center", fontsize=8,
-              color="white" if value > threshold else "black")
+      ax.text(
+        col,
+        row,
+        text,
+        ha="center",
+        va="center",
+        fontsize=8,
+        color="white" if value > threshold else "black",
+      )
   return _save(fig, path)

@@ -31,9 +31,15 @@ from slicetr_jax.registration import voxel_map
 from slicetr_jax.training import monitor
 
 
-def predict_split(variables: Mapping[str, Any], config: inference.InferenceConfig,
-                  source: Sequence[Mapping[str, Any]], batch_size: int = 8, *,
-                  show_progress: bool = True, desc: str = "eval") -> dict[str, np.ndarray]:
+def predict_split(
+  variables: Mapping[str, Any],
+  config: inference.InferenceConfig,
+  source: Sequence[Mapping[str, Any]],
+  batch_size: int = 8,
+  *,
+  show_progress: bool = True,
+  desc: str = "eval",
+) -> dict[str, np.ndarray]:
   """Runs the task's prediction on every example of ``source`` (a TFDS data source or a list).
 
   Returns:
@@ -57,8 +63,9 @@ def predict_split(variables: Mapping[str, Any], config: inference.InferenceConfi
           del carried[k]
         else:
           carried[k].extend(np.asarray(e[k]) for e in examples)
-      batch, real = inference.fit_batch([e["points"] for e in examples], batch_size,
-                                        config.max_points)
+      batch, real = inference.fit_batch(
+        [e["points"] for e in examples], batch_size, config.max_points
+      )
       outputs.append(task.per_example(inference.predict_batch(variables, config, batch), real))
       bar.update(real)
   result = {"prediction": np.concatenate(outputs), "index": np.arange(n)}
@@ -75,11 +82,18 @@ def read_log(workdir: str | pathlib.Path) -> list[dict]:
   return monitor.read_metrics(pathlib.Path(workdir) / monitor.METRICS_FILE)
 
 
-def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Path,
-             splits: Sequence[str] | None = None, *, step: int | None = None,
-             batch_size: int | None = None, out_dir: str | pathlib.Path | None = None,
-             show_progress: bool = True, refine: bool = False,
-             map_path: str | pathlib.Path | None = None) -> dict[str, dict[str, Any]]:
+def evaluate(
+  config: ml_collections.ConfigDict | None,
+  workdir: str | pathlib.Path,
+  splits: Sequence[str] | None = None,
+  *,
+  step: int | None = None,
+  batch_size: int | None = None,
+  out_dir: str | pathlib.Path | None = None,
+  show_progress: bool = True,
+  refine: bool = False,
+  map_path: str | pathlib.Path | None = None,
+) -> dict[str, dict[str, Any]]:
   """Scores a run's checkpoint on whole splits and writes one report per split.
 
   Args:
@@ -126,48 +140,95 @@ def evaluate(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Pa
     vmap, map_name = load_map(builder, block, map_path, out_root / "map.npz", show_progress)
   out = {}
   for split, source in sources.items():
-    result = predict_split(variables, infer, source, batch_size, desc=f"eval {split}",
-                           show_progress=show_progress)
+    result = predict_split(
+      variables, infer, source, batch_size, desc=f"eval {split}", show_progress=show_progress
+    )
     scores = task.score(result, groups=groups, **context)
     if refine:
-      result, scores = refine_result(task, result, scores, source, vmap, reg_config, block,
-                                     groups=groups, map_name=map_name, desc=f"refine {split}",
-                                     show_progress=show_progress, **context)
-    header = {"task": task.name, "dataset": config.dataset, "split": split,
-              "model": config.model, "checkpoint": str(workdir / "checkpoints" / str(infer.step)),
-              "step": infer.step, "examples": len(source),
-              "evaluated": datetime.datetime.now().isoformat(timespec="seconds")}
-    path = report.write(out_root / split.replace("/", "_"), task=task, result=result,
-                        scores=scores, header=header, training_log=training_log, **context)
+      result, scores = refine_result(
+        task,
+        result,
+        scores,
+        source,
+        vmap,
+        reg_config,
+        block,
+        groups=groups,
+        map_name=map_name,
+        desc=f"refine {split}",
+        show_progress=show_progress,
+        **context,
+      )
+    header = {
+      "task": task.name,
+      "dataset": config.dataset,
+      "split": split,
+      "model": config.model,
+      "checkpoint": str(workdir / "checkpoints" / str(infer.step)),
+      "step": infer.step,
+      "examples": len(source),
+      "evaluated": datetime.datetime.now().isoformat(timespec="seconds"),
+    }
+    path = report.write(
+      out_root / split.replace("/", "_"),
+      task=task,
+      result=result,
+      scores=scores,
+      header=header,
+      training_log=training_log,
+      **context,
+    )
     if "regressed" in scores:
       before, after = scores["regressed"]["overall"], scores["overall"]
-      print(f"{split}: regressed {task.headline(scores['regressed'])}; refined within 0.1 m/0.5° "
-            f"{after['within_0.1m_0.5deg']:.0%} (regressed {before['within_0.1m_0.5deg']:.0%}),"
-            f" converged {scores['registration']['converged']:.0%}  ->  {path}")
+      print(
+        f"{split}: regressed {task.headline(scores['regressed'])}; refined within 0.1 m/0.5° "
+        f"{after['within_0.1m_0.5deg']:.0%} (regressed {before['within_0.1m_0.5deg']:.0%}),"
+        f" converged {scores['registration']['converged']:.0%}  ->  {path}"
+      )
     else:
       print(f"{split}: {task.headline(scores)}  ->  {path}")
     out[split] = scores
   return out
 
 
-def load_map(builder: Any, block: ml_collections.ConfigDict,
-             map_path: str | pathlib.Path | None, cache: pathlib.Path,
-             show_progress: bool = True) -> tuple[voxel_map.VoxelMap, str]:
+def load_map(
+  builder: Any,
+  block: ml_collections.ConfigDict,
+  map_path: str | pathlib.Path | None,
+  cache: pathlib.Path,
+  show_progress: bool = True,
+) -> tuple[voxel_map.VoxelMap, str]:
   """(the map, what it is): ``map_path``, else ``block.map``, else the dataset's
   ``block.map_split`` built and cached at ``cache``."""
   path = map_path or block.map
   if path:
     return voxel_map.load(pathlib.Path(path).expanduser()), str(path)
-  vmap = refine_lib.dataset_map(builder, block.map_split, resolutions=block.resolutions,
-                                voxel=block.map_voxel, cache=cache, show_progress=show_progress)
+  vmap = refine_lib.dataset_map(
+    builder,
+    block.map_split,
+    resolutions=block.resolutions,
+    voxel=block.map_voxel,
+    cache=cache,
+    show_progress=show_progress,
+  )
   return vmap, f"{builder.name}:{block.map_split} ({cache})"
 
 
-def refine_result(task: Any, result: dict[str, np.ndarray], scores: dict[str, Any],
-                  source: Sequence[Mapping[str, Any]], vmap: voxel_map.VoxelMap,
-                  reg_config: Any, block: ml_collections.ConfigDict, *, groups=None,
-                  map_name: str = "", desc: str = "refine", show_progress: bool = True,
-                  **context) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def refine_result(
+  task: Any,
+  result: dict[str, np.ndarray],
+  scores: dict[str, Any],
+  source: Sequence[Mapping[str, Any]],
+  vmap: voxel_map.VoxelMap,
+  reg_config: Any,
+  block: ml_collections.ConfigDict,
+  *,
+  groups=None,
+  map_name: str = "",
+  desc: str = "refine",
+  show_progress: bool = True,
+  **context,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
   """Registers the regressed poses of ``result`` against the map.
 
   Returns:
@@ -177,9 +238,16 @@ def refine_result(task: Any, result: dict[str, np.ndarray], scores: dict[str, An
   """
   frames = [np.asarray(source[int(i)]["points"]) for i in result["index"]]
   started = time.perf_counter()
-  reg = refine_lib.refine_frames(vmap, frames, result["prediction"], reg_config,
-                                 batch_size=block.batch_size, max_points=block.max_points,
-                                 show_progress=show_progress, desc=desc)
+  reg = refine_lib.refine_frames(
+    vmap,
+    frames,
+    result["prediction"],
+    reg_config,
+    batch_size=block.batch_size,
+    max_points=block.max_points,
+    show_progress=show_progress,
+    desc=desc,
+  )
   seconds = time.perf_counter() - started
   result = dict(result)
   result["regressed"] = result["prediction"]
@@ -188,12 +256,14 @@ def refine_result(task: Any, result: dict[str, np.ndarray], scores: dict[str, An
   refined = task.score(result, groups=groups, **context)
   refined["regressed"] = scores
   refined["registration"] = {
-      "converged": float(np.mean(reg["converged"])),
-      "fitness_median": float(np.median(reg["fitness"])),
-      "structure_fitness_median": float(np.median(reg["structure_fitness"])),
-      "iterations_median": float(np.median(reg["iterations"])),
-      "ms_per_frame": 1e3 * seconds / len(frames), "map": map_name,
-      "config": {k: v for k, v in block.to_dict().items()}}
+    "converged": float(np.mean(reg["converged"])),
+    "fitness_median": float(np.median(reg["fitness"])),
+    "structure_fitness_median": float(np.median(reg["structure_fitness"])),
+    "iterations_median": float(np.median(reg["iterations"])),
+    "ms_per_frame": 1e3 * seconds / len(frames),
+    "map": map_name,
+    "config": {k: v for k, v in block.to_dict().items()},
+  }
   return result, refined
 
 
@@ -209,8 +279,9 @@ def scan_points_used(points: np.ndarray, infer: inference.InferenceConfig) -> in
   return tasks.get(infer.task).points_used(fitted, valid, infer.slice_config)
 
 
-def _read_scan(path: pathlib.Path, checker: bad_input_lib.InputChecker
-               ) -> tuple[np.ndarray | None, str, int]:
+def _read_scan(
+  path: pathlib.Path, checker: bad_input_lib.InputChecker
+) -> tuple[np.ndarray | None, str, int]:
   """(finite rows or None, status, NaN rows dropped) of one scan; a bad file goes through the
   policy (strict raises naming it, skip gives its status and no rows)."""
   try:
@@ -225,11 +296,17 @@ def _read_scan(path: pathlib.Path, checker: bad_input_lib.InputChecker
   return points[finite], "ok", int(len(points) - np.count_nonzero(finite))
 
 
-def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | pathlib.Path,
-                   folder: str | pathlib.Path, out: str | pathlib.Path | None = None, *,
-                   step: int | None = None, batch_size: int | None = None,
-                   map_path: str | pathlib.Path | None = None,
-                   bad_input: str | None = None) -> pathlib.Path:
+def localize_scans(
+  config: ml_collections.ConfigDict | None,
+  workdir: str | pathlib.Path,
+  folder: str | pathlib.Path,
+  out: str | pathlib.Path | None = None,
+  *,
+  step: int | None = None,
+  batch_size: int | None = None,
+  map_path: str | pathlib.Path | None = None,
+  bad_input: str | None = None,
+) -> pathlib.Path:
   """Localizes every ``*.bin`` scan (KITTI Velodyne format) of ``folder``, each on its own, into
   the CSV ``out`` (default ``<folder>/poses.csv``): ``file, status, points, nan_rows, x, y, z,
   roll, pitch, yaw`` (meters, radians).
@@ -277,11 +354,10 @@ def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | path
   pose_columns = ["x", "y", "z", "roll", "pitch", "yaw"]
   header = ["file", "status", "points", "nan_rows", *pose_columns]
   if map_path:
-    header += [f"refined_{a}" for a in pose_columns] + ["fitness", "structure_fitness",
-                                                        "converged"]
+    header += [f"refined_{a}" for a in pose_columns] + ["fitness", "structure_fitness", "converged"]
   rows = []
   for start in tqdm.trange(0, len(files), batch_size, desc="localize", unit="batch"):
-    chunk = files[start:start + batch_size]
+    chunk = files[start : start + batch_size]
     scans, fields = [], []
     for f in chunk:
       points, status, nan_rows = _read_scan(f, checker)
@@ -290,21 +366,30 @@ def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | path
         status = "no_points"
       if status == "ok":
         scans.append(points)
-      fields.append([f.name, status] + ([str(used), str(nan_rows)] if points is not None
-                                         else ["", ""]))
+      fields.append(
+        [f.name, status] + ([str(used), str(nan_rows)] if points is not None else ["", ""])
+      )
     good = [row for row in fields if row[1] == "ok"]
     if scans:  # each scan is its own frame: a bad one beside it changes nothing
       poses = inference.predict_poses(variables, infer, scans, batch_size=batch_size)
       for row, pose in zip(good, poses):
         row += [f"{v:.6f}" for v in pose]
       if map_path:
-        reg = refine_lib.refine_frames(vmap, scans, poses, reg_config,
-                                       batch_size=block.batch_size,
-                                       max_points=block.max_points, show_progress=False)
+        reg = refine_lib.refine_frames(
+          vmap,
+          scans,
+          poses,
+          reg_config,
+          batch_size=block.batch_size,
+          max_points=block.max_points,
+          show_progress=False,
+        )
         for i, row in enumerate(good):
-          row += ([f"{v:.6f}" for v in reg["pose"][i]]
-                  + [f"{reg['fitness'][i]:.4f}", f"{reg['structure_fitness'][i]:.4f}",
-                     str(int(reg["converged"][i]))])
+          row += [f"{v:.6f}" for v in reg["pose"][i]] + [
+            f"{reg['fitness'][i]:.4f}",
+            f"{reg['structure_fitness'][i]:.4f}",
+            str(int(reg["converged"][i])),
+          ]
     rows += [row + [""] * (len(header) - len(row)) for row in fields]
   try:
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -317,10 +402,16 @@ def localize_scans(config: ml_collections.ConfigDict | None, workdir: str | path
   statuses = collections.Counter(row[1] for row in rows)
   flagged = ", ".join(f"{n} {status}" for status, n in sorted(statuses.items()) if status != "ok")
   nan_scans = [row for row in rows if row[3] not in ("", "0")]
-  print(f"{statuses['ok']} poses"
-        + (f"; no pose for {flagged}" if flagged else "")
-        + (f"; {sum(int(r[3]) for r in nan_scans)} NaN rows dropped in {len(nan_scans)} scans"
-           if nan_scans else "") + f"  ->  {out}")
+  print(
+    f"{statuses['ok']} poses"
+    + (f"; no pose for {flagged}" if flagged else "")
+    + (
+      f"; {sum(int(r[3]) for r in nan_scans)} NaN rows dropped in {len(nan_scans)} scans"
+      if nan_scans
+      else ""
+    )
+    + f"  ->  {out}"
+  )
   checker.log()
   return out
 

@@ -41,8 +41,8 @@ class Network(NamedTuple):
 
 
 NETWORKS: dict[type, Network] = {
-    ModelConfig: Network(network.SliceTransformerNet, network.apply, network.sample_input),
-    PointLocConfig: Network(pointloc.PointLocNet, pointloc.apply, pointloc.sample_input),
+  ModelConfig: Network(network.SliceTransformerNet, network.apply, network.sample_input),
+  PointLocConfig: Network(pointloc.PointLocNet, pointloc.apply, pointloc.sample_input),
 }
 
 
@@ -52,8 +52,9 @@ def network_of(model_config: NetworkConfig) -> Network:
     return NETWORKS[type(model_config)]
   except KeyError:
     known = ", ".join(t.__name__ for t in NETWORKS)
-    raise TypeError(f"no network for a {type(model_config).__name__}; expected one of {known}"
-                    ) from None
+    raise TypeError(
+      f"no network for a {type(model_config).__name__}; expected one of {known}"
+    ) from None
 
 
 def _flax_init(model_config: NetworkConfig) -> Callable[[jax.Array, jax.Array], Variables]:
@@ -61,13 +62,15 @@ def _flax_init(model_config: NetworkConfig) -> Callable[[jax.Array, jax.Array], 
   return lambda key, x: module.init({"params": key}, x, train=False)
 
 
-def init_boxed(model_config: NetworkConfig, key: jax.Array,
-               shardings: Sequence[Any] | None = None) -> Variables:
+def init_boxed(
+  model_config: NetworkConfig, key: jax.Array, shardings: Sequence[Any] | None = None
+) -> Variables:
   """Like :func:`init`, but kernels stay wrapped in ``nn.LogicallyPartitioned`` boxes.
   ``shardings``: one per variable, in ``tree_leaves`` order, to create each in place
   (``training/state.py``); ``batched_init.initialize``."""
-  return batched_init.initialize(_flax_init(model_config), key, sample_input(model_config),
-                                 shardings)
+  return batched_init.initialize(
+    _flax_init(model_config), key, sample_input(model_config), shardings
+  )
 
 
 def init(model_config: NetworkConfig, key: jax.Array) -> Variables:
@@ -76,15 +79,22 @@ def init(model_config: NetworkConfig, key: jax.Array) -> Variables:
   return nn.unbox(init_boxed(model_config, key))
 
 
-def apply(variables: Variables, inputs: jax.Array, *, model_config: NetworkConfig,
-          train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
+def apply(
+  variables: Variables,
+  inputs: jax.Array,
+  *,
+  model_config: NetworkConfig,
+  train: bool = False,
+  rngs: Mapping[str, jax.Array] | None = None,
+):
   """Runs the network of ``model_config`` on ``inputs`` (with or without the batch axis).
 
   Returns:
     eval: the outputs dict. train: ``(outputs, new_batch_stats)``.
   """
-  return network_of(model_config).apply(variables, inputs, model_config=model_config,
-                                        train=train, rngs=rngs)
+  return network_of(model_config).apply(
+    variables, inputs, model_config=model_config, train=train, rngs=rngs
+  )
 
 
 def sample_input(model_config: NetworkConfig, batch: int = 1) -> jax.ShapeDtypeStruct:

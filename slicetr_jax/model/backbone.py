@@ -24,13 +24,26 @@ class InputEmbedding(nn.Module):
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
     b, s, d, _ = slices.shape
     x = jnp.transpose(slices, (0, 2, 3, 1)).astype(self.dtype)  # (B, D, 3, S): channels last
-    x = ConvStack((64, 128), (("slices", "channels"), ("channels_in", "channels")),
-                  dtype=self.dtype, fused_bn=self.fused_bn, name="conv2d_1x1")(x, train)
+    x = ConvStack(
+      (64, 128),
+      (("slices", "channels"), ("channels_in", "channels")),
+      dtype=self.dtype,
+      fused_bn=self.fused_bn,
+      name="conv2d_1x1",
+    )(x, train)
     # The 1×3 valid conv over (x, y, z) is a Dense on the flattened (3·128) window.
-    x = dense(128, ("channels_in", "channels"), dtype=self.dtype, name="conv2d_1x3")(x.reshape(b, d, -1))
+    x = dense(128, ("channels_in", "channels"), dtype=self.dtype, name="conv2d_1x3")(
+      x.reshape(b, d, -1)
+    )
     x = bn_relu(train, "channels", dtype=self.dtype, fused=self.fused_bn, name="bn_1x3")(x)
-    x = ConvStack((128, 128, 64, s), (("channels_in", "channels"),) * 3 + (("channels", "slices"),),
-                  linear_last=True, dtype=self.dtype, fused_bn=self.fused_bn, name="conv1d")(x, train)
+    x = ConvStack(
+      (128, 128, 64, s),
+      (("channels_in", "channels"),) * 3 + (("channels", "slices"),),
+      linear_last=True,
+      dtype=self.dtype,
+      fused_bn=self.fused_bn,
+      name="conv1d",
+    )(x, train)
     return jnp.swapaxes(x, 1, 2)  # (B, S, D)
 
 
@@ -76,8 +89,11 @@ def rematerialized(module: type[nn.Module], remat: str | None) -> type[nn.Module
   """
   if remat is None:
     return module
-  policy = (jax.checkpoint_policies.dots_with_no_batch_dims_saveable if remat == "dots"
-            else jax.checkpoint_policies.nothing_saveable)
+  policy = (
+    jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+    if remat == "dots"
+    else jax.checkpoint_policies.nothing_saveable
+  )
   # Argument 0 is the module itself, so ``train`` is argument 2.
   return nn.remat(module, static_argnums=(2,), policy=policy)
 
@@ -98,8 +114,9 @@ class LocalFeatureBlock(nn.Module):
     transformer = rematerialized(SliceTransformer, self.remat)
     mlp = rematerialized(SliceMLP, self.remat)
     for p in range(1, self.num_pairs + 1):
-      y = transformer(self.num_heads, self.dtype, self.attention, self.fused_bn,
-                      name=f"transformer{p}")(h, train)
+      y = transformer(
+        self.num_heads, self.dtype, self.attention, self.fused_bn, name=f"transformer{p}"
+      )(h, train)
       h = h + mlp(self.dtype, self.fused_bn, name=f"mlp{p}")(y, train).astype(h.dtype)
     return h
 
@@ -123,6 +140,12 @@ class Backbone(nn.Module):
   def __call__(self, slices: jax.Array, train: bool) -> jax.Array:
     x = InputEmbedding(self.dtype, self.fused_bn, name="input_embedding")(slices, train)
     x = SlicePositionalEmbedding(name="positional_embedding")(x.astype(jnp.float32))
-    return LocalFeatureBlock(self.num_heads, self.num_pairs, dtype=self.dtype,
-                             attention=self.attention, remat=self.remat, fused_bn=self.fused_bn,
-                             name="local_features")(x, train)
+    return LocalFeatureBlock(
+      self.num_heads,
+      self.num_pairs,
+      dtype=self.dtype,
+      attention=self.attention,
+      remat=self.remat,
+      fused_bn=self.fused_bn,
+      name="local_features",
+    )(x, train)

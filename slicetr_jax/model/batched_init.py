@@ -30,12 +30,14 @@ Initializer = Callable[..., jax.Array]
 
 # The calls recorded by the running `initialize` trace, and how it makes a placeholder.
 _state: contextvars.ContextVar[tuple[list, Callable] | None] = contextvars.ContextVar(
-    "deferred_inits", default=None)
+  "deferred_inits", default=None
+)
 
 
 def deferred(init: Initializer) -> Initializer:
   """``init`` (key, shape, dtype) -> array, recorded for a later draw when called under
   :func:`initialize`, and drawn at once otherwise."""
+
   def draw(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
     state = _state.get()
     if state is None:
@@ -45,6 +47,7 @@ def deferred(init: Initializer) -> Initializer:
     value = placeholder(shape, dtype)  # a fresh object: its identity marks the call
     calls.append((value, key, init, shape, dtype))
     return value
+
   return draw
 
 
@@ -53,8 +56,12 @@ def _drawer(init: Initializer, shape: tuple[int, ...], dtype: jnp.dtype, shardin
   return jax.jit(lambda key: init(key, shape, dtype), out_shardings=sharding)
 
 
-def initialize(init_fn: Callable[[jax.Array, jax.Array], Any], key: jax.Array,
-               sample: jax.ShapeDtypeStruct, shardings: Sequence[Any] | None = None) -> Any:
+def initialize(
+  init_fn: Callable[[jax.Array, jax.Array], Any],
+  key: jax.Array,
+  sample: jax.ShapeDtypeStruct,
+  shardings: Sequence[Any] | None = None,
+) -> Any:
   """``init_fn(key, zeros(sample))``, the same variables, with the deferred initializers' values
   drawn by small cached programs when ``key`` is concrete.
 
@@ -80,8 +87,9 @@ def initialize(init_fn: Callable[[jax.Array, jax.Array], Any], key: jax.Array,
     leaves, out["treedef"] = jax.tree_util.tree_flatten(variables)
     slot = {id(value): i for i, (value, *_) in enumerate(calls)}
     # Each leaf: (call, None) for a recorded draw, or (None, its value, computed already).
-    out["leaves"] = [(calls[slot[id(leaf)]][1:], None) if id(leaf) in slot else (None, leaf)
-                     for leaf in leaves]
+    out["leaves"] = [
+      (calls[slot[id(leaf)]][1:], None) if id(leaf) in slot else (None, leaf) for leaf in leaves
+    ]
 
   jax.eval_shape(trace, sample, jax.ShapeDtypeStruct((), jnp.float32))
   layout = out["leaves"]
@@ -93,8 +101,10 @@ def initialize(init_fn: Callable[[jax.Array, jax.Array], Any], key: jax.Array,
   for (call, kept), sharding in zip(layout, shardings):
     if call is None:
       if isinstance(kept, jax.core.Tracer):
-        raise ValueError("initialize: a variable's initial value depends on the input; wrap "
-                         "its initializer in batched_init.deferred or give it a constant")
+        raise ValueError(
+          "initialize: a variable's initial value depends on the input; wrap "
+          "its initializer in batched_init.deferred or give it a constant"
+        )
       values.append(kept if sharding is None else jax.device_put(kept, sharding))
     else:
       call_key, init, shape, dtype = call

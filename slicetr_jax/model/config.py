@@ -100,18 +100,28 @@ class ModelConfig:
       fail("attention", "None, 'xla', 'cudnn' or 'einsum'")
     if self.remat not in REMATS:
       fail("remat", "None, 'blocks' or 'dots'")
-    for field, allowed in (("input_channels", INPUT_CHANNELS), ("rotation_norm", ROTATION_NORMS),
-                           ("rotation_loss", ROTATION_LOSSES)):
+    for field, allowed in (
+      ("input_channels", INPUT_CHANNELS),
+      ("rotation_norm", ROTATION_NORMS),
+      ("rotation_loss", ROTATION_LOSSES),
+    ):
       if getattr(self, field) not in allowed:
         fail(field, f"one of {allowed}")
-    if (not isinstance(self.input_scale, (int, float)) or isinstance(self.input_scale, bool)
-        or not self.input_scale > 0 or self.input_scale == float("inf")):
+    if (
+      not isinstance(self.input_scale, (int, float))
+      or isinstance(self.input_scale, bool)
+      or not self.input_scale > 0
+      or self.input_scale == float("inf")
+    ):
       fail("input_scale", "meters > 0")
     if self.rotation_norm == "l2" and self.rotation_loss != "vector_cosine":
       # A unit vector read as three angles cannot leave [-1, 1] rad: headings near 180° are
       # out of its reach, and the per-angle loss cannot train it.
-      fail("rotation_norm", "'layernorm' with rotation_loss='per_angle' ('l2' outputs a unit "
-           "vector, which only rotation_loss='vector_cosine' can train)")
+      fail(
+        "rotation_norm",
+        "'layernorm' with rotation_loss='per_angle' ('l2' outputs a unit "
+        "vector, which only rotation_loss='vector_cosine' can train)",
+      )
     if self.attention == "cudnn" and self.dtype == "float32":
       fail("attention", "'xla' or None with float32 (cuDNN attention needs fp16/bf16)")
 
@@ -130,9 +140,9 @@ class ModelConfig:
 # paper: the published network, about 204 M parameters (16 heads × 128 = 2048 = D).
 # small: a workstation-sized network (4 heads × 128). tiny: the CPU quickstart and tests.
 PRESETS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(points_per_slice=2048, num_heads=16),
-    "small": ModelConfig(points_per_slice=512, num_heads=4),
-    "tiny": ModelConfig(points_per_slice=64, num_heads=2),
+  "paper": ModelConfig(points_per_slice=2048, num_heads=16),
+  "small": ModelConfig(points_per_slice=512, num_heads=4),
+  "tiny": ModelConfig(points_per_slice=64, num_heads=2),
 }
 
 

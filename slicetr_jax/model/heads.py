@@ -26,11 +26,16 @@ class ClassificationHead(nn.Module):
 
   @nn.compact
   def __call__(self, features: jax.Array, train: bool) -> jax.Array:
-    axes = (("slices", "channels"), ("channels_in", "channels"), ("channels_in", "channels"),
-            ("channels", "hidden"), ("hidden_in", "hidden"))
-    x = ConvStack((64, 128, 256, 512, 1024), axes, dtype=self.dtype, fused_bn=self.fused_bn,
-                  name="convs")(
-        jnp.swapaxes(features, 1, 2), train)  # (B, D, 1024)
+    axes = (
+      ("slices", "channels"),
+      ("channels_in", "channels"),
+      ("channels_in", "channels"),
+      ("channels", "hidden"),
+      ("hidden_in", "hidden"),
+    )
+    x = ConvStack(
+      (64, 128, 256, 512, 1024), axes, dtype=self.dtype, fused_bn=self.fused_bn, name="convs"
+    )(jnp.swapaxes(features, 1, 2), train)  # (B, D, 1024)
     x = jnp.max(x, axis=1)  # (B, 1024)
     x = dense(512, ("hidden_in", "hidden"), dtype=self.dtype, name="fc1")(x)
     x = bn_relu(train, "hidden", dtype=self.dtype, fused=self.fused_bn, name="bn_fc1")(x)
@@ -74,19 +79,26 @@ class LocalizationHead(nn.Module):
   def __call__(self, features: jax.Array) -> jax.Array:
     g = FeatureFilter(self.dtype, name="filter")(features)
     pooled = jnp.concatenate([jnp.max(g, axis=1), jnp.mean(g, axis=1)], axis=-1)  # (B, 2D)
-    shared = nn.relu(dense(1024, ("embed", "hidden"), dtype=self.dtype, kernel_init=_xavier,
-                           name="shared")(pooled))
+    shared = nn.relu(
+      dense(1024, ("embed", "hidden"), dtype=self.dtype, kernel_init=_xavier, name="shared")(pooled)
+    )
 
     def branch(name: str, normalize: bool) -> jax.Array:
       x = shared
       for i, width in enumerate((1024, 512, 256)):
-        x = dense(width, ("hidden_in", "hidden"), dtype=self.dtype, kernel_init=_xavier,
-                  name=f"{name}_fc{i}")(x)
+        x = dense(
+          width,
+          ("hidden_in", "hidden"),
+          dtype=self.dtype,
+          kernel_init=_xavier,
+          name=f"{name}_fc{i}",
+        )(x)
         if normalize:
           x = layer_norm("hidden", dtype=self.dtype, name=f"{name}_norm{i}")(x)
         x = nn.relu(x)
-      return dense(3, ("hidden", "pose"), dtype=self.dtype, kernel_init=_xavier,
-                   name=f"{name}_out")(x)
+      return dense(
+        3, ("hidden", "pose"), dtype=self.dtype, kernel_init=_xavier, name=f"{name}_out"
+      )(x)
 
     rotation = branch("rotation", self.rotation_norm == "layernorm")
     if self.rotation_norm == "l2":

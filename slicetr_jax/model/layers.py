@@ -29,33 +29,53 @@ from slicetr_jax.model.batched_init import deferred
 Initializer = Callable[..., jax.Array]
 
 
-def dense(features: int, axes: tuple[str, str], *, dtype, name: str | None = None,
-          kernel_init: Initializer = nn.initializers.lecun_normal(), use_bias: bool = True) -> nn.Dense:
+def dense(
+  features: int,
+  axes: tuple[str, str],
+  *,
+  dtype,
+  name: str | None = None,
+  kernel_init: Initializer = nn.initializers.lecun_normal(),
+  use_bias: bool = True,
+) -> nn.Dense:
   """nn.Dense whose kernel (in, out) and bias (out,) are named ``axes`` for sharding rules."""
   return nn.Dense(
-      features, use_bias=use_bias, dtype=dtype, name=name,
-      kernel_init=nn.with_logical_partitioning(deferred(kernel_init), axes),
-      bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axes[1],)))
+    features,
+    use_bias=use_bias,
+    dtype=dtype,
+    name=name,
+    kernel_init=nn.with_logical_partitioning(deferred(kernel_init), axes),
+    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axes[1],)),
+  )
 
 
 def batch_norm(train: bool, axis_name: str, *, dtype, name: str | None = None) -> nn.BatchNorm:
   """BatchNorm over the last axis, with PyTorch's defaults (momentum 0.1 there is 0.9 here)."""
   return nn.BatchNorm(
-      use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype, name=name,
-      scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
-      bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)))
+    use_running_average=not train,
+    momentum=0.9,
+    epsilon=1e-5,
+    dtype=dtype,
+    name=name,
+    scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
+    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)),
+  )
 
 
 def layer_norm(axis_name: str, *, dtype, name: str | None = None) -> nn.LayerNorm:
   return nn.LayerNorm(
-      epsilon=1e-5, dtype=dtype, name=name,
-      scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
-      bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)))
+    epsilon=1e-5,
+    dtype=dtype,
+    name=name,
+    scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
+    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)),
+  )
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _normalize_relu(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float
-                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+def _normalize_relu(
+  x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
   """(relu(BatchNorm_train(x)), mean, var): statistics over all axes but the last, in float32.
   (..., C) -> ((..., C), (C,), (C,))."""
   return _normalize_relu_fwd(x, scale, bias, eps)[0]
@@ -110,10 +130,18 @@ class BatchNormReLU(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     c = x.shape[-1]
-    scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(),
-                                                             (self.axis_name,)), (c,), jnp.float32)
-    bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros_init(),
-                                                           (self.axis_name,)), (c,), jnp.float32)
+    scale = self.param(
+      "scale",
+      nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+      (c,),
+      jnp.float32,
+    )
+    bias = self.param(
+      "bias",
+      nn.with_logical_partitioning(nn.initializers.zeros_init(), (self.axis_name,)),
+      (c,),
+      jnp.float32,
+    )
     ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
     ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
     x = x.astype(self.dtype)
@@ -171,10 +199,12 @@ class SliceMLP(nn.Module):
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
     s = x.shape[1]
     widths = (64, 64, 128, 128, 128, s)
-    axes = (("slices", "channels"),) + (("channels_in", "channels"),) * 4 + (("channels", "slices"),)
-    y = ConvStack(widths, axes, linear_last=True, dtype=self.dtype, fused_bn=self.fused_bn,
-                  name="convs")(
-        jnp.swapaxes(x, 1, 2), train)
+    axes = (
+      (("slices", "channels"),) + (("channels_in", "channels"),) * 4 + (("channels", "slices"),)
+    )
+    y = ConvStack(
+      widths, axes, linear_last=True, dtype=self.dtype, fused_bn=self.fused_bn, name="convs"
+    )(jnp.swapaxes(x, 1, 2), train)
     return jnp.swapaxes(y, 1, 2)
 
 
@@ -197,8 +227,10 @@ class SliceAttention(nn.Module):
     b, s, d = x.shape
     h = layer_norm("embed", dtype=self.dtype, name="norm")(x)
     split = lambda t: t.reshape(b, s, self.num_heads, d // self.num_heads)
-    q, k, v = (split(dense(d, ("embed", "heads"), dtype=self.dtype, name=n)(h))
-               for n in ("query", "key", "value"))
+    q, k, v = (
+      split(dense(d, ("embed", "heads"), dtype=self.dtype, name=n)(h))
+      for n in ("query", "key", "value")
+    )
     # (B, S, heads, head_dim), scaled by 1/sqrt(head_dim).
     if self.implementation == "einsum":
       out = einsum_attention(q, k, v)

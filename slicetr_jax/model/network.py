@@ -47,15 +47,16 @@ class SliceTransformerNet(nn.Module):
     c = self.config
     if (c.input_channels, c.input_scale) != ("xyz", 1.0):
       slices = input_channels(slices, c.input_channels, c.input_scale)
-    features = Backbone(c.num_heads, c.compute_dtype, c.attention, c.remat, c.fused_bn,
-                        c.num_pairs, name="backbone")(slices, train)
+    features = Backbone(
+      c.num_heads, c.compute_dtype, c.attention, c.remat, c.fused_bn, c.num_pairs, name="backbone"
+    )(slices, train)
     if c.head == "pose":
-      pose = LocalizationHead(c.compute_dtype, c.rotation_norm,
-                              name="localization_head")(features)
+      pose = LocalizationHead(c.compute_dtype, c.rotation_norm, name="localization_head")(features)
       s_t, s_r = PoseLossWeights(c.init_s_t, c.init_s_r, name="pose_loss_weights")()
       return {"pose": pose, "s_t": s_t, "s_r": s_r}
-    logits = ClassificationHead(c.num_classes, c.dropout_rate, c.compute_dtype, c.fused_bn,
-                                name="classification_head")(features, train)
+    logits = ClassificationHead(
+      c.num_classes, c.dropout_rate, c.compute_dtype, c.fused_bn, name="classification_head"
+    )(features, train)
     return {"logits": logits}
 
 
@@ -63,10 +64,13 @@ def _check_slices(slices: jax.Array, config: ModelConfig) -> None:
   """Checks slices (B, S, D, 3) or (S, D, 3) against the config, at trace time."""
   want = (config.num_slices, config.points_per_slice, 3)
   batch = (None,) if slices.ndim == 4 else ()
-  check_shape(slices, batch + want,
-              f"slices must have shape (B, {want[0]}, {want[1]}, 3) or ({want[0]}, "
-              f"{want[1]}, 3) for this ModelConfig (S={want[0]}, D={want[1]}); "
-              f"got {tuple(slices.shape)}")
+  check_shape(
+    slices,
+    batch + want,
+    f"slices must have shape (B, {want[0]}, {want[1]}, 3) or ({want[0]}, "
+    f"{want[1]}, 3) for this ModelConfig (S={want[0]}, D={want[1]}); "
+    f"got {tuple(slices.shape)}",
+  )
 
 
 def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
@@ -74,8 +78,14 @@ def sample_input(config: ModelConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
   return jax.ShapeDtypeStruct((batch, config.num_slices, config.points_per_slice, 3), jnp.float32)
 
 
-def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
-          train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
+def apply(
+  variables: Variables,
+  slices: jax.Array,
+  *,
+  model_config: ModelConfig,
+  train: bool = False,
+  rngs: Mapping[str, jax.Array] | None = None,
+):
   """Runs the network.
 
   Args:
@@ -93,19 +103,24 @@ def apply(variables: Variables, slices: jax.Array, *, model_config: ModelConfig,
   single = slices.ndim == 3
   if single:
     slices = slices[None]
-  unbatch = (lambda out: jax.tree_util.tree_map(lambda y: y[0] if y.ndim else y, out)) if single \
-      else (lambda out: out)
+  unbatch = (
+    (lambda out: jax.tree_util.tree_map(lambda y: y[0] if y.ndim else y, out))
+    if single
+    else (lambda out: out)
+  )
   if not train:
     return unbatch(model.apply(variables, slices, train=False))
   if model_config.head == "classification":
     if not (rngs and "dropout" in rngs):
-      raise ValueError("apply(train=True) needs rngs={'dropout': key}: the classification head "
-                       "uses dropout")
+      raise ValueError(
+        "apply(train=True) needs rngs={'dropout': key}: the classification head uses dropout"
+      )
     if slices.shape[0] == 1:
       # The head's BatchNorm over a batch of one outputs its bias: logits would not depend on
       # the input at all.
-      raise ValueError("apply(train=True) needs a batch of 2 or more frames for the "
-                       "classification head's BatchNorm; got 1")
-  outputs, mutated = model.apply(variables, slices, train=True, rngs=rngs,
-                                 mutable=["batch_stats"])
+      raise ValueError(
+        "apply(train=True) needs a batch of 2 or more frames for the "
+        "classification head's BatchNorm; got 1"
+      )
+  outputs, mutated = model.apply(variables, slices, train=True, rngs=rngs, mutable=["batch_stats"])
   return unbatch(outputs), mutated["batch_stats"]

@@ -61,8 +61,12 @@ class PointLocConfig:
   centers: tuple[int, ...] = (2048, 1024, 512, 256)
   radii: tuple[float, ...] = (0.2, 0.4, 0.8, 1.2)
   neighbors: tuple[int, ...] = (64, 32, 16, 16)
-  sa_widths: tuple[tuple[int, ...], ...] = ((64, 64, 128), (128, 128, 256), (128, 128, 256),
-                                            (128, 128, 256))
+  sa_widths: tuple[tuple[int, ...], ...] = (
+    (64, 64, 128),
+    (128, 128, 256),
+    (128, 128, 256),
+    (128, 128, 256),
+  )
   attention_width: int = 64
   global_widths: tuple[int, ...] = (256, 512, 1024)
   regressor_widths: tuple[int, ...] = (512, 128, 64)
@@ -75,8 +79,7 @@ class PointLocConfig:
 
   def __post_init__(self):
     def fail(field, expected):
-      raise ValueError(f"PointLocConfig.{field}: expected {expected}, got "
-                       f"{getattr(self, field)!r}")
+      raise ValueError(f"PointLocConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
 
     def positive(x):
       return isinstance(x, int) and not isinstance(x, bool) and x > 0
@@ -93,10 +96,12 @@ class PointLocConfig:
     if len(self.radii) != layers or not all(r > 0 for r in self.radii):
       fail("radii", f"{layers} positive radii, one per layer")
     if len(self.neighbors) != layers or not all(
-        positive(k) and k <= p for k, p in zip(self.neighbors, previous)):
+      positive(k) and k <= p for k, p in zip(self.neighbors, previous)
+    ):
       fail("neighbors", f"{layers} positive counts, each at most the points of its layer")
-    if len(self.sa_widths) != layers or not all(w and all(map(positive, w))
-                                                 for w in self.sa_widths):
+    if len(self.sa_widths) != layers or not all(
+      w and all(map(positive, w)) for w in self.sa_widths
+    ):
       fail("sa_widths", f"{layers} non-empty tuples of positive widths")
     for field in ("global_widths", "regressor_widths"):
       widths = getattr(self, field)
@@ -125,57 +130,64 @@ class PointLocConfig:
 # tiny: the CPU quickstart and tests: the same four layers on 512 points, radii scaled to the
 # sparser draw (a train step on 8 frames takes about 0.25 s on 2 CPU cores).
 PRESETS: dict[str, PointLocConfig] = {
-    "paper": PointLocConfig(),
-    "tiny": PointLocConfig(
-        num_points=512, centers=(128, 64, 32, 16), radii=(1.5, 3.0, 6.0, 12.0),
-        neighbors=(16, 16, 16, 16), sa_widths=((32, 32, 64), (64, 64, 128), (64, 64, 128),
-                                               (64, 64, 128)),
-        attention_width=32, global_widths=(128, 256, 512), regressor_widths=(256, 64, 32)),
+  "paper": PointLocConfig(),
+  "tiny": PointLocConfig(
+    num_points=512,
+    centers=(128, 64, 32, 16),
+    radii=(1.5, 3.0, 6.0, 12.0),
+    neighbors=(16, 16, 16, 16),
+    sa_widths=((32, 32, 64), (64, 64, 128), (64, 64, 128), (64, 64, 128)),
+    attention_width=32,
+    global_widths=(128, 256, 512),
+    regressor_widths=(256, 64, 32),
+  ),
 }
 
 # What the paper leaves open, as this module decides it (docs/model.md prints this list).
 INTERPRETATIONS: tuple[str, ...] = (
-    "**Input.** N = 4,096 points per frame (tiny: 512), x, y, z in the sensor frame, meters, "
-    "not normalized; intensity is not read. `sample_points` draws them stratified over the "
-    "frame's valid points in scan order (point i is member floor((i + u_i)·n / N), u_i ~ U[0,1) "
-    "in training, 0.5 in evaluation), repeating members when a frame has fewer than N: the "
-    "slicing's rule, so a prediction does not depend on the rest of the batch. Every valid "
-    "point counts; there is no range cut-off.",
-    "**Set abstraction.** Four layers, centers 2048, 1024, 512, 256, radii 0.2, 0.4, 0.8, "
-    "1.2 m, K = 64, 32, 16, 16, shared MLPs (64, 64, 128), (128, 128, 256) × 3, as we read the "
-    "paper (tiny: 128, 64, 32, 16 centers, 1.5, 3, 6, 12 m, K = 16). The radii are kept in "
-    "meters, unscaled. On outdoor scans they are small: over 10 `synthetic_town/tiny` test "
-    "frames a ball holds on average 1.3, 1.2, 1.2, 1.0 points within its radius in the four "
-    "layers (tiny: 3.0, 1.4, 1.3, 1.5), the rest of its K slots repeating its first member, so "
-    "the layers act mostly as shared MLPs on the farthest-point centers.",
-    "**Sampling and grouping with static shapes.** Farthest-point sampling starts at the "
-    "first point (a `lax.fori_loop`); the ball query is PointNet++'s: the first K points "
-    "within the radius in the points' order (a cumulative count and a binary search per "
-    "slot), a ball with fewer repeating its first member. A ball's input is its points' "
-    "offsets from the center (not divided by the radius) concatenated with their features; "
-    "BatchNorm + ReLU follow "
-    "every 1×1 conv; the max runs over the K points. `sampling='stride'` replaces the "
-    "farthest-point sampling by every (n/m)-th point.",
-    "**Self-attention module.** A per-point weight in (0, 1): a shared MLP C→64→1 (ReLU, then "
-    "sigmoid) on the last layer's features, multiplied into them. The paper's module re-weights "
-    "point features with a learned mask; the hidden width is ours (tiny: 32).",
-    "**Group-all layer.** The centers' coordinates concatenated with the weighted features, "
-    "a shared MLP (256, 512, 1024) with BatchNorm + ReLU, and a max over the points: the "
-    "1024-d global feature (tiny: (128, 256, 512)).",
-    "**Pose regressor.** Two branches on the global feature, each Dense 512, 128, 64 with ReLU "
-    "and a linear output of 3, Xavier-uniform (tiny: 256, 64, 32); no BatchNorm or dropout.",
-    "**Rotation and loss: this project's, not the paper's.** PointLoc regresses the log "
-    "quaternion with an L1 term; here the rotation branch outputs (roll, pitch, yaw) in "
-    "radians and the loss is `losses.pose_loss`, the same learnable-weight family "
-    "(exp(-s_t)·L1 of the normalized translation + s_t + exp(-s_r)·(1 - cos) + s_r, s_t = 0, "
-    "s_r = -3 at the start), so the localization steps, metrics and reports are shared.",
+  "**Input.** N = 4,096 points per frame (tiny: 512), x, y, z in the sensor frame, meters, "
+  "not normalized; intensity is not read. `sample_points` draws them stratified over the "
+  "frame's valid points in scan order (point i is member floor((i + u_i)·n / N), u_i ~ U[0,1) "
+  "in training, 0.5 in evaluation), repeating members when a frame has fewer than N: the "
+  "slicing's rule, so a prediction does not depend on the rest of the batch. Every valid "
+  "point counts; there is no range cut-off.",
+  "**Set abstraction.** Four layers, centers 2048, 1024, 512, 256, radii 0.2, 0.4, 0.8, "
+  "1.2 m, K = 64, 32, 16, 16, shared MLPs (64, 64, 128), (128, 128, 256) × 3, as we read the "
+  "paper (tiny: 128, 64, 32, 16 centers, 1.5, 3, 6, 12 m, K = 16). The radii are kept in "
+  "meters, unscaled. On outdoor scans they are small: over 10 `synthetic_town/tiny` test "
+  "frames a ball holds on average 1.3, 1.2, 1.2, 1.0 points within its radius in the four "
+  "layers (tiny: 3.0, 1.4, 1.3, 1.5), the rest of its K slots repeating its first member, so "
+  "the layers act mostly as shared MLPs on the farthest-point centers.",
+  "**Sampling and grouping with static shapes.** Farthest-point sampling starts at the "
+  "first point (a `lax.fori_loop`); the ball query is PointNet++'s: the first K points "
+  "within the radius in the points' order (a cumulative count and a binary search per "
+  "slot), a ball with fewer repeating its first member. A ball's input is its points' "
+  "offsets from the center (not divided by the radius) concatenated with their features; "
+  "BatchNorm + ReLU follow "
+  "every 1×1 conv; the max runs over the K points. `sampling='stride'` replaces the "
+  "farthest-point sampling by every (n/m)-th point.",
+  "**Self-attention module.** A per-point weight in (0, 1): a shared MLP C→64→1 (ReLU, then "
+  "sigmoid) on the last layer's features, multiplied into them. The paper's module re-weights "
+  "point features with a learned mask; the hidden width is ours (tiny: 32).",
+  "**Group-all layer.** The centers' coordinates concatenated with the weighted features, "
+  "a shared MLP (256, 512, 1024) with BatchNorm + ReLU, and a max over the points: the "
+  "1024-d global feature (tiny: (128, 256, 512)).",
+  "**Pose regressor.** Two branches on the global feature, each Dense 512, 128, 64 with ReLU "
+  "and a linear output of 3, Xavier-uniform (tiny: 256, 64, 32); no BatchNorm or dropout.",
+  "**Rotation and loss: this project's, not the paper's.** PointLoc regresses the log "
+  "quaternion with an L1 term; here the rotation branch outputs (roll, pitch, yaw) in "
+  "radians and the loss is `losses.pose_loss`, the same learnable-weight family "
+  "(exp(-s_t)·L1 of the normalized translation + s_t + exp(-s_r)·(1 - cos) + s_r, s_t = 0, "
+  "s_r = -3 at the start), so the localization steps, metrics and reports are shared.",
 )
 
 
 # --- sampling and grouping: pure functions with static shapes --------------------------------
 
-def sample_points(points: jax.Array, valid: jax.Array, num_points: int,
-                  key: jax.Array | None = None) -> jax.Array:
+
+def sample_points(
+  points: jax.Array, valid: jax.Array, num_points: int, key: jax.Array | None = None
+) -> jax.Array:
   """Each frame's valid points, ``num_points`` of them, stratified in their stored order.
 
   Point i is valid member floor((i + u_i)·n / num_points) of the frame's n, with u_i ~ U[0, 1)
@@ -191,13 +203,20 @@ def sample_points(points: jax.Array, valid: jax.Array, num_points: int,
   Returns:
     (B, N, 3) float32.
   """
-  check_shape(points, (None, None, None), shape_message(
-      "sample_points", "points of shape (B, Nmax, C >= 3)", points.shape))
-  check_shape(valid, points.shape[:2], shape_message(
-      "sample_points", f"valid of shape {tuple(points.shape[:2])}", valid.shape))
+  check_shape(
+    points,
+    (None, None, None),
+    shape_message("sample_points", "points of shape (B, Nmax, C >= 3)", points.shape),
+  )
+  check_shape(
+    valid,
+    points.shape[:2],
+    shape_message("sample_points", f"valid of shape {tuple(points.shape[:2])}", valid.shape),
+  )
   if points.shape[-1] < 3:
-    raise ValueError(shape_message("sample_points", "points of shape (B, Nmax, C >= 3)",
-                                   points.shape))
+    raise ValueError(
+      shape_message("sample_points", "points of shape (B, Nmax, C >= 3)", points.shape)
+    )
   b, nmax = valid.shape
   rank = jnp.cumsum(valid.astype(jnp.int32), axis=-1)  # rank[j]: valid rows up to j
   n = rank[:, -1:]
@@ -277,6 +296,7 @@ def gather(x: jax.Array, idx: jax.Array) -> jax.Array:
 
 # --- the network ------------------------------------------------------------------------------
 
+
 class SetAbstraction(nn.Module):
   """Sample centers, group balls around them, a shared MLP and a max over each ball.
 
@@ -293,13 +313,15 @@ class SetAbstraction(nn.Module):
   fused_bn: bool = True
 
   @nn.compact
-  def __call__(self, xyz: jax.Array, features: jax.Array | None, train: bool
-               ) -> tuple[jax.Array, jax.Array]:
+  def __call__(
+    self, xyz: jax.Array, features: jax.Array | None, train: bool
+  ) -> tuple[jax.Array, jax.Array]:
     if self.sampling == "fps":
       idx = farthest_point_sample(xyz, self.num_centers)
     else:
-      idx = jnp.broadcast_to(stride_sample(xyz.shape[1], self.num_centers),
-                             (xyz.shape[0], self.num_centers))
+      idx = jnp.broadcast_to(
+        stride_sample(xyz.shape[1], self.num_centers), (xyz.shape[0], self.num_centers)
+      )
     centers = gather(xyz, idx)
     balls = ball_query(xyz, centers, self.radius, self.num_neighbors)  # (B, m, K)
     x = gather(xyz, balls) - centers[:, :, None]  # offsets from the center (B, m, K, 3)
@@ -307,7 +329,8 @@ class SetAbstraction(nn.Module):
       x = jnp.concatenate([x, gather(features, balls).astype(x.dtype)], axis=-1)
     axes = (("channels_in", "channels"),) * len(self.widths)
     x = ConvStack(self.widths, axes, dtype=self.dtype, fused_bn=self.fused_bn, name="mlp")(
-        x.astype(self.dtype), train)
+      x.astype(self.dtype), train
+    )
     return centers, jnp.max(x, axis=2)
 
   def summary_note(self) -> str:
@@ -323,8 +346,9 @@ class PointAttention(nn.Module):
 
   @nn.compact
   def __call__(self, features: jax.Array) -> jax.Array:
-    h = nn.relu(dense(self.width, ("channels_in", "channels"), dtype=self.dtype,
-                      name="mask_conv1")(features))
+    h = nn.relu(
+      dense(self.width, ("channels_in", "channels"), dtype=self.dtype, name="mask_conv1")(features)
+    )
     weight = nn.sigmoid(dense(1, ("channels", None), dtype=self.dtype, name="mask_conv2")(h))
     return features * weight
 
@@ -341,8 +365,7 @@ class GroupAll(nn.Module):
   def __call__(self, xyz: jax.Array, features: jax.Array, train: bool) -> jax.Array:
     x = jnp.concatenate([xyz.astype(self.dtype), features.astype(self.dtype)], axis=-1)
     axes = (("channels_in", "channels"),) * (len(self.widths) - 1) + (("channels", "hidden"),)
-    x = ConvStack(self.widths, axes, dtype=self.dtype, fused_bn=self.fused_bn, name="mlp")(
-        x, train)
+    x = ConvStack(self.widths, axes, dtype=self.dtype, fused_bn=self.fused_bn, name="mlp")(x, train)
     return jnp.max(x, axis=1)
 
 
@@ -357,11 +380,13 @@ class PointLocEncoder(nn.Module):
     c = self.config
     xyz, features = points, None
     for i, (m, r, k, widths) in enumerate(zip(c.centers, c.radii, c.neighbors, c.sa_widths)):
-      xyz, features = SetAbstraction(m, r, k, widths, c.sampling, c.compute_dtype, c.fused_bn,
-                                     name=f"sa{i}")(xyz, features, train)
+      xyz, features = SetAbstraction(
+        m, r, k, widths, c.sampling, c.compute_dtype, c.fused_bn, name=f"sa{i}"
+      )(xyz, features, train)
     features = PointAttention(c.attention_width, c.compute_dtype, name="attention")(features)
     return GroupAll(c.global_widths, c.compute_dtype, c.fused_bn, name="group_all")(
-        xyz, features, train)
+      xyz, features, train
+    )
 
 
 class PoseRegressor(nn.Module):
@@ -377,10 +402,12 @@ class PoseRegressor(nn.Module):
       x = feature
       for i, width in enumerate(self.widths):
         axes = ("hidden_in", "hidden") if i else ("embed", "hidden")
-        x = nn.relu(dense(width, axes, dtype=self.dtype, kernel_init=_xavier,
-                          name=f"{name}_fc{i}")(x))
-      return dense(3, ("hidden", "pose"), dtype=self.dtype, kernel_init=_xavier,
-                   name=f"{name}_out")(x)
+        x = nn.relu(
+          dense(width, axes, dtype=self.dtype, kernel_init=_xavier, name=f"{name}_fc{i}")(x)
+        )
+      return dense(
+        3, ("hidden", "pose"), dtype=self.dtype, kernel_init=_xavier, name=f"{name}_out"
+      )(x)
 
     return jnp.concatenate([branch("translation"), branch("rotation")], -1).astype(jnp.float32)
 
@@ -405,6 +432,7 @@ class PointLocNet(nn.Module):
 
 # --- the functional API (``slicetr_jax.model`` dispatches here on the config's type) ----------
 
+
 def sample_input(config: PointLocConfig, batch: int = 1) -> jax.ShapeDtypeStruct:
   """The abstract input (batch, N, 3) float32 that ``init`` traces with."""
   return jax.ShapeDtypeStruct((batch, config.num_points, 3), jnp.float32)
@@ -412,13 +440,22 @@ def sample_input(config: PointLocConfig, batch: int = 1) -> jax.ShapeDtypeStruct
 
 def _check_points(points: jax.Array, config: PointLocConfig) -> None:
   batch = (None,) if points.ndim == 3 else ()
-  check_shape(points, batch + (config.num_points, 3),
-              f"points must have shape (B, {config.num_points}, 3) or ({config.num_points}, 3) "
-              f"for this PointLocConfig (N={config.num_points}); got {tuple(points.shape)}")
+  check_shape(
+    points,
+    batch + (config.num_points, 3),
+    f"points must have shape (B, {config.num_points}, 3) or ({config.num_points}, 3) "
+    f"for this PointLocConfig (N={config.num_points}); got {tuple(points.shape)}",
+  )
 
 
-def apply(variables: Variables, points: jax.Array, *, model_config: PointLocConfig,
-          train: bool = False, rngs: Mapping[str, jax.Array] | None = None):
+def apply(
+  variables: Variables,
+  points: jax.Array,
+  *,
+  model_config: PointLocConfig,
+  train: bool = False,
+  rngs: Mapping[str, jax.Array] | None = None,
+):
   """Runs PointLoc.
 
   Args:
@@ -464,7 +501,24 @@ def get_preset(name: str, **overrides) -> PointLocConfig:
   return PRESETS[name].replace(**overrides)
 
 
-__all__ = ["INTERPRETATIONS", "PRESETS", "GroupAll", "PointAttention", "PointLocConfig",
-           "PointLocEncoder", "PointLocNet", "PoseRegressor", "SetAbstraction", "apply",
-           "ball_query", "farthest_point_sample", "gather", "get_preset", "square_distances",
-           "grouping_flops", "sample_input", "sample_points", "stride_sample"]
+__all__ = [
+  "INTERPRETATIONS",
+  "PRESETS",
+  "GroupAll",
+  "PointAttention",
+  "PointLocConfig",
+  "PointLocEncoder",
+  "PointLocNet",
+  "PoseRegressor",
+  "SetAbstraction",
+  "apply",
+  "ball_query",
+  "farthest_point_sample",
+  "gather",
+  "get_preset",
+  "square_distances",
+  "grouping_flops",
+  "sample_input",
+  "sample_points",
+  "stride_sample",
+]

@@ -50,6 +50,7 @@ class Block:
 class _Call:
   """One module call of the abstract forward pass (batch 1). Calls are listed as they return:
   children before their parent, siblings in call order."""
+
   path: tuple[str, ...]
   module: nn.Module
   output: Any  # the abstract output pytree
@@ -84,8 +85,7 @@ def _trace(config: NetworkConfig) -> tuple[list[_Call], Any]:
   def record(next_fun, args, kwargs, context):
     out = next_fun(*args, **kwargs)
     if context.method_name == "__call__":
-      calls.append(_Call(context.module.path, context.module, out,
-                         _own_macs(context.module, args)))
+      calls.append(_Call(context.module.path, context.module, out, _own_macs(context.module, args)))
     return out
 
   with nn.intercept_methods(record):
@@ -95,7 +95,7 @@ def _trace(config: NetworkConfig) -> tuple[list[_Call], Any]:
 
 
 def _under(calls: list[_Call], path: tuple[str, ...]) -> list[_Call]:
-  return [c for c in calls if c.path[:len(path)] == path]
+  return [c for c in calls if c.path[: len(path)] == path]
 
 
 def _instances(calls: list[_Call], cls: type[nn.Module]) -> list[_Call]:
@@ -152,12 +152,18 @@ def blocks(config: NetworkConfig) -> list[Block]:
     first = _under(inner, transformers[0].path)
     per_transformer = (len(_instances(first, SliceAttention)), len(_instances(first, SliceMLP)))
     rows += [
-        row(call, f"{_label(cls)} ({len(transformers)} × [{_label(SliceTransformer)}, "
-                  f"{_label(SliceMLP)}])"),
-        row(transformers[0], f"{_label(SliceTransformer)} ({per_transformer[0]} MHA + "
-                             f"{per_transformer[1]} {_label(SliceMLP)}), each", 1),
-        row(attentions[0], f"{_label(SliceAttention)}, each of {len(attentions)}", 2),
-        row(mlps[0], f"{_label(SliceMLP)}, each of {len(mlps)}", 2),
+      row(
+        call,
+        f"{_label(cls)} ({len(transformers)} × [{_label(SliceTransformer)}, {_label(SliceMLP)}])",
+      ),
+      row(
+        transformers[0],
+        f"{_label(SliceTransformer)} ({per_transformer[0]} MHA + "
+        f"{per_transformer[1]} {_label(SliceMLP)}), each",
+        1,
+      ),
+      row(attentions[0], f"{_label(SliceAttention)}, each of {len(attentions)}", 2),
+      row(mlps[0], f"{_label(SliceMLP)}, each of {len(mlps)}", 2),
     ]
   top_rows = [r for r in rows if r.depth == 0]
   rows.append(Block("total", "", sum(r.params for r in top_rows), sum(r.flops for r in top_rows)))
@@ -169,8 +175,10 @@ def total_flops(config: NetworkConfig) -> int:
 
 
 def _table(config: NetworkConfig) -> list[str]:
-  out = ["| block | output per frame | parameters | forward GFLOP/frame |",
-         "| --- | --- | ---: | ---: |"]
+  out = [
+    "| block | output per frame | parameters | forward GFLOP/frame |",
+    "| --- | --- | ---: | ---: |",
+  ]
   for b in blocks(config):
     label = ("&nbsp;&nbsp;" * 2 * b.depth) + (f"**{b.name}**" if b.name == "total" else b.name)
     out.append(f"| {label} | {b.shape} | {b.params:,} | {b.flops / 1e9:.3f} |")
@@ -179,40 +187,62 @@ def _table(config: NetworkConfig) -> list[str]:
 
 def pointloc_markdown() -> list[str]:
   """The PointLoc section: a table per preset, then the interpretations."""
-  out = ["## PointLoc (Wang et al., 2021), the Table II baseline: `configs/pointloc.py`", "",
-         "The framework's second network (`slicetr_jax/model/pointloc.py`, task `pointloc`):",
-         "a PointNet++ encoder on the raw points, a self-attention module, a group-all layer",
-         "and a two-branch pose regressor, trained with the same pose loss and scored by the",
-         "same reports as `localize`. The sampling and grouping (farthest-point sampling, ball",
-         "query) are distance computations, not matrix products: their arithmetic, 8 FLOP per",
-         "point pair, is given under each table and is not in its total.", ""]
+  out = [
+    "## PointLoc (Wang et al., 2021), the Table II baseline: `configs/pointloc.py`",
+    "",
+    "The framework's second network (`slicetr_jax/model/pointloc.py`, task `pointloc`):",
+    "a PointNet++ encoder on the raw points, a self-attention module, a group-all layer",
+    "and a two-branch pose regressor, trained with the same pose loss and scored by the",
+    "same reports as `localize`. The sampling and grouping (farthest-point sampling, ball",
+    "query) are distance computations, not matrix products: their arithmetic, 8 FLOP per",
+    "point pair, is given under each table and is not in its total.",
+    "",
+  ]
   for name, config in pointloc.PRESETS.items():
-    sa = ", ".join(f"{m}/{r:g} m/{k}" for m, r, k in zip(config.centers, config.radii,
-                                                        config.neighbors))
-    out += [f"### PointLoc `{name}`, task `pointloc`: N={config.num_points} points; "
-            f"centers/radius/K {sa}", ""]
+    sa = ", ".join(
+      f"{m}/{r:g} m/{k}" for m, r, k in zip(config.centers, config.radii, config.neighbors)
+    )
+    out += [
+      f"### PointLoc `{name}`, task `pointloc`: N={config.num_points} points; "
+      f"centers/radius/K {sa}",
+      "",
+    ]
     out += _table(config)[:-1]
-    out += ["", f"Sampling and grouping: {pointloc.grouping_flops(config) / 1e9:.3f} GFLOP/frame "
-                f"beside the total.", ""]
-  out += ["### PointLoc: interpretations", "",
-          "What the PointLoc paper leaves open, as `slicetr_jax/model/pointloc.py` decides it:",
-          ""]
+    out += [
+      "",
+      f"Sampling and grouping: {pointloc.grouping_flops(config) / 1e9:.3f} GFLOP/frame "
+      f"beside the total.",
+      "",
+    ]
+  out += [
+    "### PointLoc: interpretations",
+    "",
+    "What the PointLoc paper leaves open, as `slicetr_jax/model/pointloc.py` decides it:",
+    "",
+  ]
   out += [f"- {text}" for text in pointloc.INTERPRETATIONS]
   return out + [""]
 
 
 def markdown() -> str:
-  out = ["# Model: blocks, parameters and forward FLOPs", "",
-         "Generated by `python -m slicetr_jax.model.summary > docs/model.md`. Parameters are",
-         "counted from the variables tree (`jax.eval_shape`); FLOPs per frame are the analytic",
-         "count of the matrix products (2 per multiply-add), which `tests/test_model.py` checks",
-         "against XLA's cost analysis of the compiled forward pass. BatchNorm running statistics",
-         "(`batch_stats`) are not parameters and are not counted.", ""]
+  out = [
+    "# Model: blocks, parameters and forward FLOPs",
+    "",
+    "Generated by `python -m slicetr_jax.model.summary > docs/model.md`. Parameters are",
+    "counted from the variables tree (`jax.eval_shape`); FLOPs per frame are the analytic",
+    "count of the matrix products (2 per multiply-add), which `tests/test_model.py` checks",
+    "against XLA's cost analysis of the compiled forward pass. BatchNorm running statistics",
+    "(`batch_stats`) are not parameters and are not counted.",
+    "",
+  ]
   for name, preset in PRESETS.items():
     for task, head in (("pretext", "classification"), ("localize", "pose")):
       config = preset.replace(head=head)
-      out += [f"## `{name}`, task `{task}`: S={config.num_slices}, D={config.points_per_slice}, "
-              f"{config.num_heads} heads × {config.head_dim}", ""]
+      out += [
+        f"## `{name}`, task `{task}`: S={config.num_slices}, D={config.points_per_slice}, "
+        f"{config.num_heads} heads × {config.head_dim}",
+        "",
+      ]
       out += _table(config)
   out += pointloc_markdown()
   return "\n".join(out)

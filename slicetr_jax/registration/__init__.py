@@ -16,10 +16,28 @@
 
 from slicetr_jax.registration.refine import dataset_map, refine_frames
 from slicetr_jax.registration.scan import prepare_scan
-from slicetr_jax.registration.solver import (RegistrationConfig, prepare, prepare_and_register,
-                                             register, register_one)
+from slicetr_jax.registration.solver import (
+  RegistrationConfig,
+  prepare,
+  prepare_and_register,
+  register,
+  register_one,
+)
 from slicetr_jax.registration.voxel_map import Level, VoxelMap, build, load, lookup, save
 
-__all__ = ["Level", "RegistrationConfig", "VoxelMap", "build", "dataset_map", "load", "lookup",
-           "prepare", "prepare_and_register", "prepare_scan", "refine_frames", "register",
-           "register_one", "save"]
+__all__ = [
+  "Level",
+  "RegistrationConfig",
+  "VoxelMap",
+  "build",
+  "dataset_map",
+  "load",
+  "lookup",
+  "prepare",
+  "prepare_and_register",
+  "prepare_scan",
+  "refine_frames",
+  "register",
+  "register_one",
+  "save",
+]

@@ -1,8 +1,8 @@
 """Host-side use of the registration: maps of datasets, and refining many frames' poses.
 
-    vmap = refine.dataset_map(builder, "train")                  # or voxel_map.load(path)
-    out = refine.refine_frames(vmap, frames, priors, RegistrationConfig(search_radius=120.0))
-    out["pose"], out["converged"]                                # (N, 6), (N,)
+vmap = refine.dataset_map(builder, "train")                  # or voxel_map.load(path)
+out = refine.refine_frames(vmap, frames, priors, RegistrationConfig(search_radius=120.0))
+out["pose"], out["converged"]                                # (N, 6), (N,)
 """
 
 from __future__ import annotations
@@ -33,19 +33,20 @@ def default_config() -> ml_collections.ConfigDict:
   over 120 m and every heading, then the coarse-to-fine solver (docs/registration.md).
   """
   c = ml_collections.ConfigDict()
-  c.map = ""               # a saved map (.npz); "": built from map_split and cached in the workdir
-  c.map_split = "train"    # the frames (at their ground-truth poses) a built map is made of
+  c.map = ""  # a saved map (.npz); "": built from map_split and cached in the workdir
+  c.map_split = "train"  # the frames (at their ground-truth poses) a built map is made of
   c.resolutions = (4.0, 2.0, 1.0, 0.5)
-  c.map_voxel = 0.2        # the point map's voxel, before the Gaussians
-  c.max_points = 131072    # rows per scan fed to the solver (a 64-beam scan has ~120k)
+  c.map_voxel = 0.2  # the point map's voxel, before the Gaussians
+  c.max_points = 131072  # rows per scan fed to the solver (a 64-beam scan has ~120k)
   c.batch_size = 8
   c.search_radius = 120.0
   c.search_candidates = 6
   return c
 
 
-def settings(refine: Mapping[str, Any] | None
-             ) -> tuple[ml_collections.ConfigDict, RegistrationConfig]:
+def settings(
+  refine: Mapping[str, Any] | None,
+) -> tuple[ml_collections.ConfigDict, RegistrationConfig]:
   """A ``refine`` block over the defaults (missing fields, or a run saved before the block
   existed, get them), and its :class:`RegistrationConfig`."""
   merged = default_config()
@@ -64,8 +65,9 @@ def registration_config(refine: Mapping[str, Any] | None) -> RegistrationConfig:
   return settings(refine)[1]
 
 
-def map_points(builder: Any, split: str = "train", voxel: float = 0.2,
-               show_progress: bool = True) -> np.ndarray:
+def map_points(
+  builder: Any, split: str = "train", voxel: float = 0.2, show_progress: bool = True
+) -> np.ndarray:
   """(M, 4) world points of a localization dataset's split: every frame at its ground-truth
   pose (``pose_matrix``), voxel down-sampled. ``synthetic_town``'s own ``map.npy`` (its
   ``train`` frames without the moving clutter) is used for its ``train`` split."""
@@ -76,25 +78,36 @@ def map_points(builder: Any, split: str = "train", voxel: float = 0.2,
   if len(source) == 0:
     raise ValueError(f"{builder.name}:{split}: no frames to build a map from")
   builder_ = maps.MapBuilder(voxel, chunk_frames=32)
-  for i in tqdm.trange(len(source), desc=f"map of {split}", unit="frame",
-                       disable=not show_progress, leave=False):
+  for i in tqdm.trange(
+    len(source), desc=f"map of {split}", unit="frame", disable=not show_progress, leave=False
+  ):
     example = source[i]
     if "pose_matrix" not in example:
-      raise ValueError(f"{builder.name}:{split}: examples have no pose_matrix; a map needs "
-                       "frames with poses")
+      raise ValueError(
+        f"{builder.name}:{split}: examples have no pose_matrix; a map needs frames with poses"
+      )
     builder_.add(np.asarray(example["points"]), np.asarray(example["pose_matrix"]))
   return builder_.result()
 
 
-def dataset_map(builder: Any, split: str = "train", *,
-                resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5), voxel: float = 0.2,
-                cache: str | pathlib.Path | None = None,
-                show_progress: bool = True) -> voxel_map.VoxelMap:
+def dataset_map(
+  builder: Any,
+  split: str = "train",
+  *,
+  resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5),
+  voxel: float = 0.2,
+  cache: str | pathlib.Path | None = None,
+  show_progress: bool = True,
+) -> voxel_map.VoxelMap:
   """The voxel map of a dataset split, read from ``cache`` when it holds one of the same
   dataset, split and resolutions, else built (and saved there)."""
   resolutions = tuple(float(r) for r in resolutions)
-  meta = {"dataset": f"{builder.name}/{builder.builder_config.name}", "split": split,
-          "resolutions": list(resolutions), "voxel": voxel}
+  meta = {
+    "dataset": f"{builder.name}/{builder.builder_config.name}",
+    "split": split,
+    "resolutions": list(resolutions),
+    "voxel": voxel,
+  }
   if cache is not None and pathlib.Path(cache).exists():
     vmap, header = voxel_map.load_with_header(cache)
     if header.get("metadata") == meta:
@@ -126,10 +139,17 @@ def _bucket(n: int) -> int:
   return max(4096, 1 << (int(n) - 1).bit_length())
 
 
-def refine_frames(vmap: voxel_map.VoxelMap, frames: Sequence[np.ndarray], priors: np.ndarray,
-                  config: RegistrationConfig = RegistrationConfig(), *, batch_size: int = 8,
-                  max_points: int = 131072, show_progress: bool = True,
-                  desc: str = "refine") -> dict[str, np.ndarray]:
+def refine_frames(
+  vmap: voxel_map.VoxelMap,
+  frames: Sequence[np.ndarray],
+  priors: np.ndarray,
+  config: RegistrationConfig = RegistrationConfig(),
+  *,
+  batch_size: int = 8,
+  max_points: int = 131072,
+  show_progress: bool = True,
+  desc: str = "refine",
+) -> dict[str, np.ndarray]:
   """Registers every frame against the map, from its prior pose.
 
   Args:
@@ -149,16 +169,19 @@ def refine_frames(vmap: voxel_map.VoxelMap, frames: Sequence[np.ndarray], priors
   if priors.ndim == 2 and priors.shape[1] == 6:
     priors = np.asarray(geometry.pose_to_matrix(priors))
   if priors.ndim != 3 or priors.shape[1:] != (4, 4) or len(priors) != len(frames):
-    raise ValueError(f"refine_frames: priors must be (N, 6) or (N, 4, 4) with N = {len(frames)} "
-                     f"frames, got {priors.shape}")
+    raise ValueError(
+      f"refine_frames: priors must be (N, 6) or (N, 4, 4) with N = {len(frames)} "
+      f"frames, got {priors.shape}"
+    )
   if not len(frames):
     raise ValueError("refine_frames: no frames")
   outs = []
-  with tqdm.tqdm(total=len(frames), desc=desc, unit="frame", disable=not show_progress,
-                 leave=False) as bar:
+  with tqdm.tqdm(
+    total=len(frames), desc=desc, unit="frame", disable=not show_progress, leave=False
+  ) as bar:
     for start in range(0, len(frames), batch_size):
-      chunk = list(frames[start:start + batch_size])
-      prior = priors[start:start + batch_size]
+      chunk = list(frames[start : start + batch_size])
+      prior = priors[start : start + batch_size]
       real = len(chunk)
       chunk += [chunk[-1]] * (batch_size - real)
       prior = np.concatenate([prior, np.repeat(prior[-1:], batch_size - real, axis=0)])

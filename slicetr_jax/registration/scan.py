@@ -23,9 +23,11 @@ def _grid_keys(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float)
   largest key, so they sort last."""
   half = int(max_range / voxel) + 1
   side = 2 * half + 1
-  if side ** 3 >= 2**31 - 1:
-    raise ValueError(f"prepare_scan: max_range={max_range} m at voxel={voxel} m needs more "
-                     "than 2^31 keys; raise voxel or lower max_range")
+  if side**3 >= 2**31 - 1:
+    raise ValueError(
+      f"prepare_scan: max_range={max_range} m at voxel={voxel} m needs more "
+      "than 2^31 keys; raise voxel or lower max_range"
+    )
   cell = jnp.floor(xyz / voxel).astype(jnp.int32) + half
   key = (cell[:, 0] * side + cell[:, 1]) * side + cell[:, 2]
   return jnp.where(valid, key, jnp.iinfo(jnp.int32).max)
@@ -39,8 +41,9 @@ def _segments(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
   return order, sorted_key, jnp.cumsum(start) - 1
 
 
-def _covariances(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float
-                 ) -> tuple[jax.Array, jax.Array]:
+def _covariances(
+  xyz: jax.Array, valid: jax.Array, voxel: float, max_range: float
+) -> tuple[jax.Array, jax.Array]:
   """Per point, the plane-regularized covariance of the raw points in its voxel of edge
   ``voxel`` (zeros where they do not span a surface), and whether it has one."""
   n = xyz.shape[0]
@@ -62,9 +65,17 @@ def _covariances(xyz: jax.Array, valid: jax.Array, voxel: float, max_range: floa
   return reg[inverse], planar[inverse] & valid
 
 
-def prepare_scan(points: jax.Array, valid: jax.Array | None = None, *, num_points: int = 2048,
-                 voxel: float = 0.5, covariance_voxel: float = 1.0, max_range: float = 120.0,
-                 min_range: float = 1.0, covariances: bool = True) -> dict[str, jax.Array]:
+def prepare_scan(
+  points: jax.Array,
+  valid: jax.Array | None = None,
+  *,
+  num_points: int = 2048,
+  voxel: float = 0.5,
+  covariance_voxel: float = 1.0,
+  max_range: float = 120.0,
+  min_range: float = 1.0,
+  covariances: bool = True,
+) -> dict[str, jax.Array]:
   """Voxel down-samples one scan to at most ``num_points`` centroids.
 
   Args:
@@ -83,8 +94,7 @@ def prepare_scan(points: jax.Array, valid: jax.Array | None = None, *, num_point
     covariances (zeros where a point has none), ``has_cov`` (N,) bool. Where more than N voxels
     are occupied, a fixed hash of the voxel keys picks which N stay (evenly spread in space).
   """
-  check_shape(points, (None, None), shape_message("prepare_scan", "points (P, C>=3)",
-                                                  points.shape))
+  check_shape(points, (None, None), shape_message("prepare_scan", "points (P, C>=3)", points.shape))
   if points.shape[1] < 3:
     raise ValueError(shape_message("prepare_scan", "points (P, C>=3)", points.shape))
   xyz = points[:, :3].astype(jnp.float32)
@@ -112,14 +122,18 @@ def prepare_scan(points: jax.Array, valid: jax.Array | None = None, *, num_point
   seg_has = has_cov[order][first]
   seg_key = jax.ops.segment_max(sorted_key, seg, p)
   occupied = count > 0
-  rank = jnp.where(occupied, seg_key.astype(jnp.uint32) * jnp.uint32(_HASH),
-                   jnp.uint32(0xFFFFFFFF))
+  rank = jnp.where(occupied, seg_key.astype(jnp.uint32) * jnp.uint32(_HASH), jnp.uint32(0xFFFFFFFF))
   keep = jnp.argsort(rank)[:num_points] if p >= num_points else jnp.argsort(rank)
   pad = max(0, num_points - p)
   out_valid = occupied[keep]
-  out = {"xyz": jnp.where(out_valid[:, None], centroid[keep], 0.0), "valid": out_valid,
-         "covs": seg_cov[keep], "has_cov": seg_has[keep] & out_valid}
+  out = {
+    "xyz": jnp.where(out_valid[:, None], centroid[keep], 0.0),
+    "valid": out_valid,
+    "covs": seg_cov[keep],
+    "has_cov": seg_has[keep] & out_valid,
+  }
   if pad:
-    out = {k: jnp.concatenate([v, jnp.zeros((pad,) + v.shape[1:], v.dtype)]) for k, v in
-           out.items()}
+    out = {
+      k: jnp.concatenate([v, jnp.zeros((pad,) + v.shape[1:], v.dtype)]) for k, v in out.items()
+    }
   return out

@@ -104,8 +104,8 @@ class RegistrationConfig:
 
   def __post_init__(self):
     def fail(field, expected):
-      raise ValueError(f"RegistrationConfig.{field}={getattr(self, field)!r}: expected "
-                       f"{expected}")
+      raise ValueError(f"RegistrationConfig.{field}={getattr(self, field)!r}: expected {expected}")
+
     if self.num_points < 1:
       fail("num_points", "an integer >= 1")
     for field in ("voxel", "covariance_voxel", "max_range", "kernel_width", "inlier_distance"):
@@ -136,15 +136,17 @@ class RegistrationConfig:
     if len(value) == 1:
       return value * levels
     if len(value) != levels:
-      raise ValueError(f"RegistrationConfig.{field}={value}: one entry, or one per map level "
-                       f"({levels})")
+      raise ValueError(
+        f"RegistrationConfig.{field}={value}: one entry, or one per map level ({levels})"
+      )
     return value
 
   def hypotheses(self) -> np.ndarray:
     """(H, 3) start offsets [dx, dy, dyaw] around the prior, the prior itself first."""
     small = sorted(set(self.yaw_grid) | {0.0}, key=abs)
-    yaws = [2 * math.pi * k / self.yaw_hypotheses + d for k in range(self.yaw_hypotheses)
-            for d in small]
+    yaws = [
+      2 * math.pi * k / self.yaw_hypotheses + d for k in range(self.yaw_hypotheses) for d in small
+    ]
     grid = sorted(set(self.translation_grid) | {0.0}, key=abs) if self.translation_grid else [0.0]
     offsets = [(dx, dy, yaw) for yaw in yaws for dx, dy in itertools.product(grid, grid)]
     offsets.sort(key=lambda o: (abs(o[2]), abs(o[0]) + abs(o[1])))
@@ -163,9 +165,14 @@ def _offsets(neighbors: int) -> np.ndarray:
 def _skew(v: jax.Array) -> jax.Array:
   """(..., 3) -> (..., 3, 3) cross-product matrices."""
   z = jnp.zeros_like(v[..., 0])
-  return jnp.stack([jnp.stack([z, -v[..., 2], v[..., 1]], -1),
-                    jnp.stack([v[..., 2], z, -v[..., 0]], -1),
-                    jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+  return jnp.stack(
+    [
+      jnp.stack([z, -v[..., 2], v[..., 1]], -1),
+      jnp.stack([v[..., 2], z, -v[..., 0]], -1),
+      jnp.stack([-v[..., 1], v[..., 0], z], -1),
+    ],
+    -2,
+  )
 
 
 def _exp_so3(w: jax.Array) -> jax.Array:
@@ -179,8 +186,14 @@ def _exp_so3(w: jax.Array) -> jax.Array:
   return jnp.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
 
 
-def _matches(level: vm.Level, scan: Mapping[str, jax.Array], rot: jax.Array, trans: jax.Array,
-             offsets: jax.Array, config: RegistrationConfig):
+def _matches(
+  level: vm.Level,
+  scan: Mapping[str, jax.Array],
+  rot: jax.Array,
+  trans: jax.Array,
+  offsets: jax.Array,
+  config: RegistrationConfig,
+):
   """The points in the map frame and their Gaussians: q (N, 3), e (N, K, 3) residuals,
   info (N, K, 3, 3), found (N, K)."""
   q = jnp.matmul(scan["xyz"], rot.T, precision=_HIGHEST) + trans
@@ -190,8 +203,8 @@ def _matches(level: vm.Level, scan: Mapping[str, jax.Array], rot: jax.Array, tra
   e = q[:, None, :] - level.means[index]
   if config.source_covariances:
     cov = level.covs[index] + jnp.where(
-        scan["has_cov"][:, None, None, None],
-        (rot @ scan["covs"] @ rot.T)[:, None], 0.0)
+      scan["has_cov"][:, None, None, None], (rot @ scan["covs"] @ rot.T)[:, None], 0.0
+    )
     info = jnp.linalg.inv(cov)
   else:
     info = level.infos[index]
@@ -205,18 +218,27 @@ def _normal_equations(q, e, info, found, width2):
   s = jnp.einsum("nki,nkij,nkj->nk", e, info, e)
   w = jnp.where(found, (width2 / (width2 + s)) ** 2, 0.0)
   wi = w[..., None, None] * info
-  big_w = wi.sum(axis=1)                                # (N, 3, 3)
-  u = jnp.einsum("nkij,nkj->ni", wi, e)                  # (N, 3)
-  jac = jnp.concatenate([-_skew(q), jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), q.shape[:1]
-                                                     + (3, 3))], axis=-1)  # (N, 3, 6)
+  big_w = wi.sum(axis=1)  # (N, 3, 3)
+  u = jnp.einsum("nkij,nkj->ni", wi, e)  # (N, 3)
+  jac = jnp.concatenate(
+    [-_skew(q), jnp.broadcast_to(jnp.eye(3, dtype=q.dtype), q.shape[:1] + (3, 3))], axis=-1
+  )  # (N, 3, 6)
   h = jnp.einsum("nia,nij,njb->ab", jac, big_w, jac, precision=_HIGHEST)
   g = jnp.einsum("nia,ni->a", jac, u, precision=_HIGHEST)
   cost = jnp.sum(jnp.where(found, width2 * s / (width2 + s), 0.0))
   return h, g, cost
 
 
-def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
-                 config: RegistrationConfig, tolerance_scale: float = 1.0):
+def _solve_level(
+  level,
+  scan,
+  rot,
+  trans,
+  iterations: int,
+  neighbors: int,
+  config: RegistrationConfig,
+  tolerance_scale: float = 1.0,
+):
   """Damped Gauss-Newton at one level: (rot, trans, steps taken, converged). A coarser level
   only has to hand over to the next, so its tolerances are ``tolerance_scale`` times looser."""
   offsets = jnp.asarray(_offsets(neighbors))
@@ -240,8 +262,10 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
     rot, trans = step @ rot, trans + v  # turned about the sensor, then moved
     # The step relative to the tolerances: the loop stops below 1; a level that ran out of
     # iterations still counts as converged below SETTLED (a small limit cycle, not a drift).
-    ratio = jnp.maximum(jnp.linalg.norm(w) / (config.rotation_tolerance * tolerance_scale),
-                        jnp.linalg.norm(v) / (config.translation_tolerance * tolerance_scale))
+    ratio = jnp.maximum(
+      jnp.linalg.norm(w) / (config.rotation_tolerance * tolerance_scale),
+      jnp.linalg.norm(v) / (config.translation_tolerance * tolerance_scale),
+    )
     return rot, trans, it + 1, ratio
 
   def cond(state):
@@ -249,12 +273,14 @@ def _solve_level(level, scan, rot, trans, iterations: int, neighbors: int,
     return (it < iterations) & (ratio >= 1.0)
 
   rot, trans, it, ratio = jax.lax.while_loop(
-      cond, body, (rot, trans, jnp.int32(0), jnp.float32(jnp.inf)))
+    cond, body, (rot, trans, jnp.int32(0), jnp.float32(jnp.inf))
+  )
   return rot, trans, it, ratio < SETTLED
 
 
-def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int,
-             config: RegistrationConfig):
+def _quality(
+  vmap, level, scan, rot, trans, inlier_distance: float, neighbors: int, config: RegistrationConfig
+):
   """fitness (inlier share of the valid points), structure fitness (that of the structure
   points, :func:`_levelled_structure`: ground matches anywhere, walls only where they belong), RMSE
   of the inliers' point-to-plane distance, the 6x6 information matrix of the inliers
@@ -270,7 +296,7 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   fitness = jnp.sum(inlier) / n_valid
   tall = _levelled_structure(vmap, scan, rot, config)[-1]
   structure_fitness = jnp.sum(inlier & tall) / jnp.maximum(jnp.sum(tall), 1)
-  rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best ** 2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
+  rmse = jnp.sqrt(jnp.sum(jnp.where(inlier, best**2, 0.0)) / jnp.maximum(jnp.sum(inlier), 1))
   width2 = (config.kernel_width * level.resolution) ** 2 / vm.PLANE_EPS
   h, _, _ = _normal_equations(q - trans, e, info, found & (dist < inlier_distance), width2)
   # The translation's own information, with the rotation marginalized out (Schur complement):
@@ -278,8 +304,9 @@ def _quality(vmap, level, scan, rot, trans, inlier_distance: float, neighbors: i
   rr, rt, tt = h[:3, :3], h[:3, 3:], h[3:, 3:]
   marginal = tt - rt.T @ jnp.linalg.solve(rr + 1e-9 * jnp.eye(3, dtype=h.dtype), rt)
   eig = jnp.linalg.eigvalsh(0.5 * (marginal + marginal.T))
-  condition = jnp.where(eig[-1] > 0, eig[-1] / jnp.maximum(eig[0], eig[-1] / MAX_CONDITION),
-                        MAX_CONDITION)
+  condition = jnp.where(
+    eig[-1] > 0, eig[-1] / jnp.maximum(eig[0], eig[-1] / MAX_CONDITION), MAX_CONDITION
+  )
   return fitness, structure_fitness, rmse, h, condition
 
 
@@ -290,8 +317,13 @@ def _start(prior_rot, prior_trans, offset):
   return geometry.rotation_z(offset[2]) @ prior_rot, prior_trans + move
 
 
-def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Array,
-                trans0: jax.Array, config: RegistrationConfig) -> tuple[jax.Array, jax.Array]:
+def _bev_search(
+  vmap: vm.VoxelMap,
+  scan: Mapping[str, jax.Array],
+  rot0: jax.Array,
+  trans0: jax.Array,
+  config: RegistrationConfig,
+) -> tuple[jax.Array, jax.Array]:
   """The global search: (C, 3, 3) rotations and (C, 3) local translations of the best
   (heading, shift) pairs, C = ``search_candidates``.
 
@@ -302,12 +334,12 @@ def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Arra
   """
   r = vmap.bev_resolution
   half = int(math.ceil(config.bev_range / r))
-  size = 2 * half + 1                                  # S: the scan grid
-  reach = int(math.ceil(config.search_radius / r))     # W: shifts -W..W cells
-  crop = size + 2 * reach                              # L: the map crop
+  size = 2 * half + 1  # S: the scan grid
+  reach = int(math.ceil(config.search_radius / r))  # W: shifts -W..W cells
+  crop = size + 2 * reach  # L: the map crop
   yaw0, level, xyz, tall = _levelled_structure(vmap, scan, rot0, config)
 
-  corner = jnp.floor(trans0[:2] / r).astype(jnp.int32) - half   # the scan grid's map cell
+  corner = jnp.floor(trans0[:2] / r).astype(jnp.int32) - half  # the scan grid's map cell
   padded = jnp.pad(vmap.bev, half + reach)
   window = jax.lax.dynamic_slice(padded, (corner[0] + half, corner[1] + half), (crop, crop))
   window_f = jnp.fft.rfft2(window)
@@ -315,28 +347,31 @@ def _bev_search(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot0: jax.Arra
 
   def score(yaw):
     c, s_ = jnp.cos(yaw), jnp.sin(yaw)
-    world = trans0[:2] + jnp.stack([c * xyz[:, 0] - s_ * xyz[:, 1],
-                                    s_ * xyz[:, 0] + c * xyz[:, 1]], axis=1)
+    world = trans0[:2] + jnp.stack(
+      [c * xyz[:, 0] - s_ * xyz[:, 1], s_ * xyz[:, 0] + c * xyz[:, 1]], axis=1
+    )
     cell = jnp.floor(world / r).astype(jnp.int32) - corner
     inside = tall & jnp.all((cell >= 0) & (cell < size), axis=1)
     cell = jnp.where(inside[:, None], cell, 0)
     grid = jnp.zeros((crop, crop)).at[cell[:, 0], cell[:, 1]].max(inside.astype(jnp.float32))
     corr = jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(grid)) * window_f, s=(crop, crop))
-    corr = corr[:2 * reach + 1, :2 * reach + 1]
+    corr = corr[: 2 * reach + 1, : 2 * reach + 1]
     best = jnp.argmax(corr)
     return corr.reshape(-1)[best], jnp.stack([best // (2 * reach + 1), best % (2 * reach + 1)])
 
   scores, shifts = jax.vmap(score)(yaws)
-  top = jnp.argsort(-scores)[:config.search_candidates]
+  top = jnp.argsort(-scores)[: config.search_candidates]
   shift = (shifts[top] - reach).astype(jnp.float32) * r
   rots = geometry.rotation_z(yaws[top]) @ level
-  transes = jnp.concatenate([trans0[:2] + shift, jnp.broadcast_to(trans0[2:], (len(top), 1))],
-                            axis=1)
+  transes = jnp.concatenate(
+    [trans0[:2] + shift, jnp.broadcast_to(trans0[2:], (len(top), 1))], axis=1
+  )
   return rots, transes
 
 
-def _levelled_structure(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: jax.Array,
-                        config: RegistrationConfig):
+def _levelled_structure(
+  vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: jax.Array, config: RegistrationConfig
+):
   """``rot``'s yaw, its roll and pitch alone (3, 3), the scan levelled by them (N, 3), and
   (N,) which points are structure: within ``bev_range``, and more than the map's
   ``bev_height`` above the lowest point of their 3 x 3 bird's-eye neighbourhood (the test
@@ -349,14 +384,18 @@ def _levelled_structure(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], rot: j
   xyz = jnp.matmul(scan["xyz"], level.T, precision=_HIGHEST)
   near = scan["valid"] & (jnp.linalg.norm(xyz[:, :2], axis=1) < config.bev_range)
   own = jnp.clip(jnp.floor(xyz[:, :2] / r).astype(jnp.int32) + half, 0, size - 1)
-  ground = jnp.full((size, size), jnp.inf).at[own[:, 0], own[:, 1]].min(
-      jnp.where(near, xyz[:, 2], jnp.inf))
+  ground = (
+    jnp.full((size, size), jnp.inf)
+    .at[own[:, 0], own[:, 1]]
+    .min(jnp.where(near, xyz[:, 2], jnp.inf))
+  )
   ground = jax.lax.reduce_window(ground, jnp.inf, jax.lax.min, (3, 3), (1, 1), "SAME")
   return yaw, level, xyz, near & (xyz[:, 2] > ground[own[:, 0], own[:, 1]] + vmap.bev_height)
 
 
-def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Array,
-                 config: RegistrationConfig) -> dict[str, jax.Array]:
+def register_one(
+  vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Array, config: RegistrationConfig
+) -> dict[str, jax.Array]:
   """Registers one prepared scan (:func:`prepare_scan`) from a (4, 4) world prior.
 
   Returns:
@@ -378,18 +417,25 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
   starts = jnp.asarray(config.hypotheses())
   rots, transes = jax.vmap(_start, in_axes=(None, None, 0))(rot0, trans0, starts)
   if config.search_radius > 0:
-    level = jnp.where(rot0[2, 2] > math.cos(config.search_max_tilt), rot0,
-                      geometry.rotation_z(jnp.arctan2(rot0[1, 0], rot0[0, 0])))
+    level = jnp.where(
+      rot0[2, 2] > math.cos(config.search_max_tilt),
+      rot0,
+      geometry.rotation_z(jnp.arctan2(rot0[1, 0], rot0[0, 0])),
+    )
     found_rots, found_transes = _bev_search(vmap, scan, level, trans0, config)
     rots = jnp.concatenate([rots, found_rots])
     transes = jnp.concatenate([transes, found_transes])
   if rots.shape[0] > 1:
+
     def coarse_run(r, t):
-      r, t, it, _ = _solve_level(coarse, scan, r, t, iters[0], neighbors[0], config,
-                                 coarse.resolution / fine_resolution)
-      fit, structure_fit, rmse, _, _ = _quality(vmap, coarse, scan, r, t, coarse.resolution / 4,
-                                                neighbors[0], config)
+      r, t, it, _ = _solve_level(
+        coarse, scan, r, t, iters[0], neighbors[0], config, coarse.resolution / fine_resolution
+      )
+      fit, structure_fit, rmse, _, _ = _quality(
+        vmap, coarse, scan, r, t, coarse.resolution / 4, neighbors[0], config
+      )
       return r, t, it, fit + structure_fit - 1e-3 * rmse
+
     rs, ts, its, scores = jax.vmap(coarse_run)(rots, transes)
     best = jnp.argmax(scores)
     rot, trans, total = rs[best], ts[best], jnp.sum(its)
@@ -398,12 +444,14 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
     best, rot, trans, total, first = jnp.int32(0), rots[0], transes[0], jnp.int32(0), 0
   done = jnp.bool_(True)
   for level, cap, k in zip(vmap.levels[first:], iters[first:], neighbors[first:]):
-    rot, trans, it, done = _solve_level(level, scan, rot, trans, cap, k, config,
-                                        level.resolution / fine_resolution)
+    rot, trans, it, done = _solve_level(
+      level, scan, rot, trans, cap, k, config, level.resolution / fine_resolution
+    )
     total = total + it
   fine = vmap.levels[-1]
   fitness, structure_fitness, rmse, info, condition = _quality(
-      vmap, fine, scan, rot, trans, config.inlier_distance, neighbors[-1], config)
+    vmap, fine, scan, rot, trans, config.inlier_distance, neighbors[-1], config
+  )
   good = jnp.all(jnp.isfinite(rot)) & jnp.all(jnp.isfinite(trans)) & finite
   rot = jnp.where(good, rot, rot0)
   trans = jnp.where(good, trans, trans0)
@@ -411,19 +459,28 @@ def register_one(vmap: vm.VoxelMap, scan: Mapping[str, jax.Array], prior: jax.Ar
   structure_fitness = jnp.where(good, structure_fitness, 0.0)
   matrix = jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(rot).at[:3, 3].set(trans + origin)
   return {
-      "matrix": matrix, "pose": geometry.matrix_to_pose(matrix),
-      "fitness": fitness, "structure_fitness": structure_fitness,
-      "rmse": jnp.where(good, rmse, 0.0), "iterations": total,
-      "converged": good & done & (fitness >= config.min_fitness)
-                   & (structure_fitness >= config.min_structure_fitness),
-      "information": jnp.where(good, info, 0.0), "condition": jnp.where(good, condition,
-                                                                       MAX_CONDITION),
-      "hypothesis": best.astype(jnp.int32),
+    "matrix": matrix,
+    "pose": geometry.matrix_to_pose(matrix),
+    "fitness": fitness,
+    "structure_fitness": structure_fitness,
+    "rmse": jnp.where(good, rmse, 0.0),
+    "iterations": total,
+    "converged": good
+    & done
+    & (fitness >= config.min_fitness)
+    & (structure_fitness >= config.min_structure_fitness),
+    "information": jnp.where(good, info, 0.0),
+    "condition": jnp.where(good, condition, MAX_CONDITION),
+    "hypothesis": best.astype(jnp.int32),
   }
 
 
-def register(vmap: vm.VoxelMap, scans: Mapping[str, jax.Array], priors: jax.Array,
-             config: RegistrationConfig = RegistrationConfig()) -> dict[str, jax.Array]:
+def register(
+  vmap: vm.VoxelMap,
+  scans: Mapping[str, jax.Array],
+  priors: jax.Array,
+  config: RegistrationConfig = RegistrationConfig(),
+) -> dict[str, jax.Array]:
   """:func:`register_one` over a batch: ``scans`` (B, N, ...) from ``vmap(prepare_scan)``,
   ``priors`` (B, 4, 4) world poses, or (B, 6) pose vectors. Outputs gain a leading B."""
   priors = jnp.asarray(priors, jnp.float32)
@@ -439,13 +496,22 @@ def register(vmap: vm.VoxelMap, scans: Mapping[str, jax.Array], priors: jax.Arra
   return jax.vmap(register_one, in_axes=(None, 0, 0, None))(vmap, scans, priors, config)
 
 
-def prepare(points: jax.Array, valid: jax.Array, config: RegistrationConfig
-            ) -> dict[str, jax.Array]:
+def prepare(
+  points: jax.Array, valid: jax.Array, config: RegistrationConfig
+) -> dict[str, jax.Array]:
   """:func:`prepare_scan` over a batch (B, P, C) / (B, P) with ``config``'s settings."""
-  return jax.vmap(lambda p, v: prepare_scan(
-      p, v, num_points=config.num_points, voxel=config.voxel,
-      covariance_voxel=config.covariance_voxel, max_range=config.max_range,
-      min_range=config.min_range, covariances=config.source_covariances))(points, valid)
+  return jax.vmap(
+    lambda p, v: prepare_scan(
+      p,
+      v,
+      num_points=config.num_points,
+      voxel=config.voxel,
+      covariance_voxel=config.covariance_voxel,
+      max_range=config.max_range,
+      min_range=config.min_range,
+      covariances=config.source_covariances,
+    )
+  )(points, valid)
 
 
 def _prepare_and_register(vmap, points, valid, priors, config):

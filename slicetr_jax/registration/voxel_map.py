@@ -89,15 +89,17 @@ class VoxelMap:
     return tuple(level.resolution for level in self.levels)
 
 
-def _level_stats(local: np.ndarray, resolution: float, min_points: int
-                 ) -> dict[str, np.ndarray] | None:
+def _level_stats(
+  local: np.ndarray, resolution: float, min_points: int
+) -> dict[str, np.ndarray] | None:
   """The Gaussians of one resolution from (M, 3) float64 local points (all >= 0)."""
   cells = np.floor(local / resolution).astype(np.int64)
   dims = cells.max(axis=0) + 1
   if int(np.prod(dims)) > MAX_CELLS:
     raise ValueError(
-        f"voxel map: at {resolution} m the map spans {dims.tolist()} voxels, more than the "
-        f"{MAX_CELLS + 1:,} an int32 key holds; use a coarser resolution or a smaller region")
+      f"voxel map: at {resolution} m the map spans {dims.tolist()} voxels, more than the "
+      f"{MAX_CELLS + 1:,} an int32 key holds; use a coarser resolution or a smaller region"
+    )
   keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
   order = np.argsort(keys, kind="stable")
   keys, pts = keys[order], local[order]
@@ -114,10 +116,15 @@ def _level_stats(local: np.ndarray, resolution: float, min_points: int
   _, vecs = np.linalg.eigh(covs)  # ascending eigenvalues: column 0 is the normal
   plane = vecs @ (np.array([PLANE_EPS, 1.0, 1.0])[:, None] * np.swapaxes(vecs, 1, 2))
   infos = vecs @ (np.array([1 / PLANE_EPS, 1.0, 1.0])[:, None] * np.swapaxes(vecs, 1, 2))
-  return {"keys": ukeys.astype(np.int32), "means": means.astype(np.float32),
-          "covs": plane.astype(np.float32), "infos": infos.astype(np.float32),
-          "normals": vecs[:, :, 0].astype(np.float32), "counts": counts.astype(np.int32),
-          "dims": dims.astype(np.int64)}
+  return {
+    "keys": ukeys.astype(np.int32),
+    "means": means.astype(np.float32),
+    "covs": plane.astype(np.float32),
+    "infos": infos.astype(np.float32),
+    "normals": vecs[:, :, 0].astype(np.float32),
+    "counts": counts.astype(np.int32),
+    "dims": dims.astype(np.int64),
+  }
 
 
 def min_filter3(grid: np.ndarray) -> np.ndarray:
@@ -126,7 +133,7 @@ def min_filter3(grid: np.ndarray) -> np.ndarray:
   out = np.full_like(grid, np.inf)
   for dx in range(3):
     for dy in range(3):
-      out = np.minimum(out, padded[dx:dx + grid.shape[0], dy:dy + grid.shape[1]])
+      out = np.minimum(out, padded[dx : dx + grid.shape[0], dy : dy + grid.shape[1]])
   return out
 
 
@@ -143,8 +150,13 @@ def _bev(local: np.ndarray, resolution: float, height: float) -> np.ndarray:
   return (count >= 2).astype(np.float32)
 
 
-def build(points: np.ndarray, resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5),
-          min_points: int = 4, bev_resolution: float = 1.0, bev_height: float = 0.5) -> VoxelMap:
+def build(
+  points: np.ndarray,
+  resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5),
+  min_points: int = 4,
+  bev_resolution: float = 1.0,
+  bev_height: float = 0.5,
+) -> VoxelMap:
   """Builds the map from world points (host NumPy).
 
   Args:
@@ -165,13 +177,19 @@ def build(points: np.ndarray, resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5
   xyz = points[:, :3].astype(np.float64)
   xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
   resolutions = tuple(float(r) for r in resolutions)
-  if not resolutions or any(not r > 0 for r in resolutions) or any(
-      a <= b for a, b in zip(resolutions, resolutions[1:])):
-    raise ValueError(f"voxel map: resolutions must be > 0 and strictly decreasing (coarse to "
-                     f"fine), got {resolutions}")
+  if (
+    not resolutions
+    or any(not r > 0 for r in resolutions)
+    or any(a <= b for a, b in zip(resolutions, resolutions[1:]))
+  ):
+    raise ValueError(
+      f"voxel map: resolutions must be > 0 and strictly decreasing (coarse to "
+      f"fine), got {resolutions}"
+    )
   if not bev_resolution > 0 or not bev_height >= 0:
-    raise ValueError(f"voxel map: bev_resolution={bev_resolution} must be > 0 and "
-                     f"bev_height={bev_height} >= 0")
+    raise ValueError(
+      f"voxel map: bev_resolution={bev_resolution} must be > 0 and bev_height={bev_height} >= 0"
+    )
   if min_points < 3:
     raise ValueError(f"voxel map: min_points must be >= 3 (a plane), got {min_points}")
   if len(xyz) < min_points:
@@ -183,14 +201,19 @@ def build(points: np.ndarray, resolutions: Sequence[float] = (4.0, 2.0, 1.0, 0.5
   for r in resolutions:
     stats = _level_stats(local, r, min_points)
     if stats is None:
-      raise ValueError(f"voxel map: no voxel of {r} m holds {min_points} points; the map is "
-                       "too sparse for that resolution")
+      raise ValueError(
+        f"voxel map: no voxel of {r} m holds {min_points} points; the map is "
+        "too sparse for that resolution"
+      )
     dims = tuple(int(d) for d in stats.pop("dims"))
-    levels.append(Level(**{k: jnp.asarray(v) for k, v in stats.items()}, resolution=r,
-                        dims=dims))
-  return VoxelMap(levels=tuple(levels), bev=jnp.asarray(_bev(local, bev_resolution, bev_height)),
-                  origin=tuple(float(o) for o in origin), bev_resolution=bev_resolution,
-                  bev_height=bev_height)
+    levels.append(Level(**{k: jnp.asarray(v) for k, v in stats.items()}, resolution=r, dims=dims))
+  return VoxelMap(
+    levels=tuple(levels),
+    bev=jnp.asarray(_bev(local, bev_resolution, bev_height)),
+    origin=tuple(float(o) for o in origin),
+    bev_resolution=bev_resolution,
+    bev_height=bev_height,
+  )
 
 
 def voxel_keys(level: Level, local: jax.Array) -> jax.Array:
@@ -243,10 +266,16 @@ def save(path: str | os.PathLike, vmap: VoxelMap, **metadata) -> pathlib.Path:
     for name in _ARRAYS:
       arrays[f"level{i}_{name}"] = np.asarray(getattr(level, name))
   arrays["bev"] = np.asarray(vmap.bev)
-  header = {"format": FORMAT, "version": VERSION, "origin": list(vmap.origin),
-            "bev_resolution": vmap.bev_resolution, "bev_height": vmap.bev_height,
-            "levels": [{"resolution": l.resolution, "dims": list(l.dims)} for l in vmap.levels],
-            "metadata": metadata, "sha256": _digest(arrays)}
+  header = {
+    "format": FORMAT,
+    "version": VERSION,
+    "origin": list(vmap.origin),
+    "bev_resolution": vmap.bev_resolution,
+    "bev_height": vmap.bev_height,
+    "levels": [{"resolution": l.resolution, "dims": list(l.dims)} for l in vmap.levels],
+    "metadata": metadata,
+    "sha256": _digest(arrays),
+  }
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(path.name + ".tmp")
   with open(tmp, "wb") as f:
@@ -263,24 +292,30 @@ def read_header(path: str | os.PathLike) -> dict:
 def _read(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
   path = pathlib.Path(path)
   if not path.is_file():
-    raise FileNotFoundError(f"voxel map {path}: no such file (build one with python -m "
-                            "slicetr_jax.registration.build_map)")
+    raise FileNotFoundError(
+      f"voxel map {path}: no such file (build one with python -m "
+      "slicetr_jax.registration.build_map)"
+    )
   try:
     with np.load(path, allow_pickle=False) as data:
       arrays = {name: data[name] for name in data.files}
     header = json.loads(arrays.pop("header").tobytes().decode())
   except (zipfile.BadZipFile, ValueError, KeyError, OSError, EOFError) as e:
-    raise ValueError(f"voxel map {path}: not a readable map file ({type(e).__name__}: {e})"
-                     ) from None
+    raise ValueError(
+      f"voxel map {path}: not a readable map file ({type(e).__name__}: {e})"
+    ) from None
   if header.get("format") != FORMAT:
     raise ValueError(f"voxel map {path}: format {header.get('format')!r}, expected {FORMAT!r}")
   if header.get("version") != VERSION:
-    raise ValueError(f"voxel map {path}: version {header.get('version')!r}; this slicetr_jax "
-                     f"reads version {VERSION}; rebuild the map")
+    raise ValueError(
+      f"voxel map {path}: version {header.get('version')!r}; this slicetr_jax "
+      f"reads version {VERSION}; rebuild the map"
+    )
   expected = {f"level{i}_{n}" for i in range(len(header["levels"])) for n in _ARRAYS} | {"bev"}
   if set(arrays) != expected:
-    raise ValueError(f"voxel map {path}: arrays {sorted(set(arrays) ^ expected)} missing or "
-                     "unexpected")
+    raise ValueError(
+      f"voxel map {path}: arrays {sorted(set(arrays) ^ expected)} missing or unexpected"
+    )
   if _digest(arrays) != header["sha256"]:
     raise ValueError(f"voxel map {path}: checksum mismatch, the file is corrupt; rebuild it")
   return header, arrays
@@ -291,13 +326,20 @@ def load_with_header(path: str | os.PathLike) -> tuple[VoxelMap, dict]:
   header, arrays = _read(path)
   levels = []
   for i, spec in enumerate(header["levels"]):
-    levels.append(Level(**{n: jnp.asarray(arrays[f"level{i}_{n}"]) for n in _ARRAYS},
-                        resolution=float(spec["resolution"]),
-                        dims=tuple(int(d) for d in spec["dims"])))
-  vmap = VoxelMap(levels=tuple(levels), bev=jnp.asarray(arrays["bev"]),
-                  origin=tuple(float(o) for o in header["origin"]),
-                  bev_resolution=float(header["bev_resolution"]),
-                  bev_height=float(header["bev_height"]))
+    levels.append(
+      Level(
+        **{n: jnp.asarray(arrays[f"level{i}_{n}"]) for n in _ARRAYS},
+        resolution=float(spec["resolution"]),
+        dims=tuple(int(d) for d in spec["dims"]),
+      )
+    )
+  vmap = VoxelMap(
+    levels=tuple(levels),
+    bev=jnp.asarray(arrays["bev"]),
+    origin=tuple(float(o) for o in header["origin"]),
+    bev_resolution=float(header["bev_resolution"]),
+    bev_height=float(header["bev_height"]),
+  )
   return vmap, header
 
 

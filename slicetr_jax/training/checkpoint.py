@@ -49,11 +49,15 @@ class CheckpointError(ValueError):
     reason: what was wrong with it, one line.
   """
 
-  def __init__(self, step: int, path: str | pathlib.Path, reason: str, *, what: str = "",
-               hint: str = ""):
+  def __init__(
+    self, step: int, path: str | pathlib.Path, reason: str, *, what: str = "", hint: str = ""
+  ):
     self.step, self.path, self.reason = step, pathlib.Path(path), reason
-    super().__init__((f"{what}: " if what else "") + f"checkpoint step {step}: {path}: {reason}"
-                     + (f"; {hint}" if hint else ""))
+    super().__init__(
+      (f"{what}: " if what else "")
+      + f"checkpoint step {step}: {path}: {reason}"
+      + (f"; {hint}" if hint else "")
+    )
 
 
 class _Position:
@@ -79,12 +83,17 @@ class _Position:
 def manager(workdir: str | pathlib.Path, keep: int = 3) -> ocp.CheckpointManager:
   """A CheckpointManager in ``<workdir>/checkpoints`` keeping the last ``keep`` steps."""
   directory = pathlib.Path(workdir).expanduser().resolve() / "checkpoints"
-  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(
-      max_to_keep=keep, create=True))
+  return ocp.CheckpointManager(
+    directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+  )
 
 
-def save(mngr: ocp.CheckpointManager, state: TrainState, data_iterator: Any,
-         meta: dict[str, Any] | None = None) -> TrainState:
+def save(
+  mngr: ocp.CheckpointManager,
+  state: TrainState,
+  data_iterator: Any,
+  meta: dict[str, Any] | None = None,
+) -> TrainState:
   """Saves ``state``, the position of ``data_iterator`` and ``meta`` at ``state.step``.
 
   Args:
@@ -107,14 +116,26 @@ def save(mngr: ocp.CheckpointManager, state: TrainState, data_iterator: Any,
   meta = json.loads(json.dumps(meta or {}))
   position = _Position(data_iterator, data_iterator.get_state())
   fresh = _copied(state)  # before Orbax starts reading
-  mngr.save(step, args=ocp.args.Composite(
-      state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(position),
-      meta=ocp.args.JsonSave(meta), sums=ocp.args.JsonSave(_sums(state))), force=True)
+  mngr.save(
+    step,
+    args=ocp.args.Composite(
+      state=ocp.args.StandardSave(state),
+      data=grain.checkpoint.CheckpointSave(position),
+      meta=ocp.args.JsonSave(meta),
+      sums=ocp.args.JsonSave(_sums(state)),
+    ),
+    force=True,
+  )
   return fresh
 
 
-def restore(mngr: ocp.CheckpointManager, abstract_state: TrainState, shardings: TrainState,
-            data_iterator: Any, step: int | None = None) -> TrainState:
+def restore(
+  mngr: ocp.CheckpointManager,
+  abstract_state: TrainState,
+  shardings: TrainState,
+  data_iterator: Any,
+  step: int | None = None,
+) -> TrainState:
   """Restores onto ``shardings`` (any mesh) and moves ``data_iterator`` to the saved position
   (``set_state(bytes)``; this process's own).
 
@@ -139,10 +160,15 @@ def restore(mngr: ocp.CheckpointManager, abstract_state: TrainState, shardings: 
     return _restore_checked(mngr, step, items, hint=hint)
 
 
-def resume(mngr: ocp.CheckpointManager, abstract_state: TrainState, shardings: TrainState,
-           data_iterator: Any, *, check_meta: Callable[[dict[str, Any]], None] | None = None,
-           report: Callable[[str], None] | None = None
-           ) -> tuple[TrainState, dict[str, Any], int] | None:
+def resume(
+  mngr: ocp.CheckpointManager,
+  abstract_state: TrainState,
+  shardings: TrainState,
+  data_iterator: Any,
+  *,
+  check_meta: Callable[[dict[str, Any]], None] | None = None,
+  report: Callable[[str], None] | None = None,
+) -> tuple[TrainState, dict[str, Any], int] | None:
   """Restores the newest step that restores whole (state, input position and meta), newest
   first: a step that fails is reported (step, file, reason) and the next older one tried.
 
@@ -178,15 +204,21 @@ def resume(mngr: ocp.CheckpointManager, abstract_state: TrainState, shardings: T
       report(f"checkpoint step {e.step}: {e.path}: {e.reason}; {later}")
       continue
     for e in failed:
-      report(f"checkpoint step {e.step}: moved to {_set_aside(mngr, e.step)} (kept for a look; "
-             f"the run goes on from step {step})")
+      report(
+        f"checkpoint step {e.step}: moved to {_set_aside(mngr, e.step)} (kept for a look; "
+        f"the run goes on from step {step})"
+      )
     if failed:
       mngr.reload()
     return state, meta, step
   if failed:
-    raise CheckpointError(failed[0].step, mngr.directory, "no saved step restores ("
-                          + "; ".join(f"step {e.step}: {e.path}: {e.reason}" for e in failed)
-                          + "); move the checkpoints folder away to start afresh")
+    raise CheckpointError(
+      failed[0].step,
+      mngr.directory,
+      "no saved step restores ("
+      + "; ".join(f"step {e.step}: {e.path}: {e.reason}" for e in failed)
+      + "); move the checkpoints folder away to start afresh",
+    )
   return None
 
 
@@ -217,12 +249,14 @@ def read_meta(mngr: ocp.CheckpointManager, step: int | None = None) -> dict[str,
 
 # --- Checksums of the arrays -----------------------------------------------------------------
 
+
 def _leaves(tree: Any) -> dict[str, Any]:
   """``{'params/backbone/.../kernel': leaf}``: names that a partial restore's dict of the same
   arrays shares with the TrainState's attributes."""
+
   def name(path):
-    return "/".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k))))
-                    for k in path)
+    return "/".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
+
   return {name(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
@@ -251,9 +285,13 @@ def _copied(state: Any) -> Any:
   leaves, treedef = jax.tree_util.tree_flatten(state)
   arrays = [x for x in leaves if isinstance(x, jax.Array)]
   copies = iter(jax.device_put(arrays, [x.sharding for x in arrays], may_alias=False))
-  return jax.tree_util.tree_unflatten(treedef, [
-      next(copies) if isinstance(x, jax.Array) else np.array(x) if isinstance(x, np.ndarray)
-      else x for x in leaves])
+  return jax.tree_util.tree_unflatten(
+    treedef,
+    [
+      next(copies) if isinstance(x, jax.Array) else np.array(x) if isinstance(x, np.ndarray) else x
+      for x in leaves
+    ],
+  )
 
 
 def _sums(state: Any) -> dict[str, Any]:
@@ -262,8 +300,9 @@ def _sums(state: Any) -> dict[str, Any]:
   return {"crc32": {name: _crc(a) for name, a in arrays.items() if a is not None}}
 
 
-def _restore_checked(mngr: ocp.CheckpointManager, step: int, items: dict[str, Any],
-                     what: str = "", hint: str = "") -> Any:
+def _restore_checked(
+  mngr: ocp.CheckpointManager, step: int, items: dict[str, Any], what: str = "", hint: str = ""
+) -> Any:
   """``mngr.restore`` of ``items`` (``state`` among them), then each restored array checked
   against the CRC saved with it; the state, or a CheckpointError naming the array."""
   step_dir = mngr.directory / str(step)
@@ -276,26 +315,40 @@ def _restore_checked(mngr: ocp.CheckpointManager, step: int, items: dict[str, An
     for name, leaf in _leaves(restored["state"]).items():
       array = _host_copy(leaf) if name in saved else None
       if array is not None and _crc(array) != saved[name]:
-        raise CheckpointError(step, step_dir / "state", f"array {name!r} reads back other "
-                              "numbers than were saved (CRC-32 mismatch): a data file is damaged",
-                              what=what, hint=hint)
+        raise CheckpointError(
+          step,
+          step_dir / "state",
+          f"array {name!r} reads back other "
+          "numbers than were saved (CRC-32 mismatch): a data file is damaged",
+          what=what,
+          hint=hint,
+        )
   return restored["state"]
 
 
 # --- Naming what failed -----------------------------------------------------------------------
 
 # The JSON files a restore reads, per item: Orbax's JSONDecodeError names none of them.
-_JSON_FILES = {"meta": ("metadata",), "state": ("_METADATA", "array_metadatas/process_*"),
-               "data": ("process_*.json",), "sums": ("metadata",)}
-_REQUIRED = {"meta": ("metadata",), "state": ("_METADATA", "manifest.ocdbt"), "data": (),
-             "sums": ("metadata",)}
+_JSON_FILES = {
+  "meta": ("metadata",),
+  "state": ("_METADATA", "array_metadatas/process_*"),
+  "data": ("process_*.json",),
+  "sums": ("metadata",),
+}
+_REQUIRED = {
+  "meta": ("metadata",),
+  "state": ("_METADATA", "manifest.ocdbt"),
+  "data": (),
+  "sums": ("metadata",),
+}
 _PATH = re.compile(r"(/[^\s\"'<>\[\](),\\]+)")
 _MAX_REASON = 240
 
 
 @contextlib.contextmanager
-def _reading(step_dir: pathlib.Path, step: int, items: tuple[str, ...], what: str = "",
-             hint: str = ""):
+def _reading(
+  step_dir: pathlib.Path, step: int, items: tuple[str, ...], what: str = "", hint: str = ""
+):
   """Checks the files of ``items`` that a restore reads, then turns any failure inside the
   block into a :class:`CheckpointError` naming the step and the file."""
   found = _check_files(step_dir, items)
@@ -354,8 +407,11 @@ def _failure(step_dir: pathlib.Path, error: BaseException) -> tuple[pathlib.Path
   for e in chain:  # on a tie the inner error: the outer ones wrap it in less telling words
     for match in _PATH.findall(str(e)):
       path = pathlib.Path(match.rstrip("/.:;"))
-      if path != step_dir and path.is_relative_to(step_dir) and (
-          best is None or len(path.parts) >= len(best.parts)):
+      if (
+        path != step_dir
+        and path.is_relative_to(step_dir)
+        and (best is None or len(path.parts) >= len(best.parts))
+      ):
         best, best_error = path, e
   reason = re.sub(r'Error opening "\w+" driver: ', "", _first_line(best_error, clip=False))
   reason = re.sub(r' in OCDBT database at local file "[^"]*"', "", reason)
@@ -368,25 +424,29 @@ def _short(path: pathlib.Path, step_dir: pathlib.Path) -> str:
 
 
 def _clip(text: str) -> str:
-  return text if len(text) <= _MAX_REASON else text[:_MAX_REASON - 3] + "..."
+  return text if len(text) <= _MAX_REASON else text[: _MAX_REASON - 3] + "..."
 
 
 def _first_line(error: BaseException, clip: bool = True) -> str:
   text = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
   text = text.split(" [tensorstore_spec")[0].split(" See full TensorStore details")[0]
   if not text.startswith(type(error).__name__) and type(error).__name__ not in (
-      "ValueError", "Exception"):
+    "ValueError",
+    "Exception",
+  ):
     text = f"{type(error).__name__}: {text}"
   return _clip(text) if clip else text
 
 
 def _abstract(tree: Any, shardings: Any) -> Any:
   return jax.tree_util.tree_map(
-      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree, shardings)
+    lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree, shardings
+  )
 
 
-def find(source: str | pathlib.Path, what: str = "checkpoint", step: int | None = None
-         ) -> tuple[pathlib.Path, ocp.CheckpointManager, int]:
+def find(
+  source: str | pathlib.Path, what: str = "checkpoint", step: int | None = None
+) -> tuple[pathlib.Path, ocp.CheckpointManager, int]:
   """(directory, manager, step) of workdir ``source``'s checkpoints, read-only; ``step`` None
   is the latest. ``what`` starts the error message (FileNotFoundError) when there is none, or
   when ``source`` is a file."""
@@ -401,8 +461,9 @@ def find(source: str | pathlib.Path, what: str = "checkpoint", step: int | None 
   if step is None:
     step = mngr.latest_step()
   elif step not in steps:
-    raise FileNotFoundError(f"{what}: no step {step} in {directory}; it holds steps "
-                            f"{', '.join(map(str, sorted(steps)))}")
+    raise FileNotFoundError(
+      f"{what}: no step {step} in {directory}; it holds steps {', '.join(map(str, sorted(steps)))}"
+    )
   return directory, mngr, step
 
 
@@ -412,14 +473,20 @@ def saved_shapes(source: str | pathlib.Path, step: int | None = None) -> dict[st
   return _saved_shapes(directory, step, hint=_other_steps(mngr, step))
 
 
-def _saved_shapes(directory: pathlib.Path, step: int, what: str = "", hint: str = ""
-                  ) -> dict[str, Any]:
+def _saved_shapes(
+  directory: pathlib.Path, step: int, what: str = "", hint: str = ""
+) -> dict[str, Any]:
   with _reading(directory / str(step), step, ("state",), what, hint):
     # A handler for every item, or Orbax warns about the ones it was not given.
-    saved = ocp.CheckpointManager(directory, item_handlers={
-        "state": ocp.StandardCheckpointHandler(), "data": grain.checkpoint.CheckpointHandler(),
-        "meta": ocp.JsonCheckpointHandler(), "sums": ocp.JsonCheckpointHandler()}
-        ).item_metadata(step)["state"]
+    saved = ocp.CheckpointManager(
+      directory,
+      item_handlers={
+        "state": ocp.StandardCheckpointHandler(),
+        "data": grain.checkpoint.CheckpointHandler(),
+        "meta": ocp.JsonCheckpointHandler(),
+        "sums": ocp.JsonCheckpointHandler(),
+      },
+    ).item_metadata(step)["state"]
     saved = getattr(saved, "tree", saved)
     return _shapes(dict(saved))
 
@@ -428,8 +495,15 @@ def _shapes(tree: Any) -> Any:
   return jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
 
 
-def _partial_restore(directory: pathlib.Path, mngr: ocp.CheckpointManager, step: int,
-                     target: Any, what: str, holds: str, fix: str) -> Any:
+def _partial_restore(
+  directory: pathlib.Path,
+  mngr: ocp.CheckpointManager,
+  step: int,
+  target: Any,
+  what: str,
+  holds: str,
+  fix: str,
+) -> Any:
   # Compare shapes from the metadata first: a failed partial restore leaves Orbax's reads
   # dangling, with a wall of tracebacks.
   want = _shapes(target)
@@ -440,12 +514,23 @@ def _partial_restore(directory: pathlib.Path, mngr: ocp.CheckpointManager, step:
   except (KeyError, TypeError):
     raise ValueError(f"{what}: {directory / str(step)} does not hold {holds}; {fix}") from None
   if got != want:
-    raise ValueError(f"{what}: the arrays in {directory / str(step)} have other shapes than "
-                     f"this model's; {fix}")
+    raise ValueError(
+      f"{what}: the arrays in {directory / str(step)} have other shapes than this model's; {fix}"
+    )
   with _reading(directory / str(step), step, ("state",), what_failed, hint):
-    return _restore_checked(mngr, step, {"state": ocp.args.PyTreeRestore(
-        item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
-        partial_restore=True)}, what_failed, hint)
+    return _restore_checked(
+      mngr,
+      step,
+      {
+        "state": ocp.args.PyTreeRestore(
+          item=target,
+          restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+          partial_restore=True,
+        )
+      },
+      what_failed,
+      hint,
+    )
 
 
 def _select(saved: Any, like: Any) -> Any:
@@ -455,8 +540,9 @@ def _select(saved: Any, like: Any) -> Any:
   return saved
 
 
-def load_backbone(source: str | pathlib.Path, abstract_state: TrainState, shardings: TrainState
-                  ) -> tuple[dict[str, Any], dict[str, Any], int]:
+def load_backbone(
+  source: str | pathlib.Path, abstract_state: TrainState, shardings: TrainState
+) -> tuple[dict[str, Any], dict[str, Any], int]:
   """Reads only the backbone of the latest checkpoint in workdir ``source``.
 
   The target's backbone (from ``abstract_state``, placed by ``shardings``) gives the shapes;
@@ -474,17 +560,34 @@ def load_backbone(source: str | pathlib.Path, abstract_state: TrainState, shardi
     directory, mngr, step = find(source, "init_from")
   except FileNotFoundError as e:
     raise FileNotFoundError(f"{e} (give the --workdir of a pretext run)") from None
-  target = {"params": {"backbone": _abstract(abstract_state.params["backbone"],
-                                             shardings.params["backbone"])},
-            "batch_stats": {"backbone": _abstract(abstract_state.batch_stats["backbone"],
-                                                  shardings.batch_stats["backbone"])}}
-  restored = _partial_restore(directory, mngr, step, target, "init_from", "a backbone",
-                              "train and fine-tune with the same model preset")
+  target = {
+    "params": {
+      "backbone": _abstract(abstract_state.params["backbone"], shardings.params["backbone"])
+    },
+    "batch_stats": {
+      "backbone": _abstract(
+        abstract_state.batch_stats["backbone"], shardings.batch_stats["backbone"]
+      )
+    },
+  }
+  restored = _partial_restore(
+    directory,
+    mngr,
+    step,
+    target,
+    "init_from",
+    "a backbone",
+    "train and fine-tune with the same model preset",
+  )
   return restored["params"], restored["batch_stats"], step
 
 
-def load_variables(source: str | pathlib.Path, abstract_variables: Any, shardings: Any = None,
-                   step: int | None = None) -> tuple[dict[str, Any], int]:
+def load_variables(
+  source: str | pathlib.Path,
+  abstract_variables: Any,
+  shardings: Any = None,
+  step: int | None = None,
+) -> tuple[dict[str, Any], int]:
   """Reads only ``{'params', 'batch_stats'}`` of a workdir's checkpoint (default: the latest),
   for inference: the optimizer state is not read.
 
@@ -509,7 +612,13 @@ def load_variables(source: str | pathlib.Path, abstract_variables: Any, sharding
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     shardings = jax.tree_util.tree_map(lambda _: device, abstract)
   target = _abstract(abstract, {k: shardings.get(k, {}) for k in abstract})
-  restored = _partial_restore(directory, mngr, step, target, "checkpoint",
-                              "this model's variables",
-                              "give the recipe (--config) the run was trained with")
+  restored = _partial_restore(
+    directory,
+    mngr,
+    step,
+    target,
+    "checkpoint",
+    "this model's variables",
+    "give the recipe (--config) the run was trained with",
+  )
   return restored, step

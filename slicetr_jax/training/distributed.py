@@ -59,14 +59,19 @@ def detected_cluster() -> tuple[str, int] | None:
   public API); it reads ``os.environ`` and, on a Cloud TPU VM only, the metadata server.
   """
   from jax._src import clusters  # pylint: disable=g-import-not-at-top
+
   for env in clusters.ClusterEnv._cluster_types:  # pylint: disable=protected-access
     if getattr(env, "name", "") in AUTO_CLUSTERS and env.is_env_present():
       return env.name, env.get_process_count()
   return None
 
 
-def plan(coordinator_address: str | None = None, num_processes: int | None = None,
-         process_id: int | None = None, env: Mapping[str, str] | None = None) -> Plan:
+def plan(
+  coordinator_address: str | None = None,
+  num_processes: int | None = None,
+  process_id: int | None = None,
+  env: Mapping[str, str] | None = None,
+) -> Plan:
   """Decides how to start: explicit settings first (the ``SLICETR_*`` variables read from
   ``env``, default os.environ), then a cluster JAX detects.
 
@@ -75,20 +80,30 @@ def plan(coordinator_address: str | None = None, num_processes: int | None = Non
   """
   env = os.environ if env is None else env
   address = coordinator_address or env.get(ENV_PREFIX + "COORDINATOR_ADDRESS") or None
-  count = num_processes if num_processes is not None else _int(
-      ENV_PREFIX + "NUM_PROCESSES", env.get(ENV_PREFIX + "NUM_PROCESSES"))
-  index = process_id if process_id is not None else _int(
-      ENV_PREFIX + "PROCESS_ID", env.get(ENV_PREFIX + "PROCESS_ID"))
+  count = (
+    num_processes
+    if num_processes is not None
+    else _int(ENV_PREFIX + "NUM_PROCESSES", env.get(ENV_PREFIX + "NUM_PROCESSES"))
+  )
+  index = (
+    process_id
+    if process_id is not None
+    else _int(ENV_PREFIX + "PROCESS_ID", env.get(ENV_PREFIX + "PROCESS_ID"))
+  )
   given = {"coordinator_address": address, "num_processes": count, "process_id": index}
   if any(v is not None for v in given.values()):
     missing = [k for k, v in given.items() if v is None]
     if missing:
-      raise ValueError(f"distributed: {', '.join(missing)} missing; set all three of "
-                       "--coordinator_address, --num_processes, --process_id (or the "
-                       f"{ENV_PREFIX}* environment variables), or none")
+      raise ValueError(
+        f"distributed: {', '.join(missing)} missing; set all three of "
+        "--coordinator_address, --num_processes, --process_id (or the "
+        f"{ENV_PREFIX}* environment variables), or none"
+      )
     if count < 1 or not 0 <= index < count:
-      raise ValueError(f"distributed: need num_processes >= 1 and 0 <= process_id < "
-                       f"num_processes; got num_processes={count}, process_id={index}")
+      raise ValueError(
+        f"distributed: need num_processes >= 1 and 0 <= process_id < "
+        f"num_processes; got num_processes={count}, process_id={index}"
+      )
     if count == 1:
       return Plan("single", reason="num_processes=1")
     return Plan("explicit", address, count, index, reason="flags or environment")
@@ -109,7 +124,10 @@ def initialize(p: Plan) -> None:
   if jax.config.jax_cpu_collectives_implementation is None:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
   if p.mode == "explicit":
-    jax.distributed.initialize(coordinator_address=p.coordinator_address,
-                               num_processes=p.num_processes, process_id=p.process_id)
+    jax.distributed.initialize(
+      coordinator_address=p.coordinator_address,
+      num_processes=p.num_processes,
+      process_id=p.process_id,
+    )
   else:
     jax.distributed.initialize()

@@ -48,8 +48,9 @@ def thp_mode(path: pathlib.Path = _THP_MODE) -> str | None:
   return match[1] if match else None
 
 
-def huge_page_environment(environ: Mapping[str, str], glibc: tuple[int, int] | None,
-                          thp: str | None) -> dict[str, str] | None:
+def huge_page_environment(
+  environ: Mapping[str, str], glibc: tuple[int, int] | None, thp: str | None
+) -> dict[str, str] | None:
   """The environment to re-execute with, or None where the tunable cannot help or is set.
 
   Args:

@@ -25,8 +25,16 @@ import tqdm
 from slicetr_jax import tasks as tasks_lib
 from slicetr_jax.data import datasets, pipeline
 from slicetr_jax.slicing import SliceConfig
-from slicetr_jax.training import (checkpoint, interrupts, mesh as mesh_lib, monitor, optim,
-                                  prefetch, recipe, state as state_lib)
+from slicetr_jax.training import (
+  checkpoint,
+  interrupts,
+  mesh as mesh_lib,
+  monitor,
+  optim,
+  prefetch,
+  recipe,
+  state as state_lib,
+)
 from slicetr_jax.training.state import TrainState
 
 
@@ -79,9 +87,16 @@ def _stderr(message: str) -> None:
 
 
 def _loader(config, source, batch_size: int, seed: int, epochs: int | None, shuffle: bool = True):
-  return pipeline.make_loader(source, pipeline.PipelineConfig(
-      batch_size=batch_size // jax.process_count(), max_points=config.max_points, seed=seed,
-      num_epochs=epochs, shuffle=shuffle))
+  return pipeline.make_loader(
+    source,
+    pipeline.PipelineConfig(
+      batch_size=batch_size // jax.process_count(),
+      max_points=config.max_points,
+      seed=seed,
+      num_epochs=epochs,
+      shuffle=shuffle,
+    ),
+  )
 
 
 # The jitted steps of the latest runs built in this process, by everything that defines them:
@@ -94,20 +109,28 @@ _STEPS_KEPT = 8
 
 def _hashable(tree: Any) -> tuple:
   """A hashable key of a pytree whose leaves are hashable or NumPy values (by their bytes)."""
+
   def key(x):
     if not isinstance(x, (np.ndarray, np.generic)):
       return x
     x = np.asarray(x)
     return x.dtype.str, x.shape, x.tobytes()
+
   leaves, treedef = jax.tree_util.tree_flatten(tree)
   return treedef, tuple(map(key, leaves))
 
 
-def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig,
-                   tx: optax.GradientTransformation, meta: Mapping[str, Any],
-                   config: ml_collections.ConfigDict, shardings: TrainState,
-                   batch_sharding: jax.sharding.Sharding, donate: bool = True
-                   ) -> tuple[functools.partial, Callable, Callable]:
+def step_functions(
+  task: tasks_lib.Task,
+  model_config,
+  slice_config: SliceConfig,
+  tx: optax.GradientTransformation,
+  meta: Mapping[str, Any],
+  config: ml_collections.ConfigDict,
+  shardings: TrainState,
+  batch_sharding: jax.sharding.Sharding,
+  donate: bool = True,
+) -> tuple[functools.partial, Callable, Callable]:
   """(train step with its arguments bound, the same jitted, eval step jitted) of ``task``, with
   the run's shardings.
 
@@ -122,10 +145,15 @@ def step_functions(task: tasks_lib.Task, model_config, slice_config: SliceConfig
     _STEPS.move_to_end(key)
     return _STEPS[key]
   train = functools.partial(task.train_step, tx=tx, **args, **train_args)
-  train_step = jax.jit(train, in_shardings=(shardings, batch_sharding),
-                       out_shardings=(shardings, None), donate_argnums=0 if donate else ())
-  eval_step = jax.jit(functools.partial(task.eval_step, **args),
-                      in_shardings=(shardings, batch_sharding, None))
+  train_step = jax.jit(
+    train,
+    in_shardings=(shardings, batch_sharding),
+    out_shardings=(shardings, None),
+    donate_argnums=0 if donate else (),
+  )
+  eval_step = jax.jit(
+    functools.partial(task.eval_step, **args), in_shardings=(shardings, batch_sharding, None)
+  )
   _STEPS[key] = train, train_step, eval_step
   if len(_STEPS) > _STEPS_KEPT:
     _STEPS.popitem(last=False)
@@ -139,9 +167,16 @@ def _optimizer(config_json: str, steps_per_epoch: int) -> optax.GradientTransfor
   return optim.make_optimizer(json.loads(config_json), steps_per_epoch)
 
 
-def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None, *,
-          show: bool = True, donate: bool = True, task_meta: Mapping[str, Any] | None = None,
-          steps_per_epoch: int = 1, model_overrides: Mapping[str, Any] | None = None) -> Run:
+def build(
+  config: ml_collections.ConfigDict,
+  workdir: str | pathlib.Path | None,
+  *,
+  show: bool = True,
+  donate: bool = True,
+  task_meta: Mapping[str, Any] | None = None,
+  steps_per_epoch: int = 1,
+  model_overrides: Mapping[str, Any] | None = None,
+) -> Run:
   """Sets up a run: mesh, data, model, optimizer, state (restored from ``workdir`` when it holds
   a checkpoint) and the jitted steps.
 
@@ -181,8 +216,10 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   for name in ("batch_size", "eval_batch_size"):
     size = config[name]
     if size < 1 or size % mesh.shape["data"] or size % jax.process_count():
-      raise ConfigError(f"{name}={size} must be a positive multiple of the "
-                        f"{mesh.shape['data']} data shards and {jax.process_count()} processes")
+      raise ConfigError(
+        f"{name}={size} must be a positive multiple of the "
+        f"{mesh.shape['data']} data shards and {jax.process_count()} processes"
+      )
   for name in ("max_points", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
     if not config[name] >= 1:
       raise ConfigError(f"{name}={config[name]} must be a positive integer")
@@ -195,8 +232,9 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   data = task_meta is None
   if data:
     try:
-      builder = datasets.prepare(config.dataset, config.data_dir, config.manual_dir,
-                                 config.bad_input)
+      builder = datasets.prepare(
+        config.dataset, config.data_dir, config.manual_dir, config.bad_input
+      )
       train_source = datasets.open_split(builder, config.train_split)
       eval_source = datasets.open_split(builder, config.eval_split)
     except (ValueError, FileNotFoundError) as e:
@@ -204,13 +242,17 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
     info = builder.info
     for name in task.features:
       if name not in info.features:
-        raise ConfigError(f"task {task.name!r} needs a {name!r} feature; {config.dataset} has "
-                          f"{', '.join(info.features)}")
+        raise ConfigError(
+          f"task {task.name!r} needs a {name!r} feature; {config.dataset} has "
+          f"{', '.join(info.features)}"
+        )
     dataset_meta = task.dataset_meta(info)
     steps_per_epoch = len(train_source) // config.batch_size
     if steps_per_epoch == 0:
-      raise ConfigError(f"batch_size={config.batch_size} is larger than the {len(train_source)} "
-                        f"examples of {config.dataset}:{config.train_split}")
+      raise ConfigError(
+        f"batch_size={config.batch_size} is larger than the {len(train_source)} "
+        f"examples of {config.dataset}:{config.train_split}"
+      )
   else:
     train_source = eval_source = None
     dataset_meta = dict(task_meta)
@@ -233,8 +275,10 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   if data:
     # Global device batches, built on a thread `config.prefetch` steps ahead of the loop.
     batches = prefetch.Prefetcher(
-        iter(_loader(config, train_source, config.batch_size, config.seed, None)),
-        lambda b: mesh_lib.global_batch(b, batch_sharding, task.batch_keys), depth=config.prefetch)
+      iter(_loader(config, train_source, config.batch_size, config.seed, None)),
+      lambda b: mesh_lib.global_batch(b, batch_sharding, task.batch_keys),
+      depth=config.prefetch,
+    )
   ckpt, resumed, resumed_at = None, None, None
   if workdir is not None:
     try:
@@ -244,13 +288,22 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
 
     def check_meta(saved: Mapping[str, Any]) -> None:
       if (saved.get("task"), saved.get("model")) != (task.name, config.model):
-        raise ConfigError(f"{workdir} holds a {saved.get('task')} run of model "
-                          f"{saved.get('model')!r}, not {task.name} of {config.model!r}; use "
-                          "another --workdir (or --config.init_from to fine-tune from it)")
+        raise ConfigError(
+          f"{workdir} holds a {saved.get('task')} run of model "
+          f"{saved.get('model')!r}, not {task.name} of {config.model!r}; use "
+          "another --workdir (or --config.init_from to fine-tune from it)"
+        )
+
     # A damaged step is reported and the next older one tried (checkpoint.resume).
     try:
-      resumed = checkpoint.resume(ckpt, abstract_state, shardings, batches, check_meta=check_meta,
-                                  report=_stderr if is_lead else lambda _: None)
+      resumed = checkpoint.resume(
+        ckpt,
+        abstract_state,
+        shardings,
+        batches,
+        check_meta=check_meta,
+        report=_stderr if is_lead else lambda _: None,
+      )
     except checkpoint.CheckpointError as e:
       raise ConfigError(str(e)) from None
   if resumed is not None:
@@ -263,8 +316,9 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
     meta = {"task": task.name, "dataset": config.dataset, "model": config.model, **dataset_meta}
     if config.init_from:
       try:
-        params, batch_stats, step = checkpoint.load_backbone(config.init_from, abstract_state,
-                                                             shardings)
+        params, batch_stats, step = checkpoint.load_backbone(
+          config.init_from, abstract_state, shardings
+        )
       except (FileNotFoundError, ValueError) as e:
         raise ConfigError(str(e)) from None
       state = state_lib.with_backbone(state, params, batch_stats)
@@ -278,17 +332,35 @@ def build(config: ml_collections.ConfigDict, workdir: str | pathlib.Path | None,
   # --- Steps ----------------------------------------------------------------------------------
   try:
     train_fn, train_step, eval_step = step_functions(
-        task, model_config, slice_config, tx, meta, config, shardings, batch_sharding, donate)
+      task, model_config, slice_config, tx, meta, config, shardings, batch_sharding, donate
+    )
   except ValueError as e:
     raise ConfigError(str(e)) from None
-  eval_batches = ((lambda: iter(_loader(config, eval_source, config.eval_batch_size, 0, 1,
-                                        shuffle=False)))
-                  if eval_source is not None else (lambda: iter(())))
-  return Run(task=task, mesh=mesh, rules=rules, batch_sharding=batch_sharding,
-             model_config=model_config, slice_config=slice_config, tx=tx, state=state, meta=meta,
-             train_fn=train_fn, train_step=train_step, eval_step=eval_step, batches=batches,
-             eval_batches=eval_batches, num_steps=num_steps, steps_per_epoch=steps_per_epoch,
-             ckpt=ckpt, resumed_at=resumed_at)
+  eval_batches = (
+    (lambda: iter(_loader(config, eval_source, config.eval_batch_size, 0, 1, shuffle=False)))
+    if eval_source is not None
+    else (lambda: iter(()))
+  )
+  return Run(
+    task=task,
+    mesh=mesh,
+    rules=rules,
+    batch_sharding=batch_sharding,
+    model_config=model_config,
+    slice_config=slice_config,
+    tx=tx,
+    state=state,
+    meta=meta,
+    train_fn=train_fn,
+    train_step=train_step,
+    eval_step=eval_step,
+    batches=batches,
+    eval_batches=eval_batches,
+    num_steps=num_steps,
+    steps_per_epoch=steps_per_epoch,
+    ckpt=ckpt,
+    resumed_at=resumed_at,
+  )
 
 
 def evaluate_during_training(run: Run, state: TrainState, max_batches: int) -> dict[str, float]:
@@ -297,17 +369,22 @@ def evaluate_during_training(run: Run, state: TrainState, max_batches: int) -> d
   for i, batch in enumerate(run.eval_batches()):
     if i == max_batches:
       break
-    metrics = jax.device_get(run.eval_step(
-        state, mesh_lib.global_batch(batch, run.batch_sharding, run.task.batch_keys),
-        jax.random.fold_in(jax.random.key(0), i)))
+    metrics = jax.device_get(
+      run.eval_step(
+        state,
+        mesh_lib.global_batch(batch, run.batch_sharding, run.task.batch_keys),
+        jax.random.fold_in(jax.random.key(0), i),
+      )
+    )
     for k, v in metrics.items():
       sums[k] = sums.get(k, 0.0) + np.asarray(v, np.float64)
     batches += 1
   return run.task.reduce_eval(sums, batches) if batches else {}
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path
-                       ) -> dict[str, Any]:
+def train_and_evaluate(
+  config: ml_collections.ConfigDict, workdir: str | pathlib.Path
+) -> dict[str, Any]:
   """Trains ``config``'s task in ``workdir``, resuming from its latest checkpoint.
 
   Writes ``<workdir>/metrics.jsonl`` (one JSON line per logged step), TensorBoard events and
@@ -336,13 +413,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   # --- Loop -----------------------------------------------------------------------------------
   first = int(jax.device_get(state.step))
   # Rows past the restored step are logged again below: the writer drops the old ones.
-  writer = monitor.MetricWriter(workdir, enabled=is_lead, tensorboard=config.tensorboard,
-                                resume_from=first)
+  writer = monitor.MetricWriter(
+    workdir, enabled=is_lead, tensorboard=config.tensorboard, resume_from=first
+  )
   if writer.dropped:
-    _stderr(f"{writer.path}: dropped {writer.dropped} rows past step {first}, the step resumed "
-            "from (they are logged again)")
-  bar = tqdm.tqdm(total=num_steps, initial=first, disable=not is_lead, unit="step",
-                  desc=f"{task.name} {config.variant}")
+    _stderr(
+      f"{writer.path}: dropped {writer.dropped} rows past step {first}, the step resumed "
+      "from (they are logged again)"
+    )
+  bar = tqdm.tqdm(
+    total=num_steps,
+    initial=first,
+    disable=not is_lead,
+    unit="step",
+    desc=f"{task.name} {config.variant}",
+  )
   window, unchecked, timed, tick = [], [], 0, time.perf_counter()
   last_train, last_eval, frames_per_s, stopped_by = {}, {}, [], None
 
@@ -367,21 +452,24 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         record = {}
         if step % config.log_every == 0 or step == num_steps:
           check_finite()
-          last_train = {k: float(np.mean(jax.device_get([m[k] for m in window])))
-                        for k in window[0]}
+          last_train = {
+            k: float(np.mean(jax.device_get([m[k] for m in window]))) for k in window[0]
+          }
           if timed:
             last_train["frames_per_s"] = timed * config.batch_size / (time.perf_counter() - tick)
             frames_per_s.append(last_train["frames_per_s"])
           window, timed, tick = [], 0, time.perf_counter()
-          bar.set_postfix({short: f"{last_train[k]:.3g}" for k, short in task.shown.items()
-                           if k in last_train})
+          bar.set_postfix(
+            {short: f"{last_train[k]:.3g}" for k, short in task.shown.items() if k in last_train}
+          )
           record.update(last_train)
         paused = time.perf_counter()  # frames/s counts training only
         if step % config.eval_every == 0 or step == num_steps:
           last_eval = evaluate_during_training(run, state, config.eval_batches)
           record.update(last_eval)
-        signum = stop.agreed() if (jax.process_count() == 1 or step % config.log_every == 0) \
-            else None
+        signum = (
+          stop.agreed() if (jax.process_count() == 1 or step % config.log_every == 0) else None
+        )
         save = step % config.checkpoint_every == 0 or step == num_steps or signum
         if save:
           check_finite()  # never checkpoint (nor log past) a diverged state
@@ -398,9 +486,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     ckpt.wait_until_finished()
     bar.close()
     last_good = ckpt.latest_step()
-    raise interrupts.Diverged(e.step, e.value, last_good=(
-        f"step {last_good} in {ckpt.directory}" if last_good is not None
-        else "none (no checkpoint was written yet)")) from None
+    raise interrupts.Diverged(
+      e.step,
+      e.value,
+      last_good=(
+        f"step {last_good} in {ckpt.directory}"
+        if last_good is not None
+        else "none (no checkpoint was written yet)"
+      ),
+    ) from None
   finally:
     batches.close()
     writer.close()
@@ -408,12 +502,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   ckpt.wait_until_finished()
 
   latest = ckpt.latest_step()
-  return {"title": f"{task.name} ({config.variant})", "steps": int(jax.device_get(state.step)),
-          "num_steps": num_steps, "resumed_at": run.resumed_at, "stopped_by": stopped_by,
-          "seconds": time.perf_counter() - started,
-          "frames_per_s": float(np.median(frames_per_s)) if frames_per_s else None,
-          "train": last_train, "eval": last_eval,
-          "checkpoint": str(ckpt.directory / str(latest)) if latest is not None else None,
-          "kept": list(ckpt.all_steps()), "metrics": str(writer.path),
-          "tensorboard": str(writer.tensorboard_dir) if writer.tensorboard_dir else None,
-          "summary_keys": task.summary_keys}
+  return {
+    "title": f"{task.name} ({config.variant})",
+    "steps": int(jax.device_get(state.step)),
+    "num_steps": num_steps,
+    "resumed_at": run.resumed_at,
+    "stopped_by": stopped_by,
+    "seconds": time.perf_counter() - started,
+    "frames_per_s": float(np.median(frames_per_s)) if frames_per_s else None,
+    "train": last_train,
+    "eval": last_eval,
+    "checkpoint": str(ckpt.directory / str(latest)) if latest is not None else None,
+    "kept": list(ckpt.all_steps()),
+    "metrics": str(writer.path),
+    "tensorboard": str(writer.tensorboard_dir) if writer.tensorboard_dir else None,
+    "summary_keys": task.summary_keys,
+  }

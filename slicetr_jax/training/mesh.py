@@ -34,10 +34,16 @@ def check_rules(rules: Sequence[Sequence[Any]]) -> Rules:
   first bad entry."""
   out = []
   for i, rule in enumerate(rules):
-    if (not isinstance(rule, (tuple, list)) or len(rule) != 2 or not isinstance(rule[0], str)
-        or rule[1] not in (DATA, MODEL, None)):
-      raise ValueError(f"mesh.rules[{i}]: expected a pair (logical axis name, 'data' | 'model' "
-                       f"| None), got {rule!r}")
+    if (
+      not isinstance(rule, (tuple, list))
+      or len(rule) != 2
+      or not isinstance(rule[0], str)
+      or rule[1] not in (DATA, MODEL, None)
+    ):
+      raise ValueError(
+        f"mesh.rules[{i}]: expected a pair (logical axis name, 'data' | 'model' "
+        f"| None), got {rule!r}"
+      )
     out.append((rule[0], rule[1]))
   names = [name for name, _ in out]
   if len(set(names)) != len(names):
@@ -89,8 +95,9 @@ def constrain_batch(x: jax.Array) -> jax.Array:
   return nn.with_logical_constraint(x, ("batch",) + (None,) * (x.ndim - 1))
 
 
-def global_batch(local: dict[str, Any], sharding: NamedSharding,
-                 keys: tuple[str, ...] | None = None) -> dict[str, jax.Array]:
+def global_batch(
+  local: dict[str, Any], sharding: NamedSharding, keys: tuple[str, ...] | None = None
+) -> dict[str, jax.Array]:
   """This process's rows of the batch -> global arrays sharded by ``sharding``.
 
   Every process passes its own (B / processes, ...) shard, in process order; with one

@@ -32,8 +32,13 @@ class MetricWriter:
   ``metrics.jsonl``; ``dropped`` counts them. TensorBoard is told the same (``purge_step``).
   """
 
-  def __init__(self, workdir: str | pathlib.Path, enabled: bool = True, tensorboard: bool = True,
-               resume_from: int | None = None):
+  def __init__(
+    self,
+    workdir: str | pathlib.Path,
+    enabled: bool = True,
+    tensorboard: bool = True,
+    resume_from: int | None = None,
+  ):
     """``resume_from``: the step the run starts after (0 for a fresh run); None keeps the log
     as it is."""
     self.enabled = enabled
@@ -45,6 +50,7 @@ class MetricWriter:
     self._tb = None
     if enabled and tensorboard and tensorboard_available():
       from tensorboardX import SummaryWriter  # optional dependency
+
       purge = resume_from + 1 if resume_from is not None else None
       self._tb = SummaryWriter(str(pathlib.Path(workdir) / TENSORBOARD_DIR), purge_step=purge)
 
@@ -145,8 +151,14 @@ def duration(seconds: float) -> str:
   return f"{hours}h {minutes:02d}m {secs:02d}s" if hours else f"{minutes}m {secs:02d}s"
 
 
-def summary(*, title: str, rows: list[tuple[str, str]], train: Mapping[str, Any] | None,
-            evaluation: Mapping[str, Any] | None, keys: tuple[str, ...]) -> str:
+def summary(
+  *,
+  title: str,
+  rows: list[tuple[str, str]],
+  train: Mapping[str, Any] | None,
+  evaluation: Mapping[str, Any] | None,
+  keys: tuple[str, ...],
+) -> str:
   """The one-screen end-of-run report, as text.
 
   Args:
@@ -170,15 +182,26 @@ def summary(*, title: str, rows: list[tuple[str, str]], train: Mapping[str, Any]
 def format_summary(run: Mapping[str, Any]) -> str:
   """:func:`summary` of what ``loop.train_and_evaluate`` returns."""
   steps = f"{run['steps']} / {run['num_steps']}" + (
-      f" (resumed at {run['resumed_at']})" if run["resumed_at"] else "")
+    f" (resumed at {run['resumed_at']})" if run["resumed_at"] else ""
+  )
   if run["stopped_by"]:
     steps += f", stopped by {signal.Signals(run['stopped_by']).name}; rerun to resume"
-  rows = [("steps", steps),
-          ("time", duration(run["seconds"]) + (f", {run['frames_per_s']:.1f} frames/s"
-                                                if run["frames_per_s"] else "")),
-          ("checkpoint", f"{run['checkpoint']} (kept: {', '.join(map(str, run['kept']))})"),
-          ("metrics", run["metrics"])]
+  rows = [
+    ("steps", steps),
+    (
+      "time",
+      duration(run["seconds"])
+      + (f", {run['frames_per_s']:.1f} frames/s" if run["frames_per_s"] else ""),
+    ),
+    ("checkpoint", f"{run['checkpoint']} (kept: {', '.join(map(str, run['kept']))})"),
+    ("metrics", run["metrics"]),
+  ]
   if run["tensorboard"]:
     rows.append(("tensorboard", run["tensorboard"]))
-  return summary(title=run["title"], rows=rows, train=run["train"], evaluation=run["eval"],
-                 keys=tuple(run["summary_keys"]))
+  return summary(
+    title=run["title"],
+    rows=rows,
+    train=run["train"],
+    evaluation=run["eval"],
+    keys=tuple(run["summary_keys"]),
+  )

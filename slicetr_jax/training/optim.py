@@ -25,20 +25,23 @@ def learning_rate(config: Mapping[str, Any], steps_per_epoch: int) -> optax.Sche
     raise ValueError(f"optimizer.decay_rate: expected a factor in (0, 1], got {rate}")
   if rate == 1.0:
     return optax.constant_schedule(lr)
-  return optax.exponential_decay(lr, transition_steps=max(1, steps_per_epoch), decay_rate=rate,
-                                 staircase=True)
+  return optax.exponential_decay(
+    lr, transition_steps=max(1, steps_per_epoch), decay_rate=rate, staircase=True
+  )
 
 
-def make_optimizer(config: Mapping[str, Any], steps_per_epoch: int
-                   ) -> optax.GradientTransformation:
+def make_optimizer(config: Mapping[str, Any], steps_per_epoch: int) -> optax.GradientTransformation:
   """Adam (``b1``, ``b2``) with the clipping, L2 weight decay and per-epoch decay of ``config``."""
   if config.get("name", "adam") != "adam":
     raise ValueError(f"optimizer.name: only 'adam' is built, got {config['name']!r}")
   weight_decay = float(config.get("weight_decay", 0.0))
   if weight_decay < 0:
     raise ValueError(f"optimizer.weight_decay: expected >= 0, got {weight_decay}")
-  adam = optax.adam(learning_rate(config, steps_per_epoch), b1=float(config.get("b1", 0.9)),
-                    b2=float(config.get("b2", 0.999)))
+  adam = optax.adam(
+    learning_rate(config, steps_per_epoch),
+    b1=float(config.get("b1", 0.9)),
+    b2=float(config.get("b2", 0.999)),
+  )
   parts = []
   clip = config.get("clip_norm")
   if clip is not None:

@@ -20,8 +20,10 @@ def check_variant(recipe: str, arg: str | None) -> str:
   """The variant named by ``--config=<recipe>:<arg>``; 'paper' when none is given."""
   variant = arg or "paper"
   if variant not in VARIANTS:
-    raise ValueError(f"configs/{recipe}.py: unknown variant {variant!r}; expected one of "
-                     f"{', '.join(map(repr, VARIANTS))}")
+    raise ValueError(
+      f"configs/{recipe}.py: unknown variant {variant!r}; expected one of "
+      f"{', '.join(map(repr, VARIANTS))}"
+    )
   return variant
 
 
@@ -53,9 +55,17 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   # built), with lax.sort elsewhere; 'xla' always lax.sort. Measured inside the train step on
   # the CPU (docs/performance.md): the kernel pays off for 131,072-point frames; for tiny's
   # 16,384-point frames it is within noise of 'xla' (+5%), so tiny keeps 'xla'.
-  c.slicing = ml_collections.ConfigDict(dict(
-      num_slices=36, width=30.0, stride=10.0, max_radius=70.0, min_radius=0.0,
-      points_per_slice=64 if tiny else 2048, sort="xla" if tiny else "auto"))
+  c.slicing = ml_collections.ConfigDict(
+    dict(
+      num_slices=36,
+      width=30.0,
+      stride=10.0,
+      max_radius=70.0,
+      min_radius=0.0,
+      points_per_slice=64 if tiny else 2048,
+      sort="xla" if tiny else "auto",
+    )
+  )
 
   # Model: a preset of slicetr_jax.model.PRESETS; dtype 'bfloat16' on GPU/TPU; attention
   # None (JAX picks), 'xla', 'cudnn' or 'einsum'; remat None, 'blocks' or 'dots' trades
@@ -75,9 +85,17 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   # Adam; weight_decay is L2 added to the gradient (torch's Adam); the learning rate is
   # multiplied by decay_rate once per epoch; clip_norm clips the global gradient norm first
   # (not in the paper: it speeds up the tiny CPU runs, docs/training.md).
-  c.optimizer = ml_collections.ConfigDict(dict(
-      name="adam", learning_rate=1e-3, b1=0.9, b2=0.999, weight_decay=0.0, decay_rate=1.0,
-      clip_norm=1.0 if tiny else placeholder(float)))
+  c.optimizer = ml_collections.ConfigDict(
+    dict(
+      name="adam",
+      learning_rate=1e-3,
+      b1=0.9,
+      b2=0.999,
+      weight_decay=0.0,
+      decay_rate=1.0,
+      clip_norm=1.0 if tiny else placeholder(float),
+    )
+  )
   # What the network reads of each sliced point (an interpretation; docs/results.md):
   # 'xyz' (rotated Cartesian) or 'spherical' (azimuth, elevation, range), divided by scale (m).
   c.input = ml_collections.ConfigDict(dict(channels="xyz", scale=1.0))
@@ -141,16 +159,19 @@ def resolve_argv(argv: list[str], configs_dir: str | pathlib.Path, prog: str) ->
     out.append(arg)
   for arg in argv:
     if arg.startswith("--config.") and recipe is not None:
-      key = arg[len("--config."):].split("=", 1)[0]
+      key = arg[len("--config.") :].split("=", 1)[0]
       node = recipe
       for i, part in enumerate(key.split(".")):
         if not hasattr(node, "keys") or part not in node:
           where = ".".join(key.split(".")[:i]) or "the config"
           if not hasattr(node, "keys"):  # a leaf: `model` is a preset name, not a block
-            raise SystemExit(f"{prog}: --config.{key}: {where} is a value ({node!r}), not a "
-                             f"block with fields")
-          raise SystemExit(f"{prog}: --config.{key}: {where} has no field {part!r}; "
-                           f"fields: {', '.join(sorted(node.keys()))}")
+            raise SystemExit(
+              f"{prog}: --config.{key}: {where} is a value ({node!r}), not a block with fields"
+            )
+          raise SystemExit(
+            f"{prog}: --config.{key}: {where} has no field {part!r}; "
+            f"fields: {', '.join(sorted(node.keys()))}"
+          )
         node = node[part]
   return out
 
@@ -162,10 +183,12 @@ def to_json(config: ml_collections.ConfigDict) -> dict[str, Any]:
 
 def from_json(values: Mapping[str, Any]) -> ml_collections.ConfigDict:
   """The inverse of :func:`to_json`: JSON lists back to the tuples the recipes use."""
+
   def tuples(v):
     if isinstance(v, dict):
       return {k: tuples(x) for k, x in v.items()}
     if isinstance(v, list):
       return tuple(tuples(x) for x in v)
     return v
+
   return ml_collections.ConfigDict(tuples(dict(values)))

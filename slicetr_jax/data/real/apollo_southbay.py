@@ -91,8 +91,14 @@ from slicetr_jax.data.real import pcd
 
 NAME = "apollo_southbay"
 # The release's route folders, in sequence_id order.
-ROUTES = ("BaylandsToSeafood", "ColumbiaPark", "HighWay237", "MathildaAVE", "SanJoseDowntown",
-          "SunnyvaleBigloop")
+ROUTES = (
+  "BaylandsToSeafood",
+  "ColumbiaPark",
+  "HighWay237",
+  "MathildaAVE",
+  "SanJoseDowntown",
+  "SunnyvaleBigloop",
+)
 # split -> the kind folder it reads.
 KINDS = {"train": "TrainData", "test": "TestData", "map": "MapData"}
 # The kinds each route has in the release: SunnyvaleBigloop has no TrainData (an unseen area).
@@ -114,24 +120,33 @@ class ApolloSouthBayConfig(tfds.core.BuilderConfig):
       first pose read (see the module docstring).
   """
 
-  def __init__(self, *, routes: Sequence[str] = ROUTES, splits: Sequence[str] = ("train", "test"),
-               origin: Sequence[float] | None = None, **kwargs):
+  def __init__(
+    self,
+    *,
+    routes: Sequence[str] = ROUTES,
+    splits: Sequence[str] = ("train", "test"),
+    origin: Sequence[float] | None = None,
+    **kwargs,
+  ):
     super().__init__(**kwargs)
     unknown = [r for r in routes if r not in ROUTES]
     if unknown or not routes:
       raise ValueError(f"ApolloSouthBayConfig.routes: expected some of {ROUTES}, got {routes!r}")
     bad = [s for s in splits if s not in KINDS]
     if bad or not splits:
-      raise ValueError(f"ApolloSouthBayConfig.splits: expected some of {tuple(KINDS)}, "
-                       f"got {splits!r}")
+      raise ValueError(
+        f"ApolloSouthBayConfig.splits: expected some of {tuple(KINDS)}, got {splits!r}"
+      )
     if origin is not None and (len(origin) != 3 or not all(math.isfinite(v) for v in origin)):
       raise ValueError(f"ApolloSouthBayConfig.origin: expected (x, y, z) meters, got {origin!r}")
     self.routes = tuple(routes)
     self.splits = tuple(s for s in KINDS if s in splits)  # a fixed order: train, test, map
     self.origin = None if origin is None else tuple(float(v) for v in origin)
     if not self.split_routes():
-      raise ValueError(f"ApolloSouthBayConfig: routes {self.routes} have none of the splits "
-                       f"{self.splits} (ROUTE_SPLITS says which they have)")
+      raise ValueError(
+        f"ApolloSouthBayConfig: routes {self.routes} have none of the splits "
+        f"{self.splits} (ROUTE_SPLITS says which they have)"
+      )
 
   def split_routes(self) -> dict[str, tuple[str, ...]]:
     """split -> the routes it reads, for the splits that read any."""
@@ -140,11 +155,14 @@ class ApolloSouthBayConfig(tfds.core.BuilderConfig):
 
 
 CONFIGS: dict[str, ApolloSouthBayConfig] = {
-    route: ApolloSouthBayConfig(name=route, routes=(route,),
-                                description=f"The {route} route: "
-                                + " and ".join(KINDS[s] for s in ("train", "test")
-                                               if s in ROUTE_SPLITS[route]) + ".")
-    for route in ROUTES
+  route: ApolloSouthBayConfig(
+    name=route,
+    routes=(route,),
+    description=f"The {route} route: "
+    + " and ".join(KINDS[s] for s in ("train", "test") if s in ROUTE_SPLITS[route])
+    + ".",
+  )
+  for route in ROUTES
 }
 CONFIGS["all"] = ApolloSouthBayConfig(name="all", description="Every route.")
 
@@ -167,15 +185,19 @@ def quaternion_to_matrix(q: Sequence[float] | np.ndarray) -> np.ndarray:
   if not np.all(np.isfinite(norm) & (norm > 1e-12)):
     raise ValueError(f"quaternion with a zero or non-finite norm: {q}")
   x, y, z, w = np.moveaxis(q / norm, -1, 0)
-  return np.stack([
+  return np.stack(
+    [
       np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
       np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
       np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-  ], -2)
+    ],
+    -2,
+  )
 
 
-def read_poses(path: pathlib.Path, checker: bad_input_lib.InputChecker
-               ) -> tuple[dict[int, tuple[int, np.ndarray]], set[int]]:
+def read_poses(
+  path: pathlib.Path, checker: bad_input_lib.InputChecker
+) -> tuple[dict[int, tuple[int, np.ndarray]], set[int]]:
   """Reads one gt_poses.txt under a bad-input policy.
 
   Args:
@@ -201,8 +223,9 @@ def read_poses(path: pathlib.Path, checker: bad_input_lib.InputChecker
     elif index is None:
       problem = f"the index {tokens[0]!r} is not an integer"
     elif not all(pcd.is_number(t) for t in tokens):
-      problem = (f"{next(t for t in tokens if not pcd.is_number(t))!r} is not a number; "
-                 f"expected {expected}")
+      problem = (
+        f"{next(t for t in tokens if not pcd.is_number(t))!r} is not a number; expected {expected}"
+      )
     else:
       values = [float(t) for t in tokens]
       if not all(math.isfinite(v) for v in values[2:]):
@@ -218,9 +241,13 @@ def read_poses(path: pathlib.Path, checker: bad_input_lib.InputChecker
     if index in poses or index in left_out:
       first = poses.pop(index, (None,))[0]
       left_out.add(index)
-      checker.bad("duplicate_pose", where, f"a second pose for index {index}"
-                  + (f" (the first is on line {first})" if first else "")
-                  + "; the frame is left out")
+      checker.bad(
+        "duplicate_pose",
+        where,
+        f"a second pose for index {index}"
+        + (f" (the first is on line {first})" if first else "")
+        + "; the frame is left out",
+      )
       continue
     matrix = np.eye(4)
     matrix[:3, :3] = rotation
@@ -253,8 +280,9 @@ def kind_dir(root: pathlib.Path, route: str, split: str) -> pathlib.Path:
     if inner is not None:
       return inner
   raise FileNotFoundError(
-      f"{NAME}: missing {root / kind / route} (or {root / route / kind}): the {kind} of route "
-      f"{route}, folders of sessions holding pcds/ and {POSES_FILE}")
+    f"{NAME}: missing {root / kind / route} (or {root / route / kind}): the {kind} of route "
+    f"{route}, folders of sessions holding pcds/ and {POSES_FILE}"
+  )
 
 
 def find_sessions(directory: pathlib.Path) -> list[pathlib.Path]:
@@ -276,20 +304,25 @@ def find_sessions(directory: pathlib.Path) -> list[pathlib.Path]:
       else:
         frontier.append(child)
   if not found:
-    raise FileNotFoundError(f"{NAME}: missing session folders under {directory}: folders "
-                            f"(e.g. <date>/) holding pcds/<index>.pcd and {POSES_FILE}")
+    raise FileNotFoundError(
+      f"{NAME}: missing session folders under {directory}: folders "
+      f"(e.g. <date>/) holding pcds/<index>.pcd and {POSES_FILE}"
+    )
   return sorted(found, key=lambda p: p.relative_to(directory).as_posix())
 
 
-def _index_session(session: pathlib.Path, seq_id: int, checker: bad_input_lib.InputChecker
-                   ) -> tuple[int, list[pcd.Frame]]:
+def _index_session(
+  session: pathlib.Path, seq_id: int, checker: bad_input_lib.InputChecker
+) -> tuple[int, list[pcd.Frame]]:
   """(seq_id, the session's scans paired with its poses); the problems go to ``checker``."""
   pcds = builders.require(session / "pcds", NAME, "one <index>.pcd LiDAR scan per frame")
-  poses_path = builders.require(session / POSES_FILE, NAME,
-                                "lines 'index timestamp x y z qx qy qz qw'")
+  poses_path = builders.require(
+    session / POSES_FILE, NAME, "lines 'index timestamp x y z qx qy qz qw'"
+  )
   poses, left_out = read_poses(poses_path, checker)
-  return seq_id, pcd.pair(pcd.index_scans(pcds, checker), poses, left_out, pcds, poses_path,
-                          checker)
+  return seq_id, pcd.pair(
+    pcd.index_scans(pcds, checker), poses, left_out, pcds, poses_path, checker
+  )
 
 
 def sequence_id(route: str, split: str, session: int) -> int:
@@ -315,34 +348,42 @@ pcds/<index>.pcd and poses/gt_poses.txt ("index timestamp x y z qx qy qz qw" lin
 
   def _info(self) -> tfds.core.DatasetInfo:
     # metadata: the origin, set by _split_generators.
-    return builders.localization_info(self, __doc__, metadata=tfds.core.MetadataDict(),
-                                      homepage="https://apollo.auto")
+    return builders.localization_info(
+      self, __doc__, metadata=tfds.core.MetadataDict(), homepage="https://apollo.auto"
+    )
 
   def _split_generators(self, dl_manager):
     root = self._manual_root(dl_manager, "<Kind>/<Route>/<session>")
     config = self.builder_config
     checker = bad_input_lib.InputChecker(self.name, self.bad_input)
     # The whole layout first, so that a missing folder fails before any scan is read.
-    folders = {split: [(route, kind_dir(root, route, split)) for route in routes]
-               for split, routes in config.split_routes().items()}
+    folders = {
+      split: [(route, kind_dir(root, route, split)) for route in routes]
+      for split, routes in config.split_routes().items()
+    }
     sessions: dict[str, list[tuple[int, list[pcd.Frame]]]] = {}
     for split, routes in folders.items():
       sessions[split] = []
       for route, directory in routes:
         found = find_sessions(directory)
         if len(found) > _MAX_SESSIONS:
-          raise ValueError(f"{NAME}: {directory} holds {len(found)} sessions; sequence_id "
-                           f"tells only {_MAX_SESSIONS} apart")
-        sessions[split] += [_index_session(s, sequence_id(route, split, i), checker)
-                            for i, s in enumerate(found)]
+          raise ValueError(
+            f"{NAME}: {directory} holds {len(found)} sessions; sequence_id "
+            f"tells only {_MAX_SESSIONS} apart"
+          )
+        sessions[split] += [
+          _index_session(s, sequence_id(route, split, i), checker) for i, s in enumerate(found)
+        ]
     origin, examples = pcd.split_examples(sessions, config.origin, checker, f"{NAME}: {root}")
     self.info.metadata["origin"] = list(origin)
     return self.tallied(examples, checker)
 
 
-def builder(config: str | ApolloSouthBayConfig = "ColumbiaPark",
-            data_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> ApolloSouthBay:
+def builder(
+  config: str | ApolloSouthBayConfig = "ColumbiaPark",
+  data_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> ApolloSouthBay:
   """The builder for a config name (a route of :data:`ROUTES`, or 'all') or a custom config.
   Generate it with ``builders.prepare_manual(builder(...), manual_dir)``."""
   return builders.make(ApolloSouthBay, CONFIGS, config, data_dir, bad_input=bad_input)

@@ -50,15 +50,16 @@ class InputChecker:
     self.counts: collections.Counter[str] = collections.Counter()
     self.places: dict[str, list[str]] = collections.defaultdict(list)
 
-  def bad(self, kind: str, where: str, message: str, count: int = 1,
-          hint: str = "") -> None:
+  def bad(self, kind: str, where: str, message: str, count: int = 1, hint: str = "") -> None:
     """Reports ``count`` problems of one ``kind`` (e.g. 'pose_without_scan') at ``where`` (a file,
     ``file:line``, or the first of several places). Under 'strict' it raises; under 'skip' it
     counts, and the caller leaves the example (or rows) out."""
     if self.policy == "strict":
-      raise BadInputError(f"{self.dataset}: {where}: {message}"
-                          + (f"; {hint}" if hint else "")
-                          + f" ({SKIP_HINT} leaves such input out and counts it)")
+      raise BadInputError(
+        f"{self.dataset}: {where}: {message}"
+        + (f"; {hint}" if hint else "")
+        + f" ({SKIP_HINT} leaves such input out and counts it)"
+      )
     self.counts[kind] += count
     if len(self.places[kind]) < _EXAMPLES:
       self.places[kind].append(f"{where}: {message}")
@@ -88,9 +89,19 @@ class InputChecker:
     self.log()
     path = pathlib.Path(directory) / "bad_input.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"dataset": self.dataset, "policy": self.policy,
-                                "counts": dict(self.counts), "examples": dict(self.places),
-                                **(extra or {})}, indent=1) + "\n")
+    path.write_text(
+      json.dumps(
+        {
+          "dataset": self.dataset,
+          "policy": self.policy,
+          "counts": dict(self.counts),
+          "examples": dict(self.places),
+          **(extra or {}),
+        },
+        indent=1,
+      )
+      + "\n"
+    )
     return path
 
 
@@ -104,8 +115,9 @@ def read_text(path: str | pathlib.Path) -> str:
   try:
     return pathlib.Path(path).read_text(encoding="utf-8")
   except UnicodeDecodeError as e:
-    raise ValueError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); save it as "
-                     "UTF-8") from None
+    raise ValueError(
+      f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8"
+    ) from None
 
 
 def read(directory: str | pathlib.Path) -> dict:

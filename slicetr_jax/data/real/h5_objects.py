@@ -58,9 +58,7 @@ UP_AXES = ("y", "z")
 # A rotation by +90 degrees about x, (x, y, z) -> (x, -z, y): the y-up frame's up vector
 # (0, 1, 0) goes to (0, 0, 1). A proper rotation (det +1), not an axis swap, so that shapes are
 # not mirrored (a mirrored chair is still a chair, but a mirrored scan is not a real scan).
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0],
-                         [0.0, 0.0, -1.0],
-                         [0.0, 1.0, 0.0]], np.float32)
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], np.float32)
 
 
 def check_up_axis(up_axis: str) -> str:
@@ -107,8 +105,9 @@ def _then(checker: bad_input.InputChecker, action: str) -> str:
   return f"; {action}" if checker.policy == "skip" else ""
 
 
-def read_file(path: pathlib.Path, checker: bad_input.InputChecker
-              ) -> tuple[np.ndarray, np.ndarray] | None:
+def read_file(
+  path: pathlib.Path, checker: bad_input.InputChecker
+) -> tuple[np.ndarray, np.ndarray] | None:
   """The objects of one h5 file, or None when the file is left out (reported to ``checker``).
 
   Args:
@@ -124,45 +123,63 @@ def read_file(path: pathlib.Path, checker: bad_input.InputChecker
     with h5py.File(path, "r") as f:
       missing = [k for k in ("data", "label") if k not in f]
       if missing:
-        checker.bad("missing_field", where,
-                    f"no {' or '.join(map(repr, missing))} dataset (it holds: "
-                    f"{', '.join(sorted(f.keys())) or 'nothing'})"
-                    + _then(checker, "the file is left out"))
+        checker.bad(
+          "missing_field",
+          where,
+          f"no {' or '.join(map(repr, missing))} dataset (it holds: "
+          f"{', '.join(sorted(f.keys())) or 'nothing'})" + _then(checker, "the file is left out"),
+        )
         return None
       fields = {k: f[k] for k in ("data", "label")}
       for key, field in fields.items():
         if not isinstance(field, h5py.Dataset):
-          checker.bad("bad_field", where, f"{key!r} is a group, not a dataset"
-                      + _then(checker, "the file is left out"))
+          checker.bad(
+            "bad_field",
+            where,
+            f"{key!r} is a group, not a dataset" + _then(checker, "the file is left out"),
+          )
           return None
       data, label = fields["data"], fields["label"]
       shape_ok = len(data.shape) == 3 and data.shape[2] == 3
       label_ok = len(label.shape) == 1 or (len(label.shape) == 2 and label.shape[1] == 1)
       numeric = all(np.issubdtype(v.dtype, np.number) for v in (data, label))
       if not (shape_ok and label_ok and numeric):
-        checker.bad("bad_field", where,
-                    f"expected 'data' (n, P, 3) and 'label' (n,) or (n, 1), numeric; got "
-                    f"'data' {data.shape} {data.dtype} and 'label' {label.shape} "
-                    f"{label.dtype}" + _then(checker, "the file is left out"))
+        checker.bad(
+          "bad_field",
+          where,
+          f"expected 'data' (n, P, 3) and 'label' (n,) or (n, 1), numeric; got "
+          f"'data' {data.shape} {data.dtype} and 'label' {label.shape} "
+          f"{label.dtype}" + _then(checker, "the file is left out"),
+        )
         return None
       if data.shape[0] != label.shape[0]:
-        checker.bad("length_mismatch", where,
-                    f"'data' holds {data.shape[0]} objects and 'label' {label.shape[0]}"
-                    + _then(checker, "the file is left out"))
+        checker.bad(
+          "length_mismatch",
+          where,
+          f"'data' holds {data.shape[0]} objects and 'label' {label.shape[0]}"
+          + _then(checker, "the file is left out"),
+        )
         return None
       # Whole arrays at once: a corrupt chunk then fails here, before any object is written.
       points, labels = data[()], label[()].reshape(-1)
   except OSError as e:
-    checker.bad("unreadable_file", where,
-                f"h5py cannot read it ({e})"
-                + _then(checker, "the whole file is left out, its objects uncounted"),
-                hint="download it again")
+    checker.bad(
+      "unreadable_file",
+      where,
+      f"h5py cannot read it ({e})"
+      + _then(checker, "the whole file is left out, its objects uncounted"),
+      hint="download it again",
+    )
     return None
   return points, labels
 
 
-def examples(files: Iterable[pathlib.Path], checker: bad_input.InputChecker,
-             class_names: Sequence[str], up_axis: str) -> Iterator[tuple[str, dict]]:
+def examples(
+  files: Iterable[pathlib.Path],
+  checker: bad_input.InputChecker,
+  class_names: Sequence[str],
+  up_axis: str,
+) -> Iterator[tuple[str, dict]]:
   """The (key, example) pairs of one split's h5 files, read in the given order.
 
   Keys are ``"<file name>/<row>"``; see the module docstring for ``object_id`` and what
@@ -179,40 +196,60 @@ def examples(files: Iterable[pathlib.Path], checker: bad_input.InputChecker,
       where = f"{path}: object {row}"
       label = labels[row]
       if not (np.isfinite(label) and label == np.floor(label) and 0 <= label < num_classes):
-        checker.bad("bad_label", where, f"label {label} is not a class index in "
-                    f"[0, {num_classes})" + _then(checker, "the object is left out"))
+        checker.bad(
+          "bad_label",
+          where,
+          f"label {label} is not a class index in "
+          f"[0, {num_classes})" + _then(checker, "the object is left out"),
+        )
         continue
       xyz = data[row]
       finite = np.isfinite(xyz).all(axis=1)
       dropped = int(len(finite) - finite.sum())
       if dropped:
-        checker.bad("nan_rows", where, f"{dropped} of {len(xyz)} points have a NaN or infinite "
-                    "coordinate" + _then(checker, "those points are dropped"), count=dropped)
+        checker.bad(
+          "nan_rows",
+          where,
+          f"{dropped} of {len(xyz)} points have a NaN or infinite "
+          "coordinate" + _then(checker, "those points are dropped"),
+          count=dropped,
+        )
         xyz = xyz[finite]
-      if not checker.ok(len(xyz) > 0, "empty_object", where,
-                        "no points" + (" left" if dropped else "")
-                        + _then(checker, "the object is left out")):
+      if not checker.ok(
+        len(xyz) > 0,
+        "empty_object",
+        where,
+        "no points" + (" left" if dropped else "") + _then(checker, "the object is left out"),
+      ):
         continue
       points = to_points(xyz, up_axis)
-      yield f"{path.name}/{row:06d}", {
+      yield (
+        f"{path.name}/{row:06d}",
+        {
           "points": points,
           "label": int(label),
           "object_id": first_id + row,
           "num_points": len(points),
-      }
+        },
+      )
     first_id += len(data)
 
 
-def split_generators(builder: builders.ManualDataMixin,
-                     files: Mapping[str, Sequence[pathlib.Path]], checker: bad_input.InputChecker
-                     ) -> dict[str, Iterator[tuple[str, dict]]]:
+def split_generators(
+  builder: builders.ManualDataMixin,
+  files: Mapping[str, Sequence[pathlib.Path]],
+  checker: bad_input.InputChecker,
+) -> dict[str, Iterator[tuple[str, dict]]]:
   """The split generators of a modelnet40 or scanobjectnn ``builder`` (its config has
   ``class_names`` and ``up_axis``): split -> its h5 files, read in that order. Counted and
   tallied by ``builders.ManualDataMixin.tallied``; the tally also lists the files."""
   config = builder.builder_config
   return builder.tallied(
-      {split: examples(paths, checker, config.class_names, config.up_axis)
-       for split, paths in files.items()},
-      checker, sources={split: "files " + bad_input.first(map(str, paths))
-                        for split, paths in files.items()},
-      extra={"files": {split: [str(p) for p in paths] for split, paths in files.items()}})
+    {
+      split: examples(paths, checker, config.class_names, config.up_axis)
+      for split, paths in files.items()
+    },
+    checker,
+    sources={split: "files " + bad_input.first(map(str, paths)) for split, paths in files.items()},
+    extra={"files": {split: [str(p) for p in paths] for split, paths in files.items()}},
+  )

@@ -30,16 +30,16 @@ def _existing_file(path: PathLike, what: str) -> pathlib.Path:
   return path
 
 
-def _parse_floats(tokens: Sequence[str], where: str, expected: str
-                  ) -> np.ndarray:
+def _parse_floats(tokens: Sequence[str], where: str, expected: str) -> np.ndarray:
   """Parses tokens as float64, naming `where` and `expected` on failure."""
   values = []
   for token in tokens:
     try:
       values.append(float(token))
     except ValueError:
-      raise ValueError(f"{where}: could not parse {token!r} as a number; "
-                       f"expected {expected}") from None
+      raise ValueError(
+        f"{where}: could not parse {token!r} as a number; expected {expected}"
+      ) from None
   return np.array(values, dtype=np.float64)
 
 
@@ -68,9 +68,10 @@ def read_velodyne_bin(path: PathLike) -> np.ndarray:
   size = path.stat().st_size
   if size % _POINT_BYTES:
     raise ValueError(
-        f"{path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
-        "(4 float32 x, y, z, intensity per point); the scan is truncated or "
-        "not a KITTI Velodyne .bin file")
+      f"{path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
+      "(4 float32 x, y, z, intensity per point); the scan is truncated or "
+      "not a KITTI Velodyne .bin file"
+    )
   # Explicit little-endian: that is how KITTI wrote them, whatever the host.
   points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
   return points.astype(np.float32, copy=False)
@@ -101,12 +102,10 @@ def read_poses(path: PathLike) -> np.ndarray:
     tokens = line.split()
     where = f"{path}:{number}"
     if len(tokens) != 12:
-      raise ValueError(f"{where}: found {len(tokens)} values; expected "
-                       f"{expected}")
+      raise ValueError(f"{where}: found {len(tokens)} values; expected {expected}")
     poses.append(_to_4x4(_parse_floats(tokens, where, expected)))
   if not poses:
-    raise ValueError(f"{path}: no poses; expected one line of {expected} per "
-                     "frame")
+    raise ValueError(f"{path}: no poses; expected one line of {expected} per frame")
   return np.stack(poses)
 
 
@@ -159,10 +158,8 @@ def read_velodyne_to_cam(path: PathLike) -> np.ndarray:
   calib = read_calib(path)
   if "Tr" not in calib:
     found = ", ".join(sorted(calib)) or "none"
-    raise ValueError(f"{path}: no 'Tr' entry (Velodyne -> cam0 transform); "
-                     f"keys found: {found}")
+    raise ValueError(f"{path}: no 'Tr' entry (Velodyne -> cam0 transform); keys found: {found}")
   tr = calib["Tr"]
   if tr.shape != (4, 4):
-    raise ValueError(f"{path}: 'Tr' has {tr.size} values; expected 12 "
-                     "(a 3x4 row-major matrix)")
+    raise ValueError(f"{path}: 'Tr' has {tr.size} values; expected 12 (a 3x4 row-major matrix)")
   return tr

@@ -83,39 +83,51 @@ def _sequence_name(sequence: str | int, config: str) -> str:
   elif isinstance(sequence, str) and sequence.isdigit():
     name = f"{int(sequence):02d}"
   else:
-    raise ValueError(f"kitti_odometry config {config!r}: sequence {sequence!r} is not a "
-                     "sequence number such as '00'")
+    raise ValueError(
+      f"kitti_odometry config {config!r}: sequence {sequence!r} is not a "
+      "sequence number such as '00'"
+    )
   if name not in _ALL_SEQUENCES:
-    raise ValueError(f"kitti_odometry config {config!r}: no sequence {name}; KITTI odometry "
-                     "has 00-21")
+    raise ValueError(
+      f"kitti_odometry config {config!r}: no sequence {name}; KITTI odometry has 00-21"
+    )
   return name
 
 
-def _check_splits(config: str, splits: Mapping[str, Sequence[str | int]]
-                  ) -> dict[str, tuple[str, ...]]:
+def _check_splits(
+  config: str, splits: Mapping[str, Sequence[str | int]]
+) -> dict[str, tuple[str, ...]]:
   """``splits`` with sequence names normalized to '00'..'10'; ValueError on a bad mapping."""
   if not isinstance(splits, Mapping) or not splits:
-    raise ValueError(f"kitti_odometry config {config!r}: splits must map split names to "
-                     f"sequences, got {splits!r}")
+    raise ValueError(
+      f"kitti_odometry config {config!r}: splits must map split names to sequences, got {splits!r}"
+    )
   out = {}
   for split, sequences in splits.items():
     if not isinstance(split, str) or not split.isidentifier():
-      raise ValueError(f"kitti_odometry config {config!r}: split name {split!r} is not an "
-                       "identifier such as 'train'")
+      raise ValueError(
+        f"kitti_odometry config {config!r}: split name {split!r} is not an "
+        "identifier such as 'train'"
+      )
     if isinstance(sequences, (str, int)):  # ("00") is a string, not a tuple: a common slip
-      raise ValueError(f"kitti_odometry config {config!r}: split {split!r} must list "
-                       f"sequences, e.g. ('00',), got {sequences!r}")
+      raise ValueError(
+        f"kitti_odometry config {config!r}: split {split!r} must list "
+        f"sequences, e.g. ('00',), got {sequences!r}"
+      )
     names = tuple(_sequence_name(s, config) for s in sequences)
     if not names:
       raise ValueError(f"kitti_odometry config {config!r}: split {split!r} has no sequences")
     if len(set(names)) != len(names):
-      raise ValueError(f"kitti_odometry config {config!r}: split {split!r} lists a sequence "
-                       f"twice: {names}")
+      raise ValueError(
+        f"kitti_odometry config {config!r}: split {split!r} lists a sequence twice: {names}"
+      )
     hidden = [s for s in names if s not in SEQUENCES_WITH_POSES]
     if hidden:
-      raise ValueError(f"kitti_odometry config {config!r}: split {split!r} has sequences "
-                       f"{', '.join(hidden)}, which have no ground-truth poses (KITTI publishes "
-                       "poses for 00-10 only)")
+      raise ValueError(
+        f"kitti_odometry config {config!r}: split {split!r} has sequences "
+        f"{', '.join(hidden)}, which have no ground-truth poses (KITTI publishes "
+        "poses for 00-10 only)"
+      )
     out[split] = names
   return out
 
@@ -134,14 +146,19 @@ class KittiOdometryConfig(tfds.core.BuilderConfig):
 
 
 CONFIGS: dict[str, KittiOdometryConfig] = {
-    "default": KittiOdometryConfig(
-        name="default", description="train: sequences 00-07; test: 08-10.",
-        splits={"train": SEQUENCES_WITH_POSES[:8], "test": SEQUENCES_WITH_POSES[8:]}),
-    "per_sequence": KittiOdometryConfig(
-        name="per_sequence", description="One split seq_XX per sequence 00-10.",
-        splits={f"seq_{s}": (s,) for s in SEQUENCES_WITH_POSES}),
-    "seq00": KittiOdometryConfig(
-        name="seq00", description="train: sequence 00 only.", splits={"train": ("00",)}),
+  "default": KittiOdometryConfig(
+    name="default",
+    description="train: sequences 00-07; test: 08-10.",
+    splits={"train": SEQUENCES_WITH_POSES[:8], "test": SEQUENCES_WITH_POSES[8:]},
+  ),
+  "per_sequence": KittiOdometryConfig(
+    name="per_sequence",
+    description="One split seq_XX per sequence 00-10.",
+    splits={f"seq_{s}": (s,) for s in SEQUENCES_WITH_POSES},
+  ),
+  "seq00": KittiOdometryConfig(
+    name="seq00", description="train: sequence 00 only.", splits={"train": ("00",)}
+  ),
 }
 
 
@@ -174,50 +191,67 @@ Only the sequences of the chosen config are needed.
 
   def _info(self) -> tfds.core.DatasetInfo:
     return builders.localization_info(
-        self, __doc__,
-        homepage="https://www.cvlibs.net/datasets/kitti/eval_odometry.php",
-        citation="""@inproceedings{Geiger2012CVPR,
+      self,
+      __doc__,
+      homepage="https://www.cvlibs.net/datasets/kitti/eval_odometry.php",
+      citation="""@inproceedings{Geiger2012CVPR,
   author = {Andreas Geiger and Philip Lenz and Raquel Urtasun},
   title = {Are we ready for Autonomous Driving? The KITTI Vision Benchmark Suite},
   booktitle = {Conference on Computer Vision and Pattern Recognition (CVPR)},
-  year = {2012}}""")
+  year = {2012}}""",
+    )
 
   def _split_generators(self, dl_manager):
     root = self._manual_root(dl_manager, "sequences")
     splits = self.builder_config.splits
     sequences = list(dict.fromkeys(s for names in splits.values() for s in names))
     # The whole layout first, so a missing folder fails before anything is read.
-    builders.require(root / "sequences", self.name, "sequences/XX/ from data_odometry_velodyne"
-                     ".zip and data_odometry_calib.zip")
+    builders.require(
+      root / "sequences",
+      self.name,
+      "sequences/XX/ from data_odometry_velodyne.zip and data_odometry_calib.zip",
+    )
     builders.require(root / "poses", self.name, "poses/XX.txt from data_odometry_poses.zip")
     for seq in sequences:
       builders.require(root / "sequences" / seq, self.name, f"sequence {seq}")
-      builders.require(root / "sequences" / seq / "velodyne", self.name,
-                       f"the NNNNNN.bin scans of sequence {seq}, from data_odometry_velodyne.zip")
-      builders.require(root / "sequences" / seq / "calib.txt", self.name,
-                       f"the calibration of sequence {seq}, from data_odometry_calib.zip")
-      builders.require(root / "poses" / f"{seq}.txt", self.name,
-                       f"the ground-truth poses of sequence {seq}, from data_odometry_poses.zip")
+      builders.require(
+        root / "sequences" / seq / "velodyne",
+        self.name,
+        f"the NNNNNN.bin scans of sequence {seq}, from data_odometry_velodyne.zip",
+      )
+      builders.require(
+        root / "sequences" / seq / "calib.txt",
+        self.name,
+        f"the calibration of sequence {seq}, from data_odometry_calib.zip",
+      )
+      builders.require(
+        root / "poses" / f"{seq}.txt",
+        self.name,
+        f"the ground-truth poses of sequence {seq}, from data_odometry_poses.zip",
+      )
     # Frame/pose matching for every sequence before writing: under strict, a partial
     # download fails here at once rather than after hours of writing train.
     checker = bad_input_lib.InputChecker(self.name, self.bad_input)
     indexed = {seq: _index_sequence(root, seq, checker) for seq in sequences}
     return self.tallied(
-        {split: _examples([indexed[s] for s in names], checker)
-         for split, names in splits.items()},
-        checker, sources={split: "sequences " + ", ".join(names)
-                          for split, names in splits.items()})
+      {split: _examples([indexed[s] for s in names], checker) for split, names in splits.items()},
+      checker,
+      sources={split: "sequences " + ", ".join(names) for split, names in splits.items()},
+    )
 
 
-def _examples(sequences: list[_IndexedSequence], checker: bad_input_lib.InputChecker
-              ) -> Iterator[tuple[str, dict]]:
+def _examples(
+  sequences: list[_IndexedSequence], checker: bad_input_lib.InputChecker
+) -> Iterator[tuple[str, dict]]:
   """One split's examples."""
   for seq in sequences:
     for frame, path in seq.frames:
       points = _read_scan(path, checker)
       if points is None:
         continue
-      yield f"{seq.name}/{frame:06d}", {
+      yield (
+        f"{seq.name}/{frame:06d}",
+        {
           "points": points,
           "pose": seq.poses[frame],
           "pose_matrix": seq.matrices[frame],
@@ -225,11 +259,13 @@ def _examples(sequences: list[_IndexedSequence], checker: bad_input_lib.InputChe
           "frame_id": frame,
           "num_points": len(points),
           "empty": len(points) == 0,
-      }
+        },
+      )
 
 
-def _index_sequence(root: pathlib.Path, seq: str,
-                    checker: bad_input_lib.InputChecker) -> _IndexedSequence:
+def _index_sequence(
+  root: pathlib.Path, seq: str, checker: bad_input_lib.InputChecker
+) -> _IndexedSequence:
   """Reads one sequence's poses and calibration and matches its scans to poses."""
   poses_path = root / "poses" / f"{seq}.txt"
   calib_path = root / "sequences" / seq / "calib.txt"
@@ -240,20 +276,28 @@ def _index_sequence(root: pathlib.Path, seq: str,
   except ValueError as e:
     # Not bad input to skip: poses are matched to scans by line number, and without Tr no
     # pose of the sequence can be converted.
-    raise ValueError(f"kitti_odometry: {e} (an error under every bad_input policy: poses are "
-                     "matched to frames by line number, so a line cannot be left out)") from e
+    raise ValueError(
+      f"kitti_odometry: {e} (an error under every bad_input policy: poses are "
+      "matched to frames by line number, so a line cannot be left out)"
+    ) from e
   if not np.isfinite(tr).all():
-    raise ValueError(f"kitti_odometry: {calib_path}: 'Tr' holds NaN or inf (an error under "
-                     f"every bad_input policy: no pose of sequence {seq} converts without it)")
+    raise ValueError(
+      f"kitti_odometry: {calib_path}: 'Tr' holds NaN or inf (an error under "
+      f"every bad_input policy: no pose of sequence {seq} converts without it)"
+    )
   num_poses = len(cam_poses)
   # float() reads 'nan' and 'inf', so read_poses lets them through. Such a pose is bad input:
   # its frame is left out (the other frames keep their line numbers), never stored as a label.
   finite = np.isfinite(cam_poses).all(axis=(1, 2))
   bad_lines = np.flatnonzero(~finite) + 1
   if len(bad_lines):
-    checker.bad("bad_pose_line", f"{poses_path}:{bad_lines[0]}",
-                f"{len(bad_lines)} of {num_poses} poses hold NaN or inf (lines "
-                f"{bad_input_lib.first(map(str, bad_lines))})", count=len(bad_lines))
+    checker.bad(
+      "bad_pose_line",
+      f"{poses_path}:{bad_lines[0]}",
+      f"{len(bad_lines)} of {num_poses} poses hold NaN or inf (lines "
+      f"{bad_input_lib.first(map(str, bad_lines))})",
+      count=len(bad_lines),
+    )
 
   frames: dict[int, pathlib.Path] = {}
   # Canonical NNNNNN.bin names first, so a stray '1.bin' is the duplicate, not '000001.bin'.
@@ -263,13 +307,16 @@ def _index_sequence(root: pathlib.Path, seq: str,
       continue
     frame = int(path.stem)
     if frame in frames:
-      checker.bad("duplicate_scan", str(path), f"a second scan of frame {frame}, beside "
-                  f"{frames[frame].name}")
+      checker.bad(
+        "duplicate_scan", str(path), f"a second scan of frame {frame}, beside {frames[frame].name}"
+      )
       continue
     if frame >= num_poses:
-      checker.bad("scan_without_pose", str(path),
-                  f"frame {frame} has no pose: {poses_path} has {num_poses} lines "
-                  f"(frames 0-{num_poses - 1})")
+      checker.bad(
+        "scan_without_pose",
+        str(path),
+        f"frame {frame} has no pose: {poses_path} has {num_poses} lines (frames 0-{num_poses - 1})",
+      )
       continue
     if not finite[frame]:
       continue  # counted with its pose line
@@ -277,10 +324,14 @@ def _index_sequence(root: pathlib.Path, seq: str,
 
   missing = [i for i in range(num_poses) if i not in frames and finite[i]]
   if missing:
-    checker.bad("pose_without_scan", str(poses_path),
-                f"{len(missing)} of {num_poses} poses have no scan in {velodyne} (frames "
-                f"{bad_input_lib.first(map(str, missing))})", count=len(missing),
-                hint="is data_odometry_velodyne.zip fully unpacked?")
+    checker.bad(
+      "pose_without_scan",
+      str(poses_path),
+      f"{len(missing)} of {num_poses} poses have no scan in {velodyne} (frames "
+      f"{bad_input_lib.first(map(str, missing))})",
+      count=len(missing),
+      hint="is data_odometry_velodyne.zip fully unpacked?",
+    )
 
   # One batched call per sequence; float32, as stored (JAX runs without x64 here).
   matrices = np.asarray(geometry.kitti_camera_to_velodyne(cam_poses, tr), dtype=np.float32)
@@ -301,16 +352,22 @@ def _read_scan(path: pathlib.Path, checker: bad_input_lib.InputChecker) -> np.nd
   finite = np.isfinite(points).all(axis=1)
   if not finite.all():
     bad_rows = np.flatnonzero(~finite)
-    checker.bad("nan_rows", str(path),
-                f"{len(bad_rows)} of {len(points)} rows hold NaN or inf (rows "
-                f"{bad_input_lib.first(map(str, bad_rows))})", count=len(bad_rows))
+    checker.bad(
+      "nan_rows",
+      str(path),
+      f"{len(bad_rows)} of {len(points)} rows hold NaN or inf (rows "
+      f"{bad_input_lib.first(map(str, bad_rows))})",
+      count=len(bad_rows),
+    )
     points = points[finite]
   return np.ascontiguousarray(points, dtype=np.float32)
 
 
-def builder(config: str | KittiOdometryConfig = DEFAULT_CONFIG,
-            data_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> KittiOdometry:
+def builder(
+  config: str | KittiOdometryConfig = DEFAULT_CONFIG,
+  data_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> KittiOdometry:
   """The builder for a config name (``'default'``, ``'per_sequence'``, ``'seq00'``) or a custom
   :class:`KittiOdometryConfig`. Generate it with ``builders.prepare_manual(b, manual_dir)``."""
   return builders.make(KittiOdometry, CONFIGS, config, data_dir, bad_input=bad_input)

@@ -65,11 +65,47 @@ FOLDER = "modelnet40_ply_hdf5_2048"
 SPLITS = ("train", "test")
 # The release's shape_names.txt, in label order.
 CLASSES = (
-    "airplane", "bathtub", "bed", "bench", "bookshelf", "bottle", "bowl", "car", "chair",
-    "cone", "cup", "curtain", "desk", "door", "dresser", "flower_pot", "glass_box", "guitar",
-    "keyboard", "lamp", "laptop", "mantel", "monitor", "night_stand", "person", "piano",
-    "plant", "radio", "range_hood", "sink", "sofa", "stairs", "stool", "table", "tent",
-    "toilet", "tv_stand", "vase", "wardrobe", "xbox")
+  "airplane",
+  "bathtub",
+  "bed",
+  "bench",
+  "bookshelf",
+  "bottle",
+  "bowl",
+  "car",
+  "chair",
+  "cone",
+  "cup",
+  "curtain",
+  "desk",
+  "door",
+  "dresser",
+  "flower_pot",
+  "glass_box",
+  "guitar",
+  "keyboard",
+  "lamp",
+  "laptop",
+  "mantel",
+  "monitor",
+  "night_stand",
+  "person",
+  "piano",
+  "plant",
+  "radio",
+  "range_hood",
+  "sink",
+  "sofa",
+  "stairs",
+  "stool",
+  "table",
+  "tent",
+  "toilet",
+  "tv_stand",
+  "vase",
+  "wardrobe",
+  "xbox",
+)
 NUM_CLASSES = len(CLASSES)
 # Objects per split in the full release (documentation; the builder takes what it finds).
 EXPECTED_COUNTS = {"train": 9843, "test": 2468}
@@ -90,8 +126,9 @@ class ModelNet40Config(tfds.core.BuilderConfig):
 
 
 CONFIGS = {
-    "default": ModelNet40Config(
-        name="default", description="PointNet's HDF5 release, 2048 points, y-up rotated to z-up."),
+  "default": ModelNet40Config(
+    name="default", description="PointNet's HDF5 release, 2048 points, y-up rotated to z-up."
+  ),
 }
 
 
@@ -107,16 +144,22 @@ def check_shape_names(path: pathlib.Path, expected: Sequence[str]) -> None:
   names = [(i, line.strip()) for i, line in enumerate(lines, 1) if line.strip()]
   for k, want in enumerate(expected):
     if k >= len(names):
-      raise ValueError(f"modelnet40: {path}: holds {len(names)} class names, the config expects "
-                       f"{len(expected)} (next: {want!r})")
+      raise ValueError(
+        f"modelnet40: {path}: holds {len(names)} class names, the config expects "
+        f"{len(expected)} (next: {want!r})"
+      )
     line, got = names[k]
     if got != want:
-      raise ValueError(f"modelnet40: {path}:{line}: class {k} is {got!r}, the config expects "
-                       f"{want!r}; pass a ModelNet40Config with this file's class_names")
+      raise ValueError(
+        f"modelnet40: {path}:{line}: class {k} is {got!r}, the config expects "
+        f"{want!r}; pass a ModelNet40Config with this file's class_names"
+      )
   if len(names) > len(expected):
     line, got = names[len(expected)]
-    raise ValueError(f"modelnet40: {path}:{line}: more class names than the config's "
-                     f"{len(expected)} (extra: {got!r})")
+    raise ValueError(
+      f"modelnet40: {path}:{line}: more class names than the config's "
+      f"{len(expected)} (extra: {got!r})"
+    )
 
 
 def split_files(folder: pathlib.Path, split: str) -> list[pathlib.Path]:
@@ -133,15 +176,20 @@ def split_files(folder: pathlib.Path, split: str) -> list[pathlib.Path]:
         logging.warning("modelnet40: %s:%d lists %s again; read once", listing, number, name)
         continue
       seen.add(name)
-      files.append(builders.require(folder / name, "modelnet40",
-                                    f"an h5 file listed in {listing.name} line {number}"))
+      files.append(
+        builders.require(
+          folder / name, "modelnet40", f"an h5 file listed in {listing.name} line {number}"
+        )
+      )
     if not files:
       raise FileNotFoundError(f"modelnet40: {listing} lists no h5 files for {split}")
     return files
   files = sorted(folder.glob(f"ply_data_{split}*.h5"), key=h5_objects.natural_key)
   if not files:
-    raise FileNotFoundError(f"modelnet40: missing {folder / f'ply_data_{split}*.h5'} (the {split} "
-                            f"split's h5 files; no {listing.name} either)")
+    raise FileNotFoundError(
+      f"modelnet40: missing {folder / f'ply_data_{split}*.h5'} (the {split} "
+      f"split's h5 files; no {listing.name} either)"
+    )
   return files
 
 
@@ -165,10 +213,13 @@ class ModelNet40(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
 
   def _info(self) -> tfds.core.DatasetInfo:
     return builders.object_info(
-        self, __doc__, self.builder_config.class_names,
-        homepage="https://modelnet.cs.princeton.edu/",
-        citation="Wu et al., 3D ShapeNets: A Deep Representation for Volumetric Shapes, "
-                 "CVPR 2015; Qi et al., PointNet, CVPR 2017 (the HDF5 release).")
+      self,
+      __doc__,
+      self.builder_config.class_names,
+      homepage="https://modelnet.cs.princeton.edu/",
+      citation="Wu et al., 3D ShapeNets: A Deep Representation for Volumetric Shapes, "
+      "CVPR 2015; Qi et al., PointNet, CVPR 2017 (the HDF5 release).",
+    )
 
   def _split_generators(self, dl_manager):
     root = self._manual_root(dl_manager, FOLDER)
@@ -177,8 +228,9 @@ class ModelNet40(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
       folder = root
     else:
       folder = builders.require(root / FOLDER, self.name, f"the unpacked {FOLDER}.zip")
-    names = builders.require(folder / "shape_names.txt", self.name,
-                             "the 40 class names, one a line, in label order")
+    names = builders.require(
+      folder / "shape_names.txt", self.name, "the 40 class names, one a line, in label order"
+    )
     config = self.builder_config
     check_shape_names(names, config.class_names)
     files = {split: split_files(folder, split) for split in SPLITS}  # all checked before reading
@@ -186,8 +238,11 @@ class ModelNet40(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
     return h5_objects.split_generators(self, files, checker)
 
 
-def builder(config: str | ModelNet40Config = "default", data_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> ModelNet40:
+def builder(
+  config: str | ModelNet40Config = "default",
+  data_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> ModelNet40:
   """The builder for a config name (``'default'``) or a custom :class:`ModelNet40Config`.
 
   Prepare it with ``builders.prepare_manual(builder(...), manual_dir)``.

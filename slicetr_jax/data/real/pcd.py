@@ -71,12 +71,16 @@ def read_points(path: PathLike) -> np.ndarray:
   names = data.dtype.names or ()
   if len(data) != declared:
     # A truncated binary body that is still a whole number of rows reads back short.
-    raise ValueError(f"{path}: unreadable PCD file (the header declares {declared} points, "
-                     f"the data holds {len(data)}; the file is truncated)")
+    raise ValueError(
+      f"{path}: unreadable PCD file (the header declares {declared} points, "
+      f"the data holds {len(data)}; the file is truncated)"
+    )
   missing = [f for f in ("x", "y", "z") if f not in names]
   if missing:
-    raise ValueError(f"{path}: unreadable PCD file (no field {', '.join(missing)}; fields: "
-                     f"{', '.join(cloud.metadata.fields)})")
+    raise ValueError(
+      f"{path}: unreadable PCD file (no field {', '.join(missing)}; fields: "
+      f"{', '.join(cloud.metadata.fields)})"
+    )
   out = np.zeros((len(data), 4), np.float32)
   for column, field in enumerate(("x", "y", "z")):
     out[:, column] = data[field]
@@ -99,8 +103,11 @@ def write_points(path: PathLike, points: np.ndarray, encoding: str = "binary_com
   points = np.asarray(points, np.float32)
   if points.ndim != 2 or points.shape[1] not in (3, 4):
     raise ValueError(f"points: expected (N, 3) or (N, 4), got shape {points.shape}")
-  cloud = (PointCloud.from_xyzi_points(points) if points.shape[1] == 4
-           else PointCloud.from_xyz_points(points))
+  cloud = (
+    PointCloud.from_xyzi_points(points)
+    if points.shape[1] == 4
+    else PointCloud.from_xyz_points(points)
+  )
   cloud.save(pathlib.Path(path), encoding=Encoding(encoding))
 
 
@@ -128,9 +135,13 @@ def read_checked(path: pathlib.Path, checker: bad_input.InputChecker) -> np.ndar
   nan = ~np.isfinite(points).all(axis=1)
   if nan.any():
     first = int(np.argmax(nan))
-    checker.bad("nan_rows", str(path), f"{int(nan.sum())} of {len(points)} points hold NaN or Inf "
-                f"(the first is point {first})", count=int(nan.sum()),
-                hint="a dense organized cloud marks missing returns so")
+    checker.bad(
+      "nan_rows",
+      str(path),
+      f"{int(nan.sum())} of {len(points)} points hold NaN or Inf (the first is point {first})",
+      count=int(nan.sum()),
+      hint="a dense organized cloud marks missing returns so",
+    )
     points = points[~nan]
   return points
 
@@ -158,8 +169,9 @@ def parse_index(token: str) -> int | None:
   return int(value) if value.is_integer() and 0 <= value < 2**31 else None
 
 
-def index_scans(directory: pathlib.Path, checker: bad_input.InputChecker,
-                ext: str = ".pcd") -> dict[int, pathlib.Path]:
+def index_scans(
+  directory: pathlib.Path, checker: bad_input.InputChecker, ext: str = ".pcd"
+) -> dict[int, pathlib.Path]:
   """The ``<index><ext>`` scans of a folder (index a non-negative integer, zero padding allowed).
 
   Other files are ignored; a file with the extension whose name is not an integer is bad
@@ -170,19 +182,32 @@ def index_scans(directory: pathlib.Path, checker: bad_input.InputChecker,
   """
   scans: dict[int, pathlib.Path] = {}
   for path in sorted(directory.glob(f"*{ext}")):
-    stem = path.name[:-len(ext)]
-    if not checker.ok(re.fullmatch(r"[0-9]{1,9}", stem) is not None, "bad_frame_name",
-                      str(path), f"the name is not an integer frame index (<index>{ext})"):
+    stem = path.name[: -len(ext)]
+    if not checker.ok(
+      re.fullmatch(r"[0-9]{1,9}", stem) is not None,
+      "bad_frame_name",
+      str(path),
+      f"the name is not an integer frame index (<index>{ext})",
+    ):
       continue
-    if checker.ok(int(stem) not in scans, "bad_frame_name", str(path),
-                  f"a second file for frame {int(stem)} (the first is {scans.get(int(stem))})"):
+    if checker.ok(
+      int(stem) not in scans,
+      "bad_frame_name",
+      str(path),
+      f"a second file for frame {int(stem)} (the first is {scans.get(int(stem))})",
+    ):
       scans[int(stem)] = path
   return dict(sorted(scans.items()))
 
 
-def pair(scans: Mapping[int, pathlib.Path], poses: Mapping[int, tuple[int, np.ndarray]],
-         left_out: Iterable[int], scans_dir: pathlib.Path, poses_path: pathlib.Path,
-         checker: bad_input.InputChecker) -> list[Frame]:
+def pair(
+  scans: Mapping[int, pathlib.Path],
+  poses: Mapping[int, tuple[int, np.ndarray]],
+  left_out: Iterable[int],
+  scans_dir: pathlib.Path,
+  poses_path: pathlib.Path,
+  checker: bad_input.InputChecker,
+) -> list[Frame]:
   """The frames that have both a scan and a pose.
 
   Args:
@@ -199,14 +224,22 @@ def pair(scans: Mapping[int, pathlib.Path], poses: Mapping[int, tuple[int, np.nd
   left_out = set(left_out)
   no_pose = [i for i in scans if i not in poses and i not in left_out]
   if no_pose:
-    checker.bad("scan_without_pose", str(scans[no_pose[0]]),
-                f"{len(no_pose)} scan(s) have no line in {poses_path.name}: "
-                + bad_input.first(scans[i].name for i in no_pose), count=len(no_pose))
+    checker.bad(
+      "scan_without_pose",
+      str(scans[no_pose[0]]),
+      f"{len(no_pose)} scan(s) have no line in {poses_path.name}: "
+      + bad_input.first(scans[i].name for i in no_pose),
+      count=len(no_pose),
+    )
   no_scan = [i for i in sorted(poses) if i not in scans]
   if no_scan:
-    checker.bad("pose_without_scan", f"{poses_path}:{poses[no_scan[0]][0]}",
-                f"{len(no_scan)} pose line(s) have no scan in {scans_dir}: frame "
-                + bad_input.first(str(i) for i in no_scan), count=len(no_scan))
+    checker.bad(
+      "pose_without_scan",
+      f"{poses_path}:{poses[no_scan[0]][0]}",
+      f"{len(no_scan)} pose line(s) have no scan in {scans_dir}: frame "
+      + bad_input.first(str(i) for i in no_scan),
+      count=len(no_scan),
+    )
   return [(i, path, poses[i][1]) for i, path in scans.items() if i in poses]
 
 
@@ -222,8 +255,9 @@ def auto_origin(frames: Iterable[Frame]) -> tuple[float, float, float]:
   raise ValueError("no frame with both a scan and a pose to take the origin from")
 
 
-def examples(frames: list[Frame], sequence_id: int, origin: np.ndarray,
-             checker: bad_input.InputChecker) -> Iterator[tuple[str, dict]]:
+def examples(
+  frames: list[Frame], sequence_id: int, origin: np.ndarray, checker: bad_input.InputChecker
+) -> Iterator[tuple[str, dict]]:
   """TFDS examples of one sequence, with ``synthetic_town``'s features.
 
   Args:
@@ -247,7 +281,9 @@ def examples(frames: list[Frame], sequence_id: int, origin: np.ndarray,
     points = read_checked(path, checker)
     if points is None:
       continue
-    yield f"{sequence_id:05d}_{index:06d}", {
+    yield (
+      f"{sequence_id:05d}_{index:06d}",
+      {
         "points": points,
         "pose": pose.astype(np.float32),
         "pose_matrix": matrix.astype(np.float32),
@@ -255,12 +291,16 @@ def examples(frames: list[Frame], sequence_id: int, origin: np.ndarray,
         "frame_id": index,
         "num_points": len(points),
         "empty": len(points) == 0,
-    }
+      },
+    )
 
 
-def split_examples(splits: Mapping[str, Sequence[tuple[int, list[Frame]]]],
-                   origin: Sequence[float] | None, checker: bad_input.InputChecker, where: str
-                   ) -> tuple[tuple[float, float, float], dict[str, Iterator[tuple[str, dict]]]]:
+def split_examples(
+  splits: Mapping[str, Sequence[tuple[int, list[Frame]]]],
+  origin: Sequence[float] | None,
+  checker: bad_input.InputChecker,
+  where: str,
+) -> tuple[tuple[float, float, float], dict[str, Iterator[tuple[str, dict]]]]:
   """The origin and each split's examples.
 
   Args:
@@ -274,8 +314,9 @@ def split_examples(splits: Mapping[str, Sequence[tuple[int, list[Frame]]]],
   """
   if origin is None:
     try:
-      origin = auto_origin(f for sequences in splits.values() for _, frames in sequences
-                           for f in frames)
+      origin = auto_origin(
+        f for sequences in splits.values() for _, frames in sequences for f in frames
+      )
     except ValueError as e:
       raise ValueError(f"{where}: {e}") from None
   origin = tuple(float(v) for v in origin)

@@ -102,8 +102,9 @@ DEFAULT_COLUMNS = {key: index for index, key in enumerate(POSE_KEYS)}
 def _names(value: str | Sequence[str], field: str) -> tuple[str, ...]:
   names = (value,) if isinstance(value, str) else tuple(value)
   if not names or not all(isinstance(n, str) and n for n in names):
-    raise ValueError(f"PerthWAConfig.{field}: expected a name or a sequence of names, "
-                     f"got {value!r}")
+    raise ValueError(
+      f"PerthWAConfig.{field}: expected a name or a sequence of names, got {value!r}"
+    )
   return names
 
 
@@ -135,45 +136,66 @@ class PerthWAConfig(tfds.core.BuilderConfig):
       farther than this from every training frame (needs the train split).
   """
 
-  def __init__(self, *, train_dir: str = "train", test_dir: str = "test",
-               frames_subdir: str | Sequence[str] = ("pcds", "frames"), frame_ext: str = ".pcd",
-               poses_file: str | Sequence[str] = ("poses.txt", "poses.csv"),
-               pose_columns: Mapping[str, int | str] = DEFAULT_COLUMNS, angles_in: str = "deg",
-               delimiter: str | None = None, has_header: bool | None = None,
-               splits: Sequence[str] = SPLITS, origin: Sequence[float] | None = None,
-               poses_are: str = "absolute", chain: str = "recording",
-               initial_pose: Sequence[float] | None = None,
-               widespread_file: str | Sequence[str] | None = ("widespread.txt", "widespread.csv"),
-               widespread_distance: float | None = None, **kwargs):
+  def __init__(
+    self,
+    *,
+    train_dir: str = "train",
+    test_dir: str = "test",
+    frames_subdir: str | Sequence[str] = ("pcds", "frames"),
+    frame_ext: str = ".pcd",
+    poses_file: str | Sequence[str] = ("poses.txt", "poses.csv"),
+    pose_columns: Mapping[str, int | str] = DEFAULT_COLUMNS,
+    angles_in: str = "deg",
+    delimiter: str | None = None,
+    has_header: bool | None = None,
+    splits: Sequence[str] = SPLITS,
+    origin: Sequence[float] | None = None,
+    poses_are: str = "absolute",
+    chain: str = "recording",
+    initial_pose: Sequence[float] | None = None,
+    widespread_file: str | Sequence[str] | None = ("widespread.txt", "widespread.csv"),
+    widespread_distance: float | None = None,
+    **kwargs,
+  ):
     super().__init__(**kwargs)
-    self.split_dirs = {"train": _names(train_dir, "train_dir")[0],
-                       "test": _names(test_dir, "test_dir")[0]}
+    self.split_dirs = {
+      "train": _names(train_dir, "train_dir")[0],
+      "test": _names(test_dir, "test_dir")[0],
+    }
     self.frames_subdir = _names(frames_subdir, "frames_subdir")
     self.poses_file = _names(poses_file, "poses_file")
     if not (isinstance(frame_ext, str) and frame_ext.startswith(".") and len(frame_ext) > 1):
       raise ValueError(f"PerthWAConfig.frame_ext: expected e.g. '.pcd', got {frame_ext!r}")
     self.frame_ext = frame_ext
     if set(pose_columns) != set(POSE_KEYS):
-      raise ValueError(f"PerthWAConfig.pose_columns: expected the keys {POSE_KEYS}, got "
-                       f"{tuple(pose_columns)}")
+      raise ValueError(
+        f"PerthWAConfig.pose_columns: expected the keys {POSE_KEYS}, got {tuple(pose_columns)}"
+      )
     for key, column in pose_columns.items():
-      ok = ((isinstance(column, int) and not isinstance(column, bool) and column >= 0)
-            or (isinstance(column, str) and column.strip()))
+      ok = (isinstance(column, int) and not isinstance(column, bool) and column >= 0) or (
+        isinstance(column, str) and column.strip()
+      )
       if not ok:
-        raise ValueError(f"PerthWAConfig.pose_columns[{key!r}]: expected a column index >= 0 "
-                         f"or a header name, got {column!r}")
+        raise ValueError(
+          f"PerthWAConfig.pose_columns[{key!r}]: expected a column index >= 0 "
+          f"or a header name, got {column!r}"
+        )
     self.pose_columns = {key: pose_columns[key] for key in POSE_KEYS}
     if angles_in not in ("deg", "rad"):
       raise ValueError(f"PerthWAConfig.angles_in: expected 'deg' or 'rad', got {angles_in!r}")
     self.angles_in = angles_in
-    if delimiter is not None and (not isinstance(delimiter, str) or not delimiter
-                                  or delimiter.isspace()):
-      raise ValueError(f"PerthWAConfig.delimiter: expected None (whitespace) or a separator "
-                       f"such as ',', got {delimiter!r}")
+    if delimiter is not None and (
+      not isinstance(delimiter, str) or not delimiter or delimiter.isspace()
+    ):
+      raise ValueError(
+        f"PerthWAConfig.delimiter: expected None (whitespace) or a separator "
+        f"such as ',', got {delimiter!r}"
+      )
     self.delimiter = delimiter
     if has_header not in (None, True, False):
-      raise ValueError(f"PerthWAConfig.has_header: expected None, True or False, got "
-                       f"{has_header!r}")
+      raise ValueError(
+        f"PerthWAConfig.has_header: expected None, True or False, got {has_header!r}"
+      )
     self.has_header = has_header
     if not splits or any(s not in SPLITS for s in splits):
       raise ValueError(f"PerthWAConfig.splits: expected some of {SPLITS}, got {splits!r}")
@@ -182,44 +204,62 @@ class PerthWAConfig(tfds.core.BuilderConfig):
       raise ValueError(f"PerthWAConfig.origin: expected (x, y, z) meters, got {origin!r}")
     self.origin = None if origin is None else tuple(float(v) for v in origin)
     if poses_are not in ("absolute", "relative"):
-      raise ValueError(f"PerthWAConfig.poses_are: expected 'absolute' or 'relative', got "
-                       f"{poses_are!r}")
+      raise ValueError(
+        f"PerthWAConfig.poses_are: expected 'absolute' or 'relative', got {poses_are!r}"
+      )
     self.poses_are = poses_are
     if chain not in ("recording", "split"):
       raise ValueError(f"PerthWAConfig.chain: expected 'recording' or 'split', got {chain!r}")
     self.chain = chain
     if poses_are == "relative" and chain == "recording" and set(self.splits) != set(SPLITS):
       # One chain runs through both splits' lines: the test poses need every train transform.
-      raise ValueError("PerthWAConfig.chain='recording': a chain through the whole recording "
-                       f"needs both splits, got splits={self.splits}; chain='split' chains each "
-                       "split on its own")
+      raise ValueError(
+        "PerthWAConfig.chain='recording': a chain through the whole recording "
+        f"needs both splits, got splits={self.splits}; chain='split' chains each "
+        "split on its own"
+      )
     if initial_pose is not None and (
-        poses_are != "relative" or len(initial_pose) != 6
-        or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in initial_pose)):
-      raise ValueError("PerthWAConfig.initial_pose: expected (x, y, z, roll, pitch, yaw) with "
-                       f"poses_are='relative', got {initial_pose!r}")
+      poses_are != "relative"
+      or len(initial_pose) != 6
+      or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in initial_pose)
+    ):
+      raise ValueError(
+        "PerthWAConfig.initial_pose: expected (x, y, z, roll, pitch, yaw) with "
+        f"poses_are='relative', got {initial_pose!r}"
+      )
     self.initial_pose = None if initial_pose is None else tuple(float(v) for v in initial_pose)
-    self.widespread_file = (None if widespread_file is None
-                            else _names(widespread_file, "widespread_file"))
+    self.widespread_file = (
+      None if widespread_file is None else _names(widespread_file, "widespread_file")
+    )
     if widespread_distance is not None and not (
-        isinstance(widespread_distance, (int, float)) and widespread_distance > 0
-        and math.isfinite(widespread_distance)):
-      raise ValueError(f"PerthWAConfig.widespread_distance: expected meters > 0 or None, got "
-                       f"{widespread_distance!r}")
+      isinstance(widespread_distance, (int, float))
+      and widespread_distance > 0
+      and math.isfinite(widespread_distance)
+    ):
+      raise ValueError(
+        f"PerthWAConfig.widespread_distance: expected meters > 0 or None, got "
+        f"{widespread_distance!r}"
+      )
     if widespread_distance is not None and set(self.splits) != set(SPLITS):
-      raise ValueError("PerthWAConfig.widespread_distance: needs both splits (the distance is "
-                       f"to the training frames), got splits={self.splits}")
-    self.widespread_distance = (None if widespread_distance is None
-                                else float(widespread_distance))
+      raise ValueError(
+        "PerthWAConfig.widespread_distance: needs both splits (the distance is "
+        f"to the training frames), got splits={self.splits}"
+      )
+    self.widespread_distance = None if widespread_distance is None else float(widespread_distance)
 
 
 CONFIGS: dict[str, PerthWAConfig] = {
-    "default": PerthWAConfig(
-        name="default", description="train/ and test/, each with pcds/ (or frames/) and "
-        "poses.txt (or poses.csv): frame x y z roll pitch yaw, degrees."),
-    "relative": PerthWAConfig(
-        name="relative", poses_are="relative", description="The default layout, each line "
-        "the transform from the previous frame's pose (T_i), chained over the recording."),
+  "default": PerthWAConfig(
+    name="default",
+    description="train/ and test/, each with pcds/ (or frames/) and "
+    "poses.txt (or poses.csv): frame x y z roll pitch yaw, degrees.",
+  ),
+  "relative": PerthWAConfig(
+    name="relative",
+    poses_are="relative",
+    description="The default layout, each line "
+    "the transform from the previous frame's pose (T_i), chained over the recording.",
+  ),
 }
 
 
@@ -235,11 +275,12 @@ def _first(base: pathlib.Path, names: Sequence[str], what: str) -> pathlib.Path:
 def _frame_token(token: str, ext: str) -> str:
   """'pcds/000123.pcd' -> '000123': a frame field may name the scan's file."""
   token = token.replace("\\", "/").rsplit("/", 1)[-1]
-  return token[:-len(ext)] if token.lower().endswith(ext.lower()) else token
+  return token[: -len(ext)] if token.lower().endswith(ext.lower()) else token
 
 
-def read_poses(path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib.InputChecker
-               ) -> tuple[dict[int, tuple[int, np.ndarray]], set[int]]:
+def read_poses(
+  path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib.InputChecker
+) -> tuple[dict[int, tuple[int, np.ndarray]], set[int]]:
   """Reads one poses file as ``config`` describes it.
 
   Args:
@@ -267,9 +308,11 @@ def read_poses(path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib
       tokens.pop()
     return tokens
 
-  rows = [(number, fields(line)) for number, line in
-          enumerate(bad_input_lib.read_text(path).splitlines(), start=1)
-          if line.strip() and not line.lstrip().startswith("#")]
+  rows = [
+    (number, fields(line))
+    for number, line in enumerate(bad_input_lib.read_text(path).splitlines(), start=1)
+    if line.strip() and not line.lstrip().startswith("#")
+  ]
   has_header = config.has_header
   if has_header is None:
     # Not 'any field is a non-number': a malformed first data line must be reported as such.
@@ -285,12 +328,16 @@ def read_poses(path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib
     for key, column in columns.items():
       if isinstance(column, str):
         if column.strip().lower() not in lowered:
-          raise ValueError(f"{path}:{header_line}: no column {column!r} (pose_columns"
-                           f"[{key!r}]) in the header {header}")
+          raise ValueError(
+            f"{path}:{header_line}: no column {column!r} (pose_columns"
+            f"[{key!r}]) in the header {header}"
+          )
         columns[key] = lowered.index(column.strip().lower())
   elif any(isinstance(c, str) for c in columns.values()):
-    raise ValueError(f"{path}: pose_columns name header columns, but the file has no header "
-                     f"line (its first line holds only numbers)")
+    raise ValueError(
+      f"{path}: pose_columns name header columns, but the file has no header "
+      f"line (its first line holds only numbers)"
+    )
   need = max(columns.values()) + 1
   order = ", ".join(f"{k} = column {columns[k]}" for k in POSE_KEYS)
 
@@ -299,8 +346,11 @@ def read_poses(path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib
   seen: dict[int, int] = {}
   for number, tokens in rows:
     where = f"{path}:{number}"
-    frame = (pcd.parse_index(_frame_token(tokens[columns["frame"]], config.frame_ext))
-             if len(tokens) > columns["frame"] else None)
+    frame = (
+      pcd.parse_index(_frame_token(tokens[columns["frame"]], config.frame_ext))
+      if len(tokens) > columns["frame"]
+      else None
+    )
     problem = None
     if width is not None and len(tokens) != width:
       problem = f"{len(tokens)} fields; the header has {width}"
@@ -322,9 +372,13 @@ def read_poses(path: pathlib.Path, config: PerthWAConfig, checker: bad_input_lib
       continue
     if frame in seen or frame in left_out:
       left_out.add(frame)
-      checker.bad("duplicate_pose", where, f"a second pose for frame {frame}"
-                  + (f" (the first is on line {seen[frame]})" if frame in seen else "")
-                  + "; the frame is left out")
+      checker.bad(
+        "duplicate_pose",
+        where,
+        f"a second pose for frame {frame}"
+        + (f" (the first is on line {seen[frame]})" if frame in seen else "")
+        + "; the frame is left out",
+      )
       continue
     seen[frame] = number
     parsed.append((number, frame, [float(v) for v in numbers]))
@@ -347,10 +401,13 @@ def _matrices(values: np.ndarray, angles_in: str) -> np.ndarray:
   return matrices
 
 
-def chain_poses(relative: Mapping[str, Mapping[int, tuple[int, np.ndarray]]],
-                left_out: Mapping[str, set[int]], config: PerthWAConfig,
-                poses_paths: Mapping[str, pathlib.Path], checker: bad_input_lib.InputChecker
-                ) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
+def chain_poses(
+  relative: Mapping[str, Mapping[int, tuple[int, np.ndarray]]],
+  left_out: Mapping[str, set[int]],
+  config: PerthWAConfig,
+  poses_paths: Mapping[str, pathlib.Path],
+  checker: bad_input_lib.InputChecker,
+) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
   """Global poses from relative ones, T_g(i) = T_g(i-1)·T_i, T_g(-1) = ``initial_pose``.
 
   Args:
@@ -368,8 +425,11 @@ def chain_poses(relative: Mapping[str, Mapping[int, tuple[int, np.ndarray]]],
   The product is ``geometry.chain_transforms`` in float64: in float32 the chain would drift
   by about a millimeter per hundred frames at city scale.
   """
-  start = np.eye(4) if config.initial_pose is None else _matrices(
-      np.array([config.initial_pose], np.float64), config.angles_in)[0]
+  start = (
+    np.eye(4)
+    if config.initial_pose is None
+    else _matrices(np.array([config.initial_pose], np.float64), config.angles_in)[0]
+  )
   groups = [list(relative)] if config.chain == "recording" else [[s] for s in relative]
   out: dict[str, dict[int, tuple[int, np.ndarray]]] = {split: {} for split in relative}
   for group in groups:
@@ -378,9 +438,12 @@ def chain_poses(relative: Mapping[str, Mapping[int, tuple[int, np.ndarray]]],
       for frame in sorted(set(relative[split]) | left_out[split]):
         if frame in owner:
           line = relative[split][frame][0] if frame in relative[split] else "?"
-          checker.bad("duplicate_pose", f"{poses_paths[split]}:{line}",
-                      f"frame {frame} also has a line in {poses_paths[owner[frame]]}; a chained "
-                      "recording numbers every frame once")
+          checker.bad(
+            "duplicate_pose",
+            f"{poses_paths[split]}:{line}",
+            f"frame {frame} also has a line in {poses_paths[owner[frame]]}; a chained "
+            "recording numbers every frame once",
+          )
           left_out[split].add(frame)
           left_out[owner[frame]].add(frame)
         else:
@@ -398,23 +461,30 @@ def chain_poses(relative: Mapping[str, Mapping[int, tuple[int, np.ndarray]]],
         dropped.append((split, frame))
     if kept:
       with jax.enable_x64(True):
-        chained = np.asarray(geometry.chain_transforms(
-            np.stack([relative[s][f][1] for s, f in kept]), start), np.float64)
+        chained = np.asarray(
+          geometry.chain_transforms(np.stack([relative[s][f][1] for s, f in kept]), start),
+          np.float64,
+        )
       for (split, frame), pose in zip(kept, chained):
         out[split][frame] = (relative[split][frame][0], pose)
     if dropped:
       split, frame = dropped[0]
-      checker.bad("broken_chain", f"{poses_paths[split]}:{relative[split][frame][0]}",
-                  f"{len(dropped)} frame(s) from frame {frame} on have no pose: relative poses "
-                  f"chain through every earlier line, and frame {broken[1]}'s "
-                  f"({poses_paths[broken[0]]}) was left out", count=len(dropped))
+      checker.bad(
+        "broken_chain",
+        f"{poses_paths[split]}:{relative[split][frame][0]}",
+        f"{len(dropped)} frame(s) from frame {frame} on have no pose: relative poses "
+        f"chain through every earlier line, and frame {broken[1]}'s "
+        f"({poses_paths[broken[0]]}) was left out",
+        count=len(dropped),
+      )
       for split, frame in dropped:
         left_out[split].add(frame)
   return out
 
 
-def read_frame_list(path: pathlib.Path, ext: str, checker: bad_input_lib.InputChecker
-                    ) -> dict[int, int]:
+def read_frame_list(
+  path: pathlib.Path, ext: str, checker: bad_input_lib.InputChecker
+) -> dict[int, int]:
   """frame -> line number of a list of frames: the first field of each line (whitespace or
   commas), a number or a scan's file name; blank lines, ``#`` lines and a header skipped."""
   frames: dict[int, int] = {}
@@ -433,9 +503,12 @@ def read_frame_list(path: pathlib.Path, ext: str, checker: bad_input_lib.InputCh
   return frames
 
 
-def widespread(frames: Mapping[str, list[pcd.Frame]], config: PerthWAConfig,
-               test_dir: pathlib.Path, checker: bad_input_lib.InputChecker
-               ) -> list[pcd.Frame] | None:
+def widespread(
+  frames: Mapping[str, list[pcd.Frame]],
+  config: PerthWAConfig,
+  test_dir: pathlib.Path,
+  checker: bad_input_lib.InputChecker,
+) -> list[pcd.Frame] | None:
   """The test frames of the ``test_widespread`` split, or None when there is no such split.
 
   By ``widespread_distance``: the test frames whose horizontal distance to every training
@@ -449,21 +522,27 @@ def widespread(frames: Mapping[str, list[pcd.Frame]], config: PerthWAConfig,
     test_xy = np.array([m[:2, 3] for _, _, m in test], np.float64).reshape(-1, 2)
     far = np.ones(len(test), bool)
     for lo in range(0, len(test), 1024):  # 1024 x 20K distances at a time: 160 MB at most
-      d2 = ((test_xy[lo:lo + 1024, None] - train_xy[None]) ** 2).sum(-1)
-      far[lo:lo + 1024] = (d2.min(-1) if len(train_xy) else np.inf) > (
-          config.widespread_distance ** 2)
+      d2 = ((test_xy[lo : lo + 1024, None] - train_xy[None]) ** 2).sum(-1)
+      far[lo : lo + 1024] = (d2.min(-1) if len(train_xy) else np.inf) > (
+        config.widespread_distance**2
+      )
     return [f for f, keep in zip(test, far) if keep]
-  path = next((test_dir / n for n in config.widespread_file or () if (test_dir / n).is_file()),
-              None)
+  path = next(
+    (test_dir / n for n in config.widespread_file or () if (test_dir / n).is_file()), None
+  )
   if path is None:
     return None
   listed = read_frame_list(path, config.frame_ext, checker)
   have = {index for index, _, _ in test}
   missing = [f for f in listed if f not in have]
   if missing:
-    checker.bad("widespread_not_in_test", f"{path}:{listed[missing[0]]}",
-                f"{len(missing)} listed frame(s) are not test frames with a scan and a pose: "
-                + bad_input_lib.first(map(str, missing)), count=len(missing))
+    checker.bad(
+      "widespread_not_in_test",
+      f"{path}:{listed[missing[0]]}",
+      f"{len(missing)} listed frame(s) are not test frames with a scan and a pose: "
+      + bad_input_lib.first(map(str, missing)),
+      count=len(missing),
+    )
   return [f for f in test if f[0] in listed]
 
 
@@ -494,22 +573,22 @@ delimiter, header, angle unit) and pass it to perth_wa.builder().
     # The whole layout first, so that a missing folder fails before any scan is read.
     layout = {}
     for split in config.splits:
-      directory = builders.require(root / config.split_dirs[split], NAME,
-                                   f"the {split} split: a scans folder and a poses file")
+      directory = builders.require(
+        root / config.split_dirs[split], NAME, f"the {split} split: a scans folder and a poses file"
+      )
       layout[split] = (
-          _first(directory, config.frames_subdir, f"the {split} scans, <frame>{config.frame_ext}"),
-          _first(directory, config.poses_file, f"the {split} poses, one line per frame"))
+        _first(directory, config.frames_subdir, f"the {split} scans, <frame>{config.frame_ext}"),
+        _first(directory, config.poses_file, f"the {split} poses, one line per frame"),
+      )
     poses, left_out = {}, {}
     for split, (_, poses_path) in layout.items():
       poses[split], left_out[split] = read_poses(poses_path, config, checker)
     if config.poses_are == "relative":
-      poses = chain_poses(poses, left_out, config, {s: p for s, (_, p) in layout.items()},
-                          checker)
+      poses = chain_poses(poses, left_out, config, {s: p for s, (_, p) in layout.items()}, checker)
     frames: dict[str, list[pcd.Frame]] = {}
     for split, (scans_dir, poses_path) in layout.items():
       scans = pcd.index_scans(scans_dir, checker, config.frame_ext)
-      frames[split] = pcd.pair(scans, poses[split], left_out[split], scans_dir, poses_path,
-                               checker)
+      frames[split] = pcd.pair(scans, poses[split], left_out[split], scans_dir, poses_path, checker)
     wide = widespread(frames, config, root / config.split_dirs["test"], checker)
     if wide is not None:
       frames[WIDESPREAD] = wide
@@ -520,8 +599,11 @@ delimiter, header, angle unit) and pass it to perth_wa.builder().
     return self.tallied(examples, checker)
 
 
-def builder(config: str | PerthWAConfig = "default", data_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> PerthWA:
+def builder(
+  config: str | PerthWAConfig = "default",
+  data_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> PerthWA:
   """The builder for a config name ('default') or a custom :class:`PerthWAConfig`.
   Generate it with ``builders.prepare_manual(builder(...), manual_dir)``."""
   return builders.make(PerthWA, CONFIGS, config, data_dir, bad_input=bad_input)

@@ -66,13 +66,30 @@ from slicetr_jax.data.real import h5_objects
 H5_FOLDER = "h5_files"
 SPLITS = ("train", "test")
 # The assumed label order of the release (see the module docstring).
-CLASSES = ("bag", "bin", "box", "cabinet", "chair", "desk", "display", "door", "shelf",
-           "table", "bed", "pillow", "sink", "sofa", "toilet")
+CLASSES = (
+  "bag",
+  "bin",
+  "box",
+  "cabinet",
+  "chair",
+  "desk",
+  "display",
+  "door",
+  "shelf",
+  "table",
+  "bed",
+  "pillow",
+  "sink",
+  "sofa",
+  "toilet",
+)
 NUM_CLASSES = len(CLASSES)
 # Commonly reported split sizes of the release (documentation; the builder takes what it finds).
-EXPECTED_COUNTS = {"pb_t50_rs": {"train": 11416, "test": 2882},
-                   "obj_bg": {"train": 2309, "test": 581},
-                   "obj_only": {"train": 2309, "test": 581}}
+EXPECTED_COUNTS = {
+  "pb_t50_rs": {"train": 11416, "test": 2882},
+  "obj_bg": {"train": 2309, "test": 581},
+  "obj_only": {"train": 2309, "test": 581},
+}
 
 
 class ScanObjectNNConfig(tfds.core.BuilderConfig):
@@ -85,12 +102,20 @@ class ScanObjectNNConfig(tfds.core.BuilderConfig):
     class_names: the ClassLabel names, in label order.
   """
 
-  def __init__(self, *, folder: str, files: dict[str, str], up_axis: str = "y",
-               class_names: Sequence[str] = CLASSES, **kwargs):
+  def __init__(
+    self,
+    *,
+    folder: str,
+    files: dict[str, str],
+    up_axis: str = "y",
+    class_names: Sequence[str] = CLASSES,
+    **kwargs,
+  ):
     super().__init__(**kwargs)
     if set(files) != set(SPLITS):
-      raise ValueError(f"scanobjectnn: files must name one h5 file for each of {SPLITS}, got "
-                       f"{files!r}")
+      raise ValueError(
+        f"scanobjectnn: files must name one h5 file for each of {SPLITS}, got {files!r}"
+      )
     self.folder = folder
     self.files = dict(files)
     self.up_axis = h5_objects.check_up_axis(up_axis)
@@ -99,17 +124,27 @@ class ScanObjectNNConfig(tfds.core.BuilderConfig):
 
 _PLAIN = {"train": "training_objectdataset.h5", "test": "test_objectdataset.h5"}
 CONFIGS = {
-    "pb_t50_rs": ScanObjectNNConfig(
-        name="pb_t50_rs", description="PB_T50_RS: with background, perturbed boxes.",
-        folder="main_split",
-        files={"train": "training_objectdataset_augmentedrot_scale75.h5",
-               "test": "test_objectdataset_augmentedrot_scale75.h5"}),
-    "obj_bg": ScanObjectNNConfig(
-        name="obj_bg", description="OBJ_BG: objects with their background.",
-        folder="main_split", files=_PLAIN),
-    "obj_only": ScanObjectNNConfig(
-        name="obj_only", description="OBJ_ONLY: objects without background.",
-        folder="main_split_nobg", files=_PLAIN),
+  "pb_t50_rs": ScanObjectNNConfig(
+    name="pb_t50_rs",
+    description="PB_T50_RS: with background, perturbed boxes.",
+    folder="main_split",
+    files={
+      "train": "training_objectdataset_augmentedrot_scale75.h5",
+      "test": "test_objectdataset_augmentedrot_scale75.h5",
+    },
+  ),
+  "obj_bg": ScanObjectNNConfig(
+    name="obj_bg",
+    description="OBJ_BG: objects with their background.",
+    folder="main_split",
+    files=_PLAIN,
+  ),
+  "obj_only": ScanObjectNNConfig(
+    name="obj_only",
+    description="OBJ_ONLY: objects without background.",
+    folder="main_split_nobg",
+    files=_PLAIN,
+  ),
 }
 
 
@@ -134,10 +169,13 @@ class ScanObjectNN(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
 
   def _info(self) -> tfds.core.DatasetInfo:
     return builders.object_info(
-        self, __doc__, self.builder_config.class_names,
-        homepage="https://hkust-vgd.github.io/scanobjectnn/",
-        citation="Uy et al., Revisiting Point Cloud Classification: A New Benchmark Dataset and "
-                 "Classification Model on Real-World Data, ICCV 2019.")
+      self,
+      __doc__,
+      self.builder_config.class_names,
+      homepage="https://hkust-vgd.github.io/scanobjectnn/",
+      citation="Uy et al., Revisiting Point Cloud Classification: A New Benchmark Dataset and "
+      "Classification Model on Real-World Data, ICCV 2019.",
+    )
 
   def _split_generators(self, dl_manager):
     config = self.builder_config
@@ -147,18 +185,26 @@ class ScanObjectNN(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
       h5_root = root
     else:
       h5_root = builders.require(root / H5_FOLDER, self.name, "the unpacked h5_files.zip")
-    folder = builders.require(h5_root / config.folder, self.name,
-                              f"the h5 files of the {config.name} variant")
-    files = {split: [builders.require(folder / config.files[split], self.name,
-                                      f"the {split} split of {config.name}")]
-             for split in SPLITS}  # all checked before reading
+    folder = builders.require(
+      h5_root / config.folder, self.name, f"the h5 files of the {config.name} variant"
+    )
+    files = {
+      split: [
+        builders.require(
+          folder / config.files[split], self.name, f"the {split} split of {config.name}"
+        )
+      ]
+      for split in SPLITS
+    }  # all checked before reading
     checker = bad_input_lib.InputChecker(self.name, self.bad_input)
     return h5_objects.split_generators(self, files, checker)
 
 
-def builder(config: str | ScanObjectNNConfig = "pb_t50_rs",
-            data_dir: str | os.PathLike | None = None,
-            bad_input: str = "strict") -> ScanObjectNN:
+def builder(
+  config: str | ScanObjectNNConfig = "pb_t50_rs",
+  data_dir: str | os.PathLike | None = None,
+  bad_input: str = "strict",
+) -> ScanObjectNN:
   """The builder for a config name (``'pb_t50_rs'``, ``'obj_bg'``, ``'obj_only'``) or a custom
   :class:`ScanObjectNNConfig`. Prepare it with ``builders.prepare_manual(builder(...), dir)``."""
   return builders.make(ScanObjectNN, CONFIGS, config, data_dir, bad_input=bad_input)

@@ -37,18 +37,61 @@ Example::
 """
 
 from slicetr_jax.data.synthetic.dynamic import Dynamic, sample_dynamic
-from slicetr_jax.data.synthetic.primitives import (GROUND_MATERIALS, REFLECTIVITY, Boxes, Cylinders,
-                                                    Ellipsoids, Ground, Material, euler_matrix,
-                                                    pose_matrix, ray_box, ray_cylinder,
-                                                    ray_ellipsoid, ray_ground)
-from slicetr_jax.data.synthetic.sensor import (HDL64, LIGHT, RayHits, ScanLabels, SensorConfig,
-                                                cast_rays, ego_mask, scan)
+from slicetr_jax.data.synthetic.primitives import (
+  GROUND_MATERIALS,
+  REFLECTIVITY,
+  Boxes,
+  Cylinders,
+  Ellipsoids,
+  Ground,
+  Material,
+  euler_matrix,
+  pose_matrix,
+  ray_box,
+  ray_cylinder,
+  ray_ellipsoid,
+  ray_ground,
+)
+from slicetr_jax.data.synthetic.sensor import (
+  HDL64,
+  LIGHT,
+  RayHits,
+  ScanLabels,
+  SensorConfig,
+  cast_rays,
+  ego_mask,
+  scan,
+)
 from slicetr_jax.data.synthetic.town import StreetGraph, Town, TownConfig, make_town
 from slicetr_jax.data.synthetic.trajectory import drive
 
 __all__ = [
-    "Boxes", "Cylinders", "Dynamic", "Ellipsoids", "GROUND_MATERIALS", "Ground", "HDL64", "LIGHT",
-    "Material", "REFLECTIVITY", "RayHits", "ScanLabels", "SensorConfig", "StreetGraph", "Town",
-    "TownConfig", "cast_rays", "drive", "ego_mask", "euler_matrix", "make_town", "pose_matrix",
-    "ray_box", "ray_cylinder", "ray_ellipsoid", "ray_ground", "sample_dynamic", "scan",
+  "Boxes",
+  "Cylinders",
+  "Dynamic",
+  "Ellipsoids",
+  "GROUND_MATERIALS",
+  "Ground",
+  "HDL64",
+  "LIGHT",
+  "Material",
+  "REFLECTIVITY",
+  "RayHits",
+  "ScanLabels",
+  "SensorConfig",
+  "StreetGraph",
+  "Town",
+  "TownConfig",
+  "cast_rays",
+  "drive",
+  "ego_mask",
+  "euler_matrix",
+  "make_town",
+  "pose_matrix",
+  "ray_box",
+  "ray_cylinder",
+  "ray_ellipsoid",
+  "ray_ground",
+  "sample_dynamic",
+  "scan",
 ]

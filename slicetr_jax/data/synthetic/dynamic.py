@@ -27,6 +27,7 @@ class Dynamic:
     box_velocity: (K, 2) world velocity of each box, m/s.
     cylinder_velocity: (M, 2) world velocity of each cylinder, m/s.
   """
+
   boxes: Boxes
   cylinders: Cylinders
   box_velocity: np.ndarray
@@ -46,8 +47,15 @@ class Dynamic:
     return out
 
 
-def _positions(town: Town, street: np.ndarray, sign: np.ndarray, offset: np.ndarray,
-               phase: np.ndarray, speed: np.ndarray, t: float):
+def _positions(
+  town: Town,
+  street: np.ndarray,
+  sign: np.ndarray,
+  offset: np.ndarray,
+  phase: np.ndarray,
+  speed: np.ndarray,
+  t: float,
+):
   """World xy, heading and velocity of objects moving along streets, wrapping at the ends."""
   s = town.streets
   lo, hi = s.street_extent[street, 0], s.street_extent[street, 1]
@@ -58,10 +66,12 @@ def _positions(town: Town, street: np.ndarray, sign: np.ndarray, offset: np.ndar
   right = np.where(axis == 0, -sign, sign)
   x = np.where(axis == 0, along, across + right * offset)
   y = np.where(axis == 0, across + right * offset, along)
-  yaw = np.where(axis == 0, np.where(sign > 0, 0.0, np.pi), np.where(sign > 0, np.pi / 2,
-                                                                     -np.pi / 2))
-  v = np.stack([np.where(axis == 0, sign * speed, 0.0), np.where(axis == 0, 0.0, sign * speed)],
-               axis=-1)
+  yaw = np.where(
+    axis == 0, np.where(sign > 0, 0.0, np.pi), np.where(sign > 0, np.pi / 2, -np.pi / 2)
+  )
+  v = np.stack(
+    [np.where(axis == 0, sign * speed, 0.0), np.where(axis == 0, 0.0, sign * speed)], axis=-1
+  )
   return x, y, yaw, v
 
 
@@ -75,9 +85,16 @@ def _far_from(xy: np.ndarray, avoid: np.ndarray | None, clearance: float) -> np.
   return (d > clearance).all(axis=1)
 
 
-def sample_dynamic(town: Town, t: float, seed: int, *, cars_per_km: float = 10.0,
-                   pedestrians_per_km: float = 30.0, avoid: np.ndarray | None = None,
-                   clearance: float = 6.0) -> Dynamic:
+def sample_dynamic(
+  town: Town,
+  t: float,
+  seed: int,
+  *,
+  cars_per_km: float = 10.0,
+  pedestrians_per_km: float = 30.0,
+  avoid: np.ndarray | None = None,
+  clearance: float = 6.0,
+) -> Dynamic:
   """The moving objects of population `seed` at time `t`.
 
   Args:
@@ -93,8 +110,11 @@ def sample_dynamic(town: Town, t: float, seed: int, *, cars_per_km: float = 10.0
   Returns:
     The :class:`Dynamic` objects; their counts depend on `avoid` but not on `t` otherwise.
   """
-  for name, value in (("cars_per_km", cars_per_km), ("pedestrians_per_km", pedestrians_per_km),
-                      ("clearance", clearance)):
+  for name, value in (
+    ("cars_per_km", cars_per_km),
+    ("pedestrians_per_km", pedestrians_per_km),
+    ("clearance", clearance),
+  ):
     if not np.isfinite(value) or value < 0:
       raise ValueError(f"sample_dynamic: {name} must be finite and >= 0, got {value!r}")
   if not np.isfinite(t):
@@ -118,8 +138,13 @@ def sample_dynamic(town: Town, t: float, seed: int, *, cars_per_km: float = 10.0
   parts = car_parts(x, y, yaw, *size, town.ground.height_at(x, y))
   cols = [np.concatenate([p[i][keep] for p in parts]) for i in range(7)]
   px, py, z0, z1, ln, wd, yw = cols
-  boxes = Boxes(np.stack([px, py, (z0 + z1) / 2], 1), np.stack([ln / 2, wd / 2, (z1 - z0) / 2], 1),
-                yw, np.full(len(px), int(Material.CAR), np.int32), np.tile(refl[keep], 2))
+  boxes = Boxes(
+    np.stack([px, py, (z0 + z1) / 2], 1),
+    np.stack([ln / 2, wd / 2, (z1 - z0) / 2], 1),
+    yw,
+    np.full(len(px), int(Material.CAR), np.int32),
+    np.tile(refl[keep], 2),
+  )
   box_velocity = np.tile(v[keep], (2, 1))
 
   # Pedestrians: on either sidewalk of their street.
@@ -138,7 +163,12 @@ def sample_dynamic(town: Town, t: float, seed: int, *, cars_per_km: float = 10.0
   x, y, _, v = _positions(town, street, sign, lateral, phase, speed, t)
   keep = _far_from(np.stack([x, y], 1), avoid, clearance)
   g = town.ground.height_at(x, y)
-  cylinders = Cylinders(np.stack([x, y], 1)[keep], radius[keep], (g - 0.1)[keep],
-                        (g + height)[keep], np.full(int(keep.sum()), int(Material.PEDESTRIAN),
-                                                    np.int32), refl[keep])
+  cylinders = Cylinders(
+    np.stack([x, y], 1)[keep],
+    radius[keep],
+    (g - 0.1)[keep],
+    (g + height)[keep],
+    np.full(int(keep.sum()), int(Material.PEDESTRIAN), np.int32),
+    refl[keep],
+  )
   return Dynamic(boxes, cylinders, box_velocity, v[keep])

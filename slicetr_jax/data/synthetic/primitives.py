@@ -28,6 +28,7 @@ T_MIN = 1e-9
 
 class Material(enum.IntEnum):
   """Surface classes. The first four are the ground; the rest are solids."""
+
   ROAD = 0
   MARKING = 1
   SIDEWALK = 2
@@ -47,7 +48,8 @@ GROUND_MATERIALS = (Material.ROAD, Material.MARKING, Material.SIDEWALK, Material
 
 # Diffuse reflectivity per material, the base of the intensity model. Asphalt is dark, paint
 # and metal are bright, as in KITTI's remission channel; primitives jitter around these values.
-REFLECTIVITY = np.array([
+REFLECTIVITY = np.array(
+  [
     0.12,  # road: asphalt
     0.80,  # marking: retroreflective paint
     0.30,  # sidewalk: concrete
@@ -60,7 +62,8 @@ REFLECTIVITY = np.array([
     0.30,  # pedestrian: clothing
     0.40,  # wall, fence
     0.85,  # traffic sign: retroreflective sheeting
-])
+  ]
+)
 assert REFLECTIVITY.shape == (NUM_MATERIALS,)
 
 
@@ -88,14 +91,20 @@ class _SoA:
 
   def concat(self, other):
     """This set followed by `other`, as a new instance."""
-    return type(self)(**{f: np.concatenate([getattr(self, f), getattr(other, f)])
-                         for f in self._fields()})
+    return type(self)(
+      **{f: np.concatenate([getattr(self, f), getattr(other, f)]) for f in self._fields()}
+    )
 
   @classmethod
   def empty(cls):
-    return cls(**{f.name: np.zeros((0,) + cls._TAIL.get(f.name, ()),
-                                   np.int32 if f.name == "material" else np.float64)
-                  for f in dataclasses.fields(cls)})
+    return cls(
+      **{
+        f.name: np.zeros(
+          (0,) + cls._TAIL.get(f.name, ()), np.int32 if f.name == "material" else np.float64
+        )
+        for f in dataclasses.fields(cls)
+      }
+    )
 
   def arrays(self, prefix: str) -> dict[str, np.ndarray]:
     return {f"{prefix}.{f}": getattr(self, f) for f in self._fields()}
@@ -112,6 +121,7 @@ class Boxes(_SoA):
     material: (K,) int32 :class:`Material` ids.
     reflectivity: (K,) diffuse reflectivity in [0, 1].
   """
+
   center: np.ndarray
   half_size: np.ndarray
   yaw: np.ndarray
@@ -130,8 +140,12 @@ class Boxes(_SoA):
   def bounding_cylinders(self) -> tuple[np.ndarray, ...]:
     """(xy (K, 2), radius (K,), z_min (K,), z_max (K,)) of vertical cylinders around each box."""
     radius = np.hypot(self.half_size[:, 0], self.half_size[:, 1])
-    return (self.center[:, :2], radius, self.center[:, 2] - self.half_size[:, 2],
-            self.center[:, 2] + self.half_size[:, 2])
+    return (
+      self.center[:, :2],
+      radius,
+      self.center[:, 2] - self.half_size[:, 2],
+      self.center[:, 2] + self.half_size[:, 2],
+    )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -145,6 +159,7 @@ class Cylinders(_SoA):
     material: (K,) int32 :class:`Material` ids.
     reflectivity: (K,) diffuse reflectivity in [0, 1].
   """
+
   center: np.ndarray
   radius: np.ndarray
   z_min: np.ndarray
@@ -174,6 +189,7 @@ class Ellipsoids(_SoA):
     material: (K,) int32 :class:`Material` ids.
     reflectivity: (K,) diffuse reflectivity in [0, 1].
   """
+
   center: np.ndarray
   radii: np.ndarray
   material: np.ndarray
@@ -189,8 +205,12 @@ class Ellipsoids(_SoA):
 
   def bounding_cylinders(self) -> tuple[np.ndarray, ...]:
     radius = np.maximum(self.radii[:, 0], self.radii[:, 1])
-    return (self.center[:, :2], radius, self.center[:, 2] - self.radii[:, 2],
-            self.center[:, 2] + self.radii[:, 2])
+    return (
+      self.center[:, :2],
+      radius,
+      self.center[:, 2] - self.radii[:, 2],
+      self.center[:, 2] + self.radii[:, 2],
+    )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -208,6 +228,7 @@ class Ground:
     amplitudes: (M,) amplitudes, meters.
     phases: (M,) phases, radians.
   """
+
   offset: float
   tilt: np.ndarray
   wave_vectors: np.ndarray
@@ -251,8 +272,7 @@ class Ground:
       g += (np.cos(self._phase(x, y)) * self.amplitudes) @ self.wave_vectors
     return g
 
-  def height_and_gradient(self, x: np.ndarray,
-                          y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  def height_and_gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Both of the above with one evaluation of the phases."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     h = self.offset + self.tilt[0] * x + self.tilt[1] * y
@@ -281,13 +301,18 @@ class Ground:
   @property
   def slope_bound(self) -> float:
     """An upper bound on |∇h| anywhere: |tilt| + Σ |amplitude_m| · |k_m|."""
-    return float(np.hypot(*self.tilt)
-                 + np.abs(self.amplitudes) @ np.linalg.norm(self.wave_vectors, axis=1))
+    return float(
+      np.hypot(*self.tilt) + np.abs(self.amplitudes) @ np.linalg.norm(self.wave_vectors, axis=1)
+    )
 
   def arrays(self, prefix: str) -> dict[str, np.ndarray]:
-    return {f"{prefix}.offset": np.float64(self.offset), f"{prefix}.tilt": self.tilt,
-            f"{prefix}.wave_vectors": self.wave_vectors, f"{prefix}.amplitudes": self.amplitudes,
-            f"{prefix}.phases": self.phases}
+    return {
+      f"{prefix}.offset": np.float64(self.offset),
+      f"{prefix}.tilt": self.tilt,
+      f"{prefix}.wave_vectors": self.wave_vectors,
+      f"{prefix}.amplitudes": self.amplitudes,
+      f"{prefix}.phases": self.phases,
+    }
 
 
 def _bcast(vectors: tuple, scalars: tuple = ()) -> list[np.ndarray]:
@@ -295,12 +320,18 @@ def _bcast(vectors: tuple, scalars: tuple = ()) -> list[np.ndarray]:
   vectors = [np.asarray(a, np.float64) for a in vectors]
   scalars = [np.asarray(a, np.float64) for a in scalars]
   lead = np.broadcast_shapes(*(v.shape[:-1] for v in vectors), *(s.shape for s in scalars))
-  return ([np.broadcast_to(v, lead + v.shape[-1:]) for v in vectors]
-          + [np.broadcast_to(s, lead) for s in scalars])
+  return [np.broadcast_to(v, lead + v.shape[-1:]) for v in vectors] + [
+    np.broadcast_to(s, lead) for s in scalars
+  ]
 
 
-def ray_box(origins: np.ndarray, directions: np.ndarray, center: np.ndarray,
-            half_size: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ray_box(
+  origins: np.ndarray,
+  directions: np.ndarray,
+  center: np.ndarray,
+  half_size: np.ndarray,
+  yaw: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
   """Rays against boxes turned about z, by the slab method in each box's frame.
 
   Args:
@@ -315,10 +346,13 @@ def ray_box(origins: np.ndarray, directions: np.ndarray, center: np.ndarray,
   cos, sin = np.cos(yaw), np.sin(yaw)
   rel = o - c
   # Into the box frame: rotate by -yaw about z.
-  ol = np.stack([cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1],
-                 rel[..., 2]], axis=-1)
-  dl = np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1],
-                 d[..., 2]], axis=-1)
+  ol = np.stack(
+    [cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1], rel[..., 2]],
+    axis=-1,
+  )
+  dl = np.stack(
+    [cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1], d[..., 2]], axis=-1
+  )
   with np.errstate(divide="ignore", invalid="ignore"):
     t1 = (-h - ol) / dl
     t2 = (h - ol) / dl
@@ -339,14 +373,20 @@ def ray_box(origins: np.ndarray, directions: np.ndarray, center: np.ndarray,
   sign = -np.sign(d_axis)
   nl = np.zeros(lo.shape)
   np.put_along_axis(nl, axis[..., None], sign[..., None], -1)
-  normal = np.stack([cos * nl[..., 0] - sin * nl[..., 1], sin * nl[..., 0] + cos * nl[..., 1],
-                     nl[..., 2]], axis=-1)
+  normal = np.stack(
+    [cos * nl[..., 0] - sin * nl[..., 1], sin * nl[..., 0] + cos * nl[..., 1], nl[..., 2]], axis=-1
+  )
   return t, normal
 
 
-def ray_cylinder(origins: np.ndarray, directions: np.ndarray, center: np.ndarray,
-                 radius: np.ndarray, z_min: np.ndarray,
-                 z_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ray_cylinder(
+  origins: np.ndarray,
+  directions: np.ndarray,
+  center: np.ndarray,
+  radius: np.ndarray,
+  z_min: np.ndarray,
+  z_max: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
   """Rays against vertical cylinders with flat caps.
 
   Args:
@@ -381,13 +421,20 @@ def ray_cylinder(origins: np.ndarray, directions: np.ndarray, center: np.ndarray
     hx, hy = ox + t_side * dx, oy + t_side * dy
     inv_r = 1.0 / r
   cap_normal = np.where(o[..., 2] > z1, 1.0, -1.0)
-  normal = np.stack([np.where(use_cap, 0.0, hx * inv_r), np.where(use_cap, 0.0, hy * inv_r),
-                     np.where(use_cap, cap_normal, 0.0)], axis=-1)
+  normal = np.stack(
+    [
+      np.where(use_cap, 0.0, hx * inv_r),
+      np.where(use_cap, 0.0, hy * inv_r),
+      np.where(use_cap, cap_normal, 0.0),
+    ],
+    axis=-1,
+  )
   return t, normal
 
 
-def ray_ellipsoid(origins: np.ndarray, directions: np.ndarray, center: np.ndarray,
-                  radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ray_ellipsoid(
+  origins: np.ndarray, directions: np.ndarray, center: np.ndarray, radii: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
   """Rays against axis-aligned ellipsoids, solved as the unit sphere in scaled coordinates.
 
   Args:
@@ -413,9 +460,14 @@ def ray_ellipsoid(origins: np.ndarray, directions: np.ndarray, center: np.ndarra
   return t, normal
 
 
-def ray_ground(origins: np.ndarray, directions: np.ndarray, ground: Ground,
-               t_max: np.ndarray | float, tol: float = 1e-6,
-               max_steps: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def ray_ground(
+  origins: np.ndarray,
+  directions: np.ndarray,
+  ground: Ground,
+  t_max: np.ndarray | float,
+  tol: float = 1e-6,
+  max_steps: int = 64,
+) -> tuple[np.ndarray, np.ndarray]:
   """Rays against the ground height field: first root of f(t) = z(t) - h(x(t), y(t)).
 
   Method: safe curvature-bounded Newton steps. Along a ray, |d²h/dt²| <= c_2 = Σ_m |A_m|
@@ -464,7 +516,8 @@ def ray_ground(origins: np.ndarray, directions: np.ndarray, ground: Ground,
       go = ~done & (t <= limit)  # beyond the range (or inf: moving away): a miss
       if not go.all():
         ids, ox, oy, oz, dx, dy, dz, c, limit, t, f, fp = (
-            a[go] for a in (ids, ox, oy, oz, dx, dy, dz, c, limit, t, f, fp))
+          a[go] for a in (ids, ox, oy, oz, dx, dy, dz, c, limit, t, f, fp)
+        )
       if not len(ids) or _ == max_steps:
         break
       # To the first positive root of f + s f' - c s² (stable form of the quadratic formula).
@@ -489,9 +542,11 @@ def euler_matrix(rpy: np.ndarray) -> np.ndarray:
   cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
   cp, sp = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
   cy, sy = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
-  rows = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-          [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-          [-sp, cp * sr, cp * cr]]
+  rows = [
+    [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+    [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+    [-sp, cp * sr, cp * cr],
+  ]
   return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 

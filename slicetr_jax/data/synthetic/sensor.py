@@ -29,8 +29,14 @@ import math
 import numpy as np
 
 from slicetr_jax.data.synthetic.dynamic import Dynamic
-from slicetr_jax.data.synthetic.primitives import (REFLECTIVITY, pose_matrix, ray_box, ray_cylinder,
-                                                    ray_ellipsoid, ray_ground)
+from slicetr_jax.data.synthetic.primitives import (
+  REFLECTIVITY,
+  pose_matrix,
+  ray_box,
+  ray_cylinder,
+  ray_ellipsoid,
+  ray_ground,
+)
 from slicetr_jax.data.synthetic.town import Town
 
 _CHUNK = 1 << 20  # ray-solid pairs intersected at once (~100 MB of float64 temporaries)
@@ -64,6 +70,7 @@ class SensorConfig:
     ego_box: (x_min, x_max, y_min, y_max, z_min, z_max) of the ego vehicle in the sensor frame,
       or None. Rays that hit it return nothing.
   """
+
   beams: int = 64
   elevation_max: float = 2.0
   elevation_min: float = -24.8
@@ -75,35 +82,65 @@ class SensorConfig:
   dropout: float = 0.02
   intensity_noise: float = 0.02
   ego_box: tuple[float, float, float, float, float, float] | None = (
-      -1.4, 0.3, -0.75, 0.75, -2.0, -0.4)
+    -1.4,
+    0.3,
+    -0.75,
+    0.75,
+    -2.0,
+    -0.4,
+  )
 
   def __post_init__(self):
     for name in ("beams", "columns"):
       v = getattr(self, name)
-      _check(name, isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1,
-             "an int >= 1", v)
-    for name in ("elevation_max", "elevation_min", "max_range", "min_range", "mount_height",
-                 "range_noise", "dropout", "intensity_noise"):
+      _check(
+        name,
+        isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1,
+        "an int >= 1",
+        v,
+      )
+    for name in (
+      "elevation_max",
+      "elevation_min",
+      "max_range",
+      "min_range",
+      "mount_height",
+      "range_noise",
+      "dropout",
+      "intensity_noise",
+    ):
       _check(name, _is_number(getattr(self, name)), "a finite number", getattr(self, name))
     _check("elevation_max", -90 < self.elevation_max < 90, "in (-90, 90)", self.elevation_max)
-    _check("elevation_min", -90 < self.elevation_min <= self.elevation_max,
-           "in (-90, elevation_max]", self.elevation_min)
+    _check(
+      "elevation_min",
+      -90 < self.elevation_min <= self.elevation_max,
+      "in (-90, elevation_max]",
+      self.elevation_min,
+    )
     if self.beams > 1:
-      _check("elevation_min", self.elevation_min < self.elevation_max,
-             "< elevation_max when beams > 1", self.elevation_min)
+      _check(
+        "elevation_min",
+        self.elevation_min < self.elevation_max,
+        "< elevation_max when beams > 1",
+        self.elevation_min,
+      )
     _check("max_range", self.max_range > 0, "> 0", self.max_range)
-    _check("min_range", 0 <= self.min_range < self.max_range, "in [0, max_range)",
-           self.min_range)
+    _check("min_range", 0 <= self.min_range < self.max_range, "in [0, max_range)", self.min_range)
     _check("mount_height", self.mount_height > 0, "> 0", self.mount_height)
     _check("range_noise", self.range_noise >= 0, ">= 0", self.range_noise)
     _check("dropout", 0 <= self.dropout < 1, "in [0, 1)", self.dropout)
     _check("intensity_noise", self.intensity_noise >= 0, ">= 0", self.intensity_noise)
     if self.ego_box is not None:
       box = self.ego_box
-      ok = (isinstance(box, (tuple, list)) and len(box) == 6 and all(map(_is_number, box))
-            and all(box[2 * i] < box[2 * i + 1] for i in range(3)))
-      _check("ego_box", ok, "None or (x_min, x_max, y_min, y_max, z_min, z_max) with min < max",
-             box)
+      ok = (
+        isinstance(box, (tuple, list))
+        and len(box) == 6
+        and all(map(_is_number, box))
+        and all(box[2 * i] < box[2 * i + 1] for i in range(3))
+      )
+      _check(
+        "ego_box", ok, "None or (x_min, x_max, y_min, y_max, z_min, z_max) with min < max", box
+      )
 
   @property
   def num_rays(self) -> int:
@@ -125,8 +162,9 @@ class SensorConfig:
     """
     el = self.elevations()[:, None]
     az = (np.arange(self.columns) + phase) * (2 * np.pi / self.columns)
-    return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
-                                        np.sin(el)), axis=-1)
+    return np.stack(
+      np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), axis=-1
+    )
 
 
 HDL64 = SensorConfig()
@@ -144,6 +182,7 @@ class RayHits:
     reflectivity: (R,) reflectivity of the surface hit (0 for misses).
     dynamic: (R,) bool, the hit is a dynamic object.
   """
+
   t: np.ndarray
   normal: np.ndarray
   material: np.ndarray
@@ -162,6 +201,7 @@ class ScanLabels:
     beam: (N,) int32 beam (row) index, 0 = top.
     column: (N,) int32 column index.
   """
+
   material: np.ndarray
   dynamic: np.ndarray
   range: np.ndarray
@@ -253,10 +293,12 @@ def _footprints(origin: np.ndarray, bounds) -> tuple[np.ndarray, ...]:
     half = np.where(dist_xy > radius, np.arcsin(np.clip(radius / dist_xy, 0, 1)), np.pi)
     # Highest point seen at the smallest horizontal distance if above the sensor, else at the
     # largest; the other way round for the lowest.
-    el_hi = np.where(dz1 >= 0, np.where(r_min > 0, np.arctan2(dz1, r_min), np.pi / 2),
-                     np.arctan2(dz1, r_max))
-    el_lo = np.where(dz0 <= 0, np.where(r_min > 0, np.arctan2(dz0, r_min), -np.pi / 2),
-                     np.arctan2(dz0, r_max))
+    el_hi = np.where(
+      dz1 >= 0, np.where(r_min > 0, np.arctan2(dz1, r_min), np.pi / 2), np.arctan2(dz1, r_max)
+    )
+    el_lo = np.where(
+      dz0 <= 0, np.where(r_min > 0, np.arctan2(dz0, r_min), -np.pi / 2), np.arctan2(dz0, r_max)
+    )
   return (nearest, az_c, half + _ANGLE_MARGIN, el_lo - _ANGLE_MARGIN, el_hi + _ANGLE_MARGIN)
 
 
@@ -264,21 +306,30 @@ def _intersect(kind: str, prims, origin: np.ndarray, d: np.ndarray, p: np.ndarra
   if kind == "box":
     return ray_box(origin, d, prims.center[p], prims.half_size[p], prims.yaw[p])
   if kind == "cylinder":
-    return ray_cylinder(origin, d, prims.center[p], prims.radius[p], prims.z_min[p],
-                        prims.z_max[p])
+    return ray_cylinder(origin, d, prims.center[p], prims.radius[p], prims.z_min[p], prims.z_max[p])
   return ray_ellipsoid(origin, d, prims.center[p], prims.radii[p])
 
 
 def _solid_groups(town: Town, dynamic: Dynamic | None):
-  groups = [("box", town.boxes, False), ("cylinder", town.cylinders, False),
-            ("ellipsoid", town.ellipsoids, False)]
+  groups = [
+    ("box", town.boxes, False),
+    ("cylinder", town.cylinders, False),
+    ("ellipsoid", town.ellipsoids, False),
+  ]
   if dynamic is not None:
     groups += [("box", dynamic.boxes, True), ("cylinder", dynamic.cylinders, True)]
   return [g for g in groups if len(g[1])]
 
 
-def cast_rays(town: Town, origin: np.ndarray, directions: np.ndarray, max_range: float,
-              dynamic: Dynamic | None = None, *, cull: bool = True) -> RayHits:
+def cast_rays(
+  town: Town,
+  origin: np.ndarray,
+  directions: np.ndarray,
+  max_range: float,
+  dynamic: Dynamic | None = None,
+  *,
+  cull: bool = True,
+) -> RayHits:
   """Nearest hit of each ray from one origin against the town (and the dynamic objects).
 
   Args:
@@ -347,10 +398,16 @@ def ego_mask(sensor: SensorConfig, directions: np.ndarray) -> np.ndarray:
   return np.isfinite(t)
 
 
-def scan(town: Town, pose: np.ndarray, sensor: SensorConfig = HDL64,
-         rng: int | np.random.Generator = 0, dynamic: Dynamic | None = None, *,
-         return_labels: bool = False,
-         cull: bool = True) -> np.ndarray | tuple[np.ndarray, ScanLabels]:
+def scan(
+  town: Town,
+  pose: np.ndarray,
+  sensor: SensorConfig = HDL64,
+  rng: int | np.random.Generator = 0,
+  dynamic: Dynamic | None = None,
+  *,
+  return_labels: bool = False,
+  cull: bool = True,
+) -> np.ndarray | tuple[np.ndarray, ScanLabels]:
   """One LiDAR frame of the town seen from `pose`.
 
   Args:
@@ -390,7 +447,7 @@ def scan(town: Town, pose: np.ndarray, sensor: SensorConfig = HDL64,
   d_world = d[:, :1] * rot[:, 0] + d[:, 1:2] * rot[:, 1] + d[:, 2:3] * rot[:, 2]
   hits = cast_rays(town, transform[:3, 3], d_world, sensor.max_range, dynamic, cull=cull)
   r = hits.t + noise[rays]
-  ok = (np.isfinite(hits.t) & ~lost[rays] & (r >= sensor.min_range) & (r <= sensor.max_range))
+  ok = np.isfinite(hits.t) & ~lost[rays] & (r >= sensor.min_range) & (r <= sensor.max_range)
   cos = np.abs(np.einsum("ij,ij->i", d_world[ok], hits.normal[ok]))
   shading = _AMBIENT + (1 - _AMBIENT) * cos
   intensity = np.clip(hits.reflectivity[ok] * shading + i_noise[rays][ok], 0.0, 1.0)
@@ -399,7 +456,11 @@ def scan(town: Town, pose: np.ndarray, sensor: SensorConfig = HDL64,
   points = points.astype(np.float32)
   if not return_labels:
     return points
-  labels = ScanLabels(hits.material[ok], hits.dynamic[ok], hits.t[ok].astype(np.float32),
-                      (kept // sensor.columns).astype(np.int32),
-                      (kept % sensor.columns).astype(np.int32))
+  labels = ScanLabels(
+    hits.material[ok],
+    hits.dynamic[ok],
+    hits.t[ok].astype(np.float32),
+    (kept // sensor.columns).astype(np.int32),
+    (kept % sensor.columns).astype(np.int32),
+  )
   return points, labels

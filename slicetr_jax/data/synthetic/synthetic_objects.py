@@ -56,8 +56,7 @@ from slicetr_jax.data import builders, synthetic
 from slicetr_jax.data.synthetic import town as town_lib
 from slicetr_jax.data.synthetic.primitives import Material
 
-CLASSES = ("car", "pedestrian", "light_pole", "traffic_sign", "tree", "bush", "wall",
-           "building")
+CLASSES = ("car", "pedestrian", "light_pole", "traffic_sign", "tree", "bush", "wall", "building")
 NUM_CLASSES = len(CLASSES)
 
 # HDL64's beams and columns with a Hesai Pandar64's field of view (+15° to -25°). HDL64's top
@@ -73,8 +72,17 @@ _NO_GROUND = synthetic.Ground.flat(1.0e4)
 # The ground the town's helpers stand objects on, at z = 0 (they need one to place them).
 _FLAT = synthetic.Ground.flat(0.0)
 _EMPTY_STREETS = town_lib.StreetGraph(
-    np.zeros((0, 2)), np.zeros((0, 2), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32),
-    np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0))
+  np.zeros((0, 2)),
+  np.zeros((0, 2), np.int32),
+  np.zeros(0, np.int32),
+  np.zeros(0, np.int32),
+  np.zeros(0),
+  np.zeros((0, 2)),
+  np.zeros(0),
+  np.zeros(0),
+  np.zeros(0, bool),
+  np.zeros(0),
+)
 
 
 def _is_int(value) -> bool:
@@ -117,9 +125,12 @@ class ObjectSpec:
       object.__setattr__(self, "distance", tuple(self.distance))  # stays hashable
     d = self.distance
     max_distance = SENSORS[self.sensor].max_range / 2
-    ok = (isinstance(d, tuple) and len(d) == 2
-          and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in d)
-          and 1.0 <= d[0] <= d[1] <= max_distance)
+    ok = (
+      isinstance(d, tuple)
+      and len(d) == 2
+      and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in d)
+      and 1.0 <= d[0] <= d[1] <= max_distance
+    )
     if not ok:
       fail("distance", f"a (low, high) pair with 1 <= low <= high <= {max_distance} meters")
 
@@ -139,12 +150,15 @@ class SyntheticObjectsConfig(tfds.core.BuilderConfig):
 
 
 CONFIGS = {
-    # The CPU recipe's data (classify:tiny): 320 + 80 scans, built in seconds here.
-    "tiny": SyntheticObjectsConfig(
-        name="tiny", description="8 classes x (40 train, 10 test) scans.", spec=ObjectSpec()),
-    "default": SyntheticObjectsConfig(
-        name="default", description="8 classes x (500 train, 100 test) scans.",
-        spec=ObjectSpec(train_per_class=500, test_per_class=100)),
+  # The CPU recipe's data (classify:tiny): 320 + 80 scans, built in seconds here.
+  "tiny": SyntheticObjectsConfig(
+    name="tiny", description="8 classes x (40 train, 10 test) scans.", spec=ObjectSpec()
+  ),
+  "default": SyntheticObjectsConfig(
+    name="default",
+    description="8 classes x (500 train, 100 test) scans.",
+    spec=ObjectSpec(train_per_class=500, test_per_class=100),
+  ),
 }
 
 
@@ -164,8 +178,9 @@ def _car(b: town_lib.PrimitiveBuilder) -> None:
 
 def _pedestrian(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
-  b.add_cylinder(0.0, 0.0, rng.uniform(0.22, 0.32), -0.1, rng.uniform(1.5, 1.9),
-                 Material.PEDESTRIAN)
+  b.add_cylinder(
+    0.0, 0.0, rng.uniform(0.22, 0.32), -0.1, rng.uniform(1.5, 1.9), Material.PEDESTRIAN
+  )
 
 
 def _light_pole(b: town_lib.PrimitiveBuilder) -> None:
@@ -177,8 +192,17 @@ def _traffic_sign(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   top = rng.uniform(2.3, 3.0)
   b.add_cylinder(0.0, 0.0, 0.04, -0.3, top, Material.POLE)
-  b.add_box(0.0, 0.0, top - 0.15, top + 0.5, 0.05, 0.65, rng.uniform(0, 2 * math.pi),
-            Material.SIGN, spread=0.1)
+  b.add_box(
+    0.0,
+    0.0,
+    top - 0.15,
+    top + 0.5,
+    0.05,
+    0.65,
+    rng.uniform(0, 2 * math.pi),
+    Material.SIGN,
+    spread=0.1,
+  )
 
 
 def _tree(b: town_lib.PrimitiveBuilder) -> None:
@@ -188,14 +212,23 @@ def _tree(b: town_lib.PrimitiveBuilder) -> None:
 def _bush(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
   r = rng.uniform(0.5, 1.0)
-  b.add_ellipsoid(0.0, 0.0, 0.6 * r, r, r * rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.9),
-                  Material.VEGETATION)
+  b.add_ellipsoid(
+    0.0, 0.0, 0.6 * r, r, r * rng.uniform(0.8, 1.2), rng.uniform(0.5, 0.9), Material.VEGETATION
+  )
 
 
 def _wall(b: town_lib.PrimitiveBuilder) -> None:
   rng = b.rng
-  b.add_box(0.0, 0.0, -0.3, rng.uniform(0.8, 1.8), rng.uniform(4.0, 15.0), 0.3,
-            rng.uniform(0, 2 * math.pi), Material.WALL)
+  b.add_box(
+    0.0,
+    0.0,
+    -0.3,
+    rng.uniform(0.8, 1.8),
+    rng.uniform(4.0, 15.0),
+    0.3,
+    rng.uniform(0, 2 * math.pi),
+    Material.WALL,
+  )
 
 
 def _building(b: town_lib.PrimitiveBuilder) -> None:
@@ -209,8 +242,17 @@ def _building(b: town_lib.PrimitiveBuilder) -> None:
     fl, fw = rng.uniform(0.35, 0.7, 2)
     ox, oy = rng.uniform(-1, 1, 2) * (1 - np.array([fl, fw])) * np.array([length, width]) / 2
     c, s = math.cos(yaw), math.sin(yaw)
-    b.add_box(c * ox - s * oy, s * ox + c * oy, height - 0.5, height + rng.uniform(3.0, 8.0),
-              length * fl, width * fw, yaw, Material.BUILDING, spread=0.45)
+    b.add_box(
+      c * ox - s * oy,
+      s * ox + c * oy,
+      height - 0.5,
+      height + rng.uniform(3.0, 8.0),
+      length * fl,
+      width * fw,
+      yaw,
+      Material.BUILDING,
+      spread=0.45,
+    )
 
 
 _BUILDERS = (_car, _pedestrian, _light_pole, _traffic_sign, _tree, _bush, _wall, _building)
@@ -238,14 +280,28 @@ def make_object(label: int | str, rng: np.random.Generator) -> synthetic.Town:
   b = town_lib.PrimitiveBuilder(rng)
   _BUILDERS[label](b)
   boxes, cylinders, ellipsoids = b.pack()
-  radius = max(float(np.max(np.hypot(*xy.T) + r, initial=0.0))
-               for xy, r, _, _ in (p.bounding_cylinders() for p in (boxes, cylinders, ellipsoids)))
-  return synthetic.Town(town_lib.TownConfig(), 0, boxes, cylinders, ellipsoids, _NO_GROUND,
-                        _EMPTY_STREETS, np.array([-radius, -radius, radius, radius]))
+  radius = max(
+    float(np.max(np.hypot(*xy.T) + r, initial=0.0))
+    for xy, r, _, _ in (p.bounding_cylinders() for p in (boxes, cylinders, ellipsoids))
+  )
+  return synthetic.Town(
+    town_lib.TownConfig(),
+    0,
+    boxes,
+    cylinders,
+    ellipsoids,
+    _NO_GROUND,
+    _EMPTY_STREETS,
+    np.array([-radius, -radius, radius, radius]),
+  )
 
 
-def scan_object(scene: synthetic.Town, sensor: synthetic.SensorConfig,
-                distance: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+def scan_object(
+  scene: synthetic.Town,
+  sensor: synthetic.SensorConfig,
+  distance: tuple[float, float],
+  rng: np.random.Generator,
+) -> np.ndarray:
   """One scan of a :func:`make_object` scene from a random viewpoint.
 
   Args:
@@ -261,8 +317,9 @@ def scan_object(scene: synthetic.Town, sensor: synthetic.SensorConfig,
   azimuth = rng.uniform(0, 2 * math.pi)
   d = float(scene.bounds[2]) + rng.uniform(*distance)
   # Facing the object; roll and pitch zero, as on flat ground.
-  pose = np.array([d * math.cos(azimuth), d * math.sin(azimuth), sensor.mount_height, 0.0, 0.0,
-                   azimuth + math.pi])
+  pose = np.array(
+    [d * math.cos(azimuth), d * math.sin(azimuth), sensor.mount_height, 0.0, 0.0, azimuth + math.pi]
+  )
   points, labels = synthetic.scan(scene, pose, sensor, rng=rng, return_labels=True)
   transform = synthetic.pose_matrix(pose)
   xyz = points[:, :3].astype(np.float64)
@@ -291,41 +348,48 @@ def generate(spec: ObjectSpec, split: str, progress: bool = False) -> Iterator[t
       ``spec.max_attempts`` viewpoints.
   """
   if split not in _SEED_BASE:
-    raise ValueError(f"synthetic_objects has no split {split!r}; expected one of "
-                     f"{sorted(_SEED_BASE)}")
+    raise ValueError(
+      f"synthetic_objects has no split {split!r}; expected one of {sorted(_SEED_BASE)}"
+    )
   sensor = spec.sensor_config
   per_class = {"train": spec.train_per_class, "test": spec.test_per_class}
   # Train takes ids [0, n_train), test the ones after: unique over both splits.
   first_id = 0 if split == "train" else NUM_CLASSES * spec.train_per_class
   n = per_class[split]
-  bar = tqdm.tqdm(total=NUM_CLASSES * n, desc=f"synthetic_objects {split}", unit=" objects",
-                  disable=not progress)
+  bar = tqdm.tqdm(
+    total=NUM_CLASSES * n, desc=f"synthetic_objects {split}", unit=" objects", disable=not progress
+  )
   redrawn = 0
   for label in range(NUM_CLASSES):
     for index in range(n):
       stream = [_SEED_BASE[split], spec.seed, label, index]
       scene = make_object(label, np.random.default_rng(stream))
       for attempt in range(spec.max_attempts):
-        points = scan_object(scene, sensor, spec.distance,
-                             np.random.default_rng(stream + [1, attempt]))
+        points = scan_object(
+          scene, sensor, spec.distance, np.random.default_rng(stream + [1, attempt])
+        )
         if len(points) >= spec.min_points:
           break
         redrawn += 1
       else:
         bar.close()
         raise RuntimeError(
-            f"synthetic_objects: {split} {CLASSES[label]} #{index} had fewer than min_points = "
-            f"{spec.min_points} returns in all {spec.max_attempts} viewpoints tried (the last "
-            f"{len(points)}); lower min_points or distance, or raise max_attempts")
+          f"synthetic_objects: {split} {CLASSES[label]} #{index} had fewer than min_points = "
+          f"{spec.min_points} returns in all {spec.max_attempts} viewpoints tried (the last "
+          f"{len(points)}); lower min_points or distance, or raise max_attempts"
+        )
       object_id = first_id + label * n + index
       bar.update()
       bar.set_postfix(redrawn=redrawn, refresh=False)
-      yield f"{object_id:08d}", {
+      yield (
+        f"{object_id:08d}",
+        {
           "points": points,
           "label": label,
           "object_id": object_id,
           "num_points": len(points),
-      }
+        },
+      )
   bar.close()
 
 
@@ -348,8 +412,9 @@ class SyntheticObjects(tfds.core.GeneratorBasedBuilder):
     return generate(self.builder_config.spec, split, progress=True)
 
 
-def builder(config: str | SyntheticObjectsConfig = "tiny",
-            data_dir: str | os.PathLike | None = None) -> SyntheticObjects:
+def builder(
+  config: str | SyntheticObjectsConfig = "tiny", data_dir: str | os.PathLike | None = None
+) -> SyntheticObjects:
   """The builder for a config name (``'tiny'``, ``'default'``) or a custom config."""
   return builders.make(SyntheticObjects, CONFIGS, config, data_dir)
 

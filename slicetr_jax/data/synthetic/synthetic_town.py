@@ -74,8 +74,14 @@ class WorldSpec:
 
     if self.sensor not in ("LIGHT", "HDL64"):
       fail("sensor", "'LIGHT' or 'HDL64'")
-    for field in ("train_sessions", "frames_per_session", "far_sessions", "far_frames",
-                  "unlabeled_sessions", "unlabeled_frames"):
+    for field in (
+      "train_sessions",
+      "frames_per_session",
+      "far_sessions",
+      "far_frames",
+      "unlabeled_sessions",
+      "unlabeled_frames",
+    ):
       value = getattr(self, field)
       if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         fail(field, "an integer >= 1")
@@ -100,15 +106,24 @@ class SyntheticTownConfig(tfds.core.BuilderConfig):
 
 
 CONFIGS = {
-    # The CPU quickstart and the tests' data: about 520 LIGHT frames, built in seconds here.
-    "tiny": SyntheticTownConfig(
-        name="tiny", description="LIGHT sensor, 3 training drives of 100 frames.",
-        spec=WorldSpec()),
-    # Thousands of HDL-64E-like frames: 6,500 scans, about 25 minutes on one CPU core.
-    "default": SyntheticTownConfig(
-        name="default", description="HDL64 sensor, 8 training drives of 500 frames.",
-        spec=WorldSpec(sensor="HDL64", train_sessions=8, frames_per_session=500, far_sessions=2,
-                       far_frames=250, unlabeled_sessions=4, unlabeled_frames=500)),
+  # The CPU quickstart and the tests' data: about 520 LIGHT frames, built in seconds here.
+  "tiny": SyntheticTownConfig(
+    name="tiny", description="LIGHT sensor, 3 training drives of 100 frames.", spec=WorldSpec()
+  ),
+  # Thousands of HDL-64E-like frames: 6,500 scans, about 25 minutes on one CPU core.
+  "default": SyntheticTownConfig(
+    name="default",
+    description="HDL64 sensor, 8 training drives of 500 frames.",
+    spec=WorldSpec(
+      sensor="HDL64",
+      train_sessions=8,
+      frames_per_session=500,
+      far_sessions=2,
+      far_frames=250,
+      unlabeled_sessions=4,
+      unlabeled_frames=500,
+    ),
+  ),
 }
 
 
@@ -131,44 +146,66 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
     split_x = x_max - spec.far_fraction * (x_max - x_min)
     near, far = (x_min, y_min, split_x, y_max), (split_x, y_min, x_max, y_max)
     drives = {
-        "train": [(s, near, spec.frames_per_session) for s in range(spec.train_sessions)],
-        "test_far": [(s, far, spec.far_frames) for s in range(spec.far_sessions)],
-        "unlabeled": [(s, None, spec.unlabeled_frames) for s in range(spec.unlabeled_sessions)],
+      "train": [(s, near, spec.frames_per_session) for s in range(spec.train_sessions)],
+      "test_far": [(s, far, spec.far_frames) for s in range(spec.far_sessions)],
+      "unlabeled": [(s, None, spec.unlabeled_frames) for s in range(spec.unlabeled_sessions)],
     }
     map_path = pathlib.Path(self.data_dir) / MAP_FILE  # the in-progress dir, renamed on success
     return {
-        "train": self._frames(town, "train", drives["train"], keep=lambda f: f % spec.test_every
-                              != spec.test_every - 1, map_path=map_path),
-        "test": self._frames(town, "train", drives["train"],
-                             keep=lambda f: f % spec.test_every == spec.test_every - 1),
-        "test_far": self._frames(town, "test_far", drives["test_far"]),
-        "unlabeled": self._frames(town, "unlabeled", drives["unlabeled"]),
+      "train": self._frames(
+        town,
+        "train",
+        drives["train"],
+        keep=lambda f: f % spec.test_every != spec.test_every - 1,
+        map_path=map_path,
+      ),
+      "test": self._frames(
+        town, "train", drives["train"], keep=lambda f: f % spec.test_every == spec.test_every - 1
+      ),
+      "test_far": self._frames(town, "test_far", drives["test_far"]),
+      "unlabeled": self._frames(town, "unlabeled", drives["unlabeled"]),
     }
 
   def _generate_examples(self, **kwargs):
     return self._frames(**kwargs)
 
-  def _frames(self, town, drive_kind: str, drives, keep=lambda f: True,
-              map_path: pathlib.Path | None = None) -> Iterator[tuple[str, dict]]:
+  def _frames(
+    self, town, drive_kind: str, drives, keep=lambda f: True, map_path: pathlib.Path | None = None
+  ) -> Iterator[tuple[str, dict]]:
     spec = self.builder_config.spec
     sensor = spec.sensor_config
     world_map = maps.MapBuilder(spec.map_voxel, chunk_frames=32) if map_path else None
     for session, region, num_frames in drives:
       sequence_id = _SEED_BASE[drive_kind] + session
-      poses = synthetic.drive(town, seed=sequence_id, num_frames=num_frames,
-                              mount_height=sensor.mount_height, region=region)
+      poses = synthetic.drive(
+        town,
+        seed=sequence_id,
+        num_frames=num_frames,
+        mount_height=sensor.mount_height,
+        region=region,
+      )
       for frame_id, pose in enumerate(poses):
         if not keep(frame_id):
           continue
-        dynamic = (synthetic.sample_dynamic(town, t=frame_id / 10.0, seed=sequence_id,
-                                            avoid=pose[:2]) if spec.clutter else None)
-        points, labels = synthetic.scan(town, pose, sensor,
-                                        rng=np.random.default_rng([sequence_id, frame_id]),
-                                        dynamic=dynamic, return_labels=True)
+        dynamic = (
+          synthetic.sample_dynamic(town, t=frame_id / 10.0, seed=sequence_id, avoid=pose[:2])
+          if spec.clutter
+          else None
+        )
+        points, labels = synthetic.scan(
+          town,
+          pose,
+          sensor,
+          rng=np.random.default_rng([sequence_id, frame_id]),
+          dynamic=dynamic,
+          return_labels=True,
+        )
         matrix = synthetic.pose_matrix(pose)
         if world_map is not None and len(points):
           world_map.add(points[~labels.dynamic], matrix)  # clutter is not part of the map
-        yield f"{sequence_id:05d}_{frame_id:06d}", {
+        yield (
+          f"{sequence_id:05d}_{frame_id:06d}",
+          {
             "points": points.astype(np.float32),
             "pose": pose.astype(np.float32),
             "pose_matrix": matrix.astype(np.float32),
@@ -176,14 +213,16 @@ class SyntheticTown(tfds.core.GeneratorBasedBuilder):
             "frame_id": frame_id,
             "num_points": len(points),
             "empty": len(points) == 0,
-        }
+          },
+        )
     if world_map is not None:
       map_path.parent.mkdir(parents=True, exist_ok=True)
       np.save(map_path, world_map.result())
 
 
-def builder(config: str | SyntheticTownConfig = "tiny",
-            data_dir: str | os.PathLike | None = None) -> SyntheticTown:
+def builder(
+  config: str | SyntheticTownConfig = "tiny", data_dir: str | os.PathLike | None = None
+) -> SyntheticTown:
   """The builder for a config name (``'tiny'``, ``'default'``) or a custom config."""
   return builders.make(SyntheticTown, CONFIGS, config, data_dir)
 
@@ -193,8 +232,10 @@ def load_map(data_dir: str | os.PathLike, config: str | SyntheticTownConfig = "t
   path = pathlib.Path(builder(config, data_dir).data_dir) / MAP_FILE
   if not path.exists():
     name = config if isinstance(config, str) else config.name
-    raise FileNotFoundError(f"no map at {path}: prepare synthetic_town/{name} first (python -m "
-                            f"slicetr_jax.data.synthetic.synthetic_town --config={name})")
+    raise FileNotFoundError(
+      f"no map at {path}: prepare synthetic_town/{name} first (python -m "
+      f"slicetr_jax.data.synthetic.synthetic_town --config={name})"
+    )
   return np.load(path)
 
 

@@ -28,8 +28,14 @@ import math
 
 import numpy as np
 
-from slicetr_jax.data.synthetic.primitives import (Boxes, Cylinders, Ellipsoids, Ground, Material,
-                                                    REFLECTIVITY)
+from slicetr_jax.data.synthetic.primitives import (
+  Boxes,
+  Cylinders,
+  Ellipsoids,
+  Ground,
+  Material,
+  REFLECTIVITY,
+)
 
 _PARKING_LANE = 2.2  # m, curb to the parking lane's inner edge
 _CURB_GAP = 0.6  # m, curb to the driving lane's outer edge on streets without parking
@@ -37,8 +43,9 @@ _MARKING_HALF_WIDTH = 0.075  # m: a 15 cm centre line
 _DASH, _DASH_PERIOD = 3.0, 9.0  # m: 3 m dashes every 9 m
 
 
-def _check_range(name: str, value, minimum: float, integer: bool = False,
-                 strict: bool = True) -> None:
+def _check_range(
+  name: str, value, minimum: float, integer: bool = False, strict: bool = True
+) -> None:
   """A (lo, hi) pair with minimum <(=) lo <= hi, else a ValueError naming `name`."""
   where = f"TownConfig.{name}"
   if not isinstance(value, (tuple, list)) or len(value) != 2:
@@ -61,8 +68,14 @@ def _check_fraction(name: str, value) -> None:
 
 
 def _check_scalar(name: str, value, lo: float, hi: float, lo_open: bool = False) -> None:
-  bad = (isinstance(value, bool) or not isinstance(value, (int, float))
-         or not math.isfinite(value) or value > hi or value < lo or (lo_open and value == lo))
+  bad = (
+    isinstance(value, bool)
+    or not isinstance(value, (int, float))
+    or not math.isfinite(value)
+    or value > hi
+    or value < lo
+    or (lo_open and value == lo)
+  )
   if bad:
     bracket = "(" if lo_open else "["
     raise ValueError(f"TownConfig.{name} must be in {bracket}{lo}, {hi}], got {value!r}")
@@ -97,6 +110,7 @@ class TownConfig:
     ground_tilt: slope of the ground's plane part, at most.
     max_slope: bound on the ground slope anywhere; waves and tilt are scaled down to meet it.
   """
+
   blocks_per_side: tuple[int, int] = (3, 6)
   block_size: tuple[float, float] = (40.0, 90.0)
   street_width: tuple[float, float] = (10.0, 16.0)
@@ -125,8 +139,9 @@ class TownConfig:
         object.__setattr__(self, f.name, tuple(getattr(self, f.name)))
     _check_range("blocks_per_side", self.blocks_per_side, 1, integer=True, strict=False)
     if self.blocks_per_side[1] > 40:
-      raise ValueError(f"TownConfig.blocks_per_side high must be <= 40, got "
-                       f"{self.blocks_per_side!r}")
+      raise ValueError(
+        f"TownConfig.blocks_per_side high must be <= 40, got {self.blocks_per_side!r}"
+      )
     _check_range("block_size", self.block_size, 20.0, strict=False)
     _check_range("street_width", self.street_width, 6.0, strict=False)
     _check_range("sidewalk_width", self.sidewalk_width, 1.5, strict=False)
@@ -139,12 +154,20 @@ class TownConfig:
     _check_range("pole_spacing", self.pole_spacing, 2.0, strict=False)
     _check_range("tree_spacing", self.tree_spacing, 2.0, strict=False)
     _check_range("ground_wavelength", self.ground_wavelength, 0.0)
-    for name in ("building_density", "park_fraction", "parking_lot_fraction", "tree_fraction",
-                 "parking_fraction", "parked_car_density"):
+    for name in (
+      "building_density",
+      "park_fraction",
+      "parking_lot_fraction",
+      "tree_fraction",
+      "parking_fraction",
+      "parked_car_density",
+    ):
       _check_fraction(name, getattr(self, name))
     if self.park_fraction + self.parking_lot_fraction > 1:
-      raise ValueError("TownConfig.park_fraction + parking_lot_fraction must be <= 1, got "
-                       f"{self.park_fraction} + {self.parking_lot_fraction}")
+      raise ValueError(
+        "TownConfig.park_fraction + parking_lot_fraction must be <= 1, got "
+        f"{self.park_fraction} + {self.parking_lot_fraction}"
+      )
     _check_scalar("outskirts_depth", self.outskirts_depth, 0.0, 500.0)
     _check_scalar("ground_relief", self.ground_relief, 0.0, 100.0)
     _check_scalar("ground_tilt", self.ground_tilt, 0.0, 30.0)
@@ -168,6 +191,7 @@ class StreetGraph:
     lane_offset: (S,) distance from the centre line to the centre of the driving lane (keep
       right), clear of parked cars.
   """
+
   nodes: np.ndarray
   edges: np.ndarray
   edge_street: np.ndarray
@@ -204,6 +228,7 @@ class Town:
     streets: the street graph vehicles drive on.
     bounds: (4,) [x_min, y_min, x_max, y_max] of the built area, outskirts included.
   """
+
   config: TownConfig
   seed: int
   boxes: Boxes
@@ -262,9 +287,13 @@ class Town:
 
   def summary(self) -> dict[str, int]:
     """Counts of primitives and streets."""
-    return {"boxes": len(self.boxes), "cylinders": len(self.cylinders),
-            "ellipsoids": len(self.ellipsoids), "intersections": len(self.streets.nodes),
-            "segments": len(self.streets.edges)}
+    return {
+      "boxes": len(self.boxes),
+      "cylinders": len(self.cylinders),
+      "ellipsoids": len(self.ellipsoids),
+      "intersections": len(self.streets.nodes),
+      "segments": len(self.streets.edges),
+    }
 
 
 class PrimitiveBuilder:
@@ -284,8 +313,19 @@ class PrimitiveBuilder:
 
   def add_box(self, x, y, z0, z1, length, width, yaw, material, spread=0.25):
     """A box of footprint length × width (along yaw, across), from z0 up to z1."""
-    self.box.append((x, y, (z0 + z1) / 2, length / 2, width / 2, (z1 - z0) / 2, yaw,
-                     int(material), self.reflectivity(material, spread)))
+    self.box.append(
+      (
+        x,
+        y,
+        (z0 + z1) / 2,
+        length / 2,
+        width / 2,
+        (z1 - z0) / 2,
+        yaw,
+        int(material),
+        self.reflectivity(material, spread),
+      )
+    )
 
   def add_cylinder(self, x, y, radius, z0, z1, material):
     self.cyl.append((x, y, radius, z0, z1, int(material), self.reflectivity(material)))
@@ -297,9 +337,11 @@ class PrimitiveBuilder:
     b = np.array(self.box, np.float64).reshape(-1, 9)
     c = np.array(self.cyl, np.float64).reshape(-1, 7)
     e = np.array(self.ell, np.float64).reshape(-1, 8)
-    return (Boxes(b[:, 0:3], b[:, 3:6], b[:, 6], b[:, 7].astype(np.int32), b[:, 8]),
-            Cylinders(c[:, 0:2], c[:, 2], c[:, 3], c[:, 4], c[:, 5].astype(np.int32), c[:, 6]),
-            Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 6].astype(np.int32), e[:, 7]))
+    return (
+      Boxes(b[:, 0:3], b[:, 3:6], b[:, 6], b[:, 7].astype(np.int32), b[:, 8]),
+      Cylinders(c[:, 0:2], c[:, 2], c[:, 3], c[:, 4], c[:, 5].astype(np.int32), c[:, 6]),
+      Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 6].astype(np.int32), e[:, 7]),
+    )
 
 
 def car_parts(x, y, yaw, length, width, height, ground_z) -> list[tuple[np.ndarray, ...]]:
@@ -311,17 +353,35 @@ def car_parts(x, y, yaw, length, width, height, ground_z) -> list[tuple[np.ndarr
     Two tuples (x, y, z_bottom, z_top, length, width, yaw) of (...) arrays: body, cabin.
   """
   x, y, yaw, length, width, height, g = np.broadcast_arrays(
-      *(np.asarray(v, np.float64) for v in (x, y, yaw, length, width, height, ground_z)))
+    *(np.asarray(v, np.float64) for v in (x, y, yaw, length, width, height, ground_z))
+  )
   body_top = g + 0.25 + 0.55 * (height - 0.25)
   # The cabin sits a little behind the middle, as on most cars.
   back = -0.08 * length
-  return [(x, y, g + 0.25, body_top, length, width, yaw),
-          (x + back * np.cos(yaw), y + back * np.sin(yaw), body_top, g + height, 0.55 * length,
-           0.92 * width, yaw)]
+  return [
+    (x, y, g + 0.25, body_top, length, width, yaw),
+    (
+      x + back * np.cos(yaw),
+      y + back * np.sin(yaw),
+      body_top,
+      g + height,
+      0.55 * length,
+      0.92 * width,
+      yaw,
+    ),
+  ]
 
 
-def add_car(builder: PrimitiveBuilder, ground: Ground, x: float, y: float, yaw: float,
-            length: float, width: float, height: float) -> None:
+def add_car(
+  builder: PrimitiveBuilder,
+  ground: Ground,
+  x: float,
+  y: float,
+  yaw: float,
+  length: float,
+  width: float,
+  height: float,
+) -> None:
   """Adds a car (:func:`car_parts`: body and cabin boxes) standing on ``ground`` at (x, y)."""
   g = float(ground.height_at(x, y))
   for part in car_parts(x, y, yaw, length, width, height, g):
@@ -336,10 +396,12 @@ def add_tree(b: PrimitiveBuilder, ground: Ground, x: float, y: float, scale: flo
   r_xy = rng.uniform(1.4, 3.0) * scale
   r_z = rng.uniform(1.5, 3.0) * scale
   crown_base = rng.uniform(1.8, 3.2) * scale
-  b.add_ellipsoid(x, y, g + crown_base + r_z, r_xy, r_xy * rng.uniform(0.85, 1.15), r_z,
-                  Material.VEGETATION)
-  b.add_cylinder(x, y, rng.uniform(0.12, 0.28) * scale, g - 0.3, g + crown_base + r_z,
-                 Material.TRUNK)
+  b.add_ellipsoid(
+    x, y, g + crown_base + r_z, r_xy, r_xy * rng.uniform(0.85, 1.15), r_z, Material.VEGETATION
+  )
+  b.add_cylinder(
+    x, y, rng.uniform(0.12, 0.28) * scale, g - 0.3, g + crown_base + r_z, Material.TRUNK
+  )
 
 
 def _split_lots(rect, lot_size, rng) -> list[tuple[float, float, float, float]]:
@@ -352,11 +414,13 @@ def _split_lots(rect, lot_size, rng) -> list[tuple[float, float, float, float]]:
   if w >= h:
     # Clamp so both pieces stay >= lo (hi >= 2 lo makes this always possible).
     cut = x0 + np.clip(rng.uniform(0.35, 0.65) * w, lo, w - lo)
-    return _split_lots((x0, y0, cut, y1), lot_size, rng) + _split_lots((cut, y0, x1, y1),
-                                                                       lot_size, rng)
+    return _split_lots((x0, y0, cut, y1), lot_size, rng) + _split_lots(
+      (cut, y0, x1, y1), lot_size, rng
+    )
   cut = y0 + np.clip(rng.uniform(0.35, 0.65) * h, lo, h - lo)
-  return _split_lots((x0, y0, x1, cut), lot_size, rng) + _split_lots((x0, cut, x1, y1),
-                                                                     lot_size, rng)
+  return _split_lots((x0, y0, x1, cut), lot_size, rng) + _split_lots(
+    (x0, cut, x1, y1), lot_size, rng
+  )
 
 
 _SIDES = ("W", "E", "S", "N")
@@ -402,8 +466,17 @@ def _building(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, lot, margins
     ox, oy = rng.uniform(-1, 1, 2) * (1 - np.array([fw, fh])) * np.array([w, h]) / 2
     c, s = math.cos(yaw), math.sin(yaw)
     extra = rng.uniform(3.0, min(12.0, hi_h - height))
-    b.add_box(cx + c * ox - s * oy, cy + s * ox + c * oy, top - 0.5, top + extra, w * fw, h * fh,
-              yaw, Material.BUILDING, spread=0.45)
+    b.add_box(
+      cx + c * ox - s * oy,
+      cy + s * ox + c * oy,
+      top - 0.5,
+      top + extra,
+      w * fw,
+      h * fh,
+      yaw,
+      Material.BUILDING,
+      spread=0.45,
+    )
 
 
 def _front_yard(b: PrimitiveBuilder, ground: Ground, lot, side, depth):
@@ -414,8 +487,16 @@ def _front_yard(b: PrimitiveBuilder, ground: Ground, lot, side, depth):
   if rng.random() < 0.5:
     mid = start + along * length / 2 + inward * 0.3
     g = float(ground.height_at(*mid))
-    b.add_box(mid[0], mid[1], g - 0.3, g + rng.uniform(0.8, 1.8), length * rng.uniform(0.6, 0.95),
-              0.3, yaw, Material.WALL)
+    b.add_box(
+      mid[0],
+      mid[1],
+      g - 0.3,
+      g + rng.uniform(0.8, 1.8),
+      length * rng.uniform(0.6, 0.95),
+      0.3,
+      yaw,
+      Material.WALL,
+    )
   elif depth > 1.5:
     for s in np.arange(rng.uniform(0.5, 1.5), length - 0.5, rng.uniform(1.5, 2.5)):
       p = start + along * s + inward * min(depth / 2, 1.0)
@@ -428,8 +509,12 @@ def _fill_block(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, fron
   """Buildings or park or parking lot inside `rect`; `fronts` maps sides to sidewalk widths."""
   rng = b.rng
   x0, y0, x1, y1 = rect
-  inner = (x0 + fronts.get("W", 0.0), y0 + fronts.get("S", 0.0),
-           x1 - fronts.get("E", 0.0), y1 - fronts.get("N", 0.0))
+  inner = (
+    x0 + fronts.get("W", 0.0),
+    y0 + fronts.get("S", 0.0),
+    x1 - fronts.get("E", 0.0),
+    y1 - fronts.get("N", 0.0),
+  )
   ix0, iy0, ix1, iy1 = inner
   if ix1 - ix0 < 4 or iy1 - iy0 < 4:
     return
@@ -452,9 +537,16 @@ def _fill_block(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, fron
           continue
         for x in np.arange(ix0 + 1.5, ix1 - 1.5, 2.6):
           if rng.random() < 0.7:
-            add_car(b, ground, x + rng.normal(0, 0.1), row_y + rng.normal(0, 0.2),
-                    yaw + rng.normal(0, 0.03), rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.9),
-                    rng.uniform(1.4, 1.7))
+            add_car(
+              b,
+              ground,
+              x + rng.normal(0, 0.1),
+              row_y + rng.normal(0, 0.2),
+              yaw + rng.normal(0, 0.03),
+              rng.uniform(3.9, 4.9),
+              rng.uniform(1.7, 1.9),
+              rng.uniform(1.4, 1.7),
+            )
     return
   outskirts = kind == "outskirts"
   lo_h, hi_h = cfg.building_height
@@ -480,16 +572,24 @@ def _fill_block(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, fron
     else:
       lx0, ly0, lx1, ly1 = lot
       for _ in range(rng.integers(1, 4) if not outskirts else rng.integers(2, 7)):
-        p = rng.uniform([lx0 + 1.5, ly0 + 1.5], [max(lx0 + 1.5, lx1 - 1.5),
-                                                 max(ly0 + 1.5, ly1 - 1.5)])
+        p = rng.uniform(
+          [lx0 + 1.5, ly0 + 1.5], [max(lx0 + 1.5, lx1 - 1.5), max(ly0 + 1.5, ly1 - 1.5)]
+        )
         add_tree(b, ground, p[0], p[1], scale=rng.uniform(0.8, 1.3))
       for side in _SIDES:
         if on_edge[side] and side in fronts and rng.random() < 0.3:
           _front_yard(b, ground, lot, side, 1.0)
 
 
-def _curb_furniture(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, side: str,
-                    sidewalk: float, parking: bool):
+def _curb_furniture(
+  b: PrimitiveBuilder,
+  ground: Ground,
+  cfg: TownConfig,
+  rect,
+  side: str,
+  sidewalk: float,
+  parking: bool,
+):
   """Poles, trees and sign posts on the sidewalk along one block side; cars beside the curb."""
   rng = b.rng
   start, along, inward, length = _side_line(rect, side)
@@ -498,8 +598,9 @@ def _curb_furniture(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, 
   for s in np.arange(rng.uniform(0.2, 0.8) * spacing, length - 2.0, spacing):
     p = start + along * s + inward * 0.5
     g = float(ground.height_at(*p))
-    b.add_cylinder(p[0], p[1], rng.uniform(0.08, 0.15), g - 0.3, g + rng.uniform(6.0, 9.0),
-                   Material.POLE)
+    b.add_cylinder(
+      p[0], p[1], rng.uniform(0.08, 0.15), g - 0.3, g + rng.uniform(6.0, 9.0), Material.POLE
+    )
     poles.append(s)
   if rng.random() < 0.5:
     # A sign post near the block corner: a short pole and a plate facing the traffic.
@@ -507,8 +608,17 @@ def _curb_furniture(b: PrimitiveBuilder, ground: Ground, cfg: TownConfig, rect, 
     g = float(ground.height_at(*p))
     top = g + rng.uniform(2.3, 3.0)
     b.add_cylinder(p[0], p[1], 0.04, g - 0.3, top, Material.POLE)
-    b.add_box(p[0], p[1], top - 0.15, top + 0.5, 0.05, 0.65,
-              math.atan2(along[1], along[0]), Material.SIGN, spread=0.1)
+    b.add_box(
+      p[0],
+      p[1],
+      top - 0.15,
+      top + 0.5,
+      0.05,
+      0.65,
+      math.atan2(along[1], along[0]),
+      Material.SIGN,
+      spread=0.1,
+    )
   if rng.random() < cfg.tree_fraction:
     spacing = rng.uniform(*cfg.tree_spacing)
     offset = rng.uniform(1.0, max(1.05, sidewalk - 0.6))
@@ -543,8 +653,11 @@ def _make_ground(cfg: TownConfig, rng: np.random.Generator) -> Ground:
   weights = rng.uniform(0.5, 1.0, m)
   amplitudes = cfg.ground_relief * weights / weights.sum()
   tilt_dir = rng.uniform(0, 2 * np.pi)
-  tilt = math.tan(math.radians(cfg.ground_tilt)) * rng.uniform(0.3, 1.0) * np.array(
-      [math.cos(tilt_dir), math.sin(tilt_dir)])
+  tilt = (
+    math.tan(math.radians(cfg.ground_tilt))
+    * rng.uniform(0.3, 1.0)
+    * np.array([math.cos(tilt_dir), math.sin(tilt_dir)])
+  )
   ground = Ground(0.0, tilt, k, amplitudes, rng.uniform(0, 2 * np.pi, m))
   limit = math.tan(math.radians(cfg.max_slope))
   if ground.slope_bound > limit:
@@ -572,8 +685,9 @@ def make_town(config: TownConfig = TownConfig(), seed: int = 0) -> Town:
   grid_rng, ground_rng, block_rng, curb_rng = (np.random.default_rng([seed, k]) for k in range(4))
   cfg = config
 
-  nx, ny = (int(v) for v in grid_rng.integers(cfg.blocks_per_side[0],
-                                              cfg.blocks_per_side[1] + 1, 2))
+  nx, ny = (
+    int(v) for v in grid_rng.integers(cfg.blocks_per_side[0], cfg.blocks_per_side[1] + 1, 2)
+  )
   sizes_x, sizes_y = grid_rng.uniform(*cfg.block_size, nx), grid_rng.uniform(*cfg.block_size, ny)
   width_x = grid_rng.uniform(*cfg.street_width, nx + 1)  # streets at x = X_i, along y
   width_y = grid_rng.uniform(*cfg.street_width, ny + 1)
@@ -605,22 +719,45 @@ def make_town(config: TownConfig = TownConfig(), seed: int = 0) -> Town:
       if j < ny:
         edges.append((node(i, j), node(i, j + 1)))
         edge_street.append(ny + 1 + i)
-  streets = StreetGraph(nodes, np.array(edges, np.int32), np.array(edge_street, np.int32), axis,
-                        coord, extent, width, sidewalk, parking, lane_offset)
+  streets = StreetGraph(
+    nodes,
+    np.array(edges, np.int32),
+    np.array(edge_street, np.int32),
+    axis,
+    coord,
+    extent,
+    width,
+    sidewalk,
+    parking,
+    lane_offset,
+  )
 
   ground = _make_ground(cfg, ground_rng)
 
   blocks = PrimitiveBuilder(block_rng)
   curbs = PrimitiveBuilder(curb_rng)
-  street_of = {"W": lambda i, j: ny + 1 + i, "E": lambda i, j: ny + 2 + i,
-               "S": lambda i, j: j, "N": lambda i, j: j + 1}
+  street_of = {
+    "W": lambda i, j: ny + 1 + i,
+    "E": lambda i, j: ny + 2 + i,
+    "S": lambda i, j: j,
+    "N": lambda i, j: j + 1,
+  }
   for i in range(nx):
     for j in range(ny):
-      rect = (xs[i] + width_x[i] / 2, ys[j] + width_y[j] / 2,
-              xs[i + 1] - width_x[i + 1] / 2, ys[j + 1] - width_y[j + 1] / 2)
+      rect = (
+        xs[i] + width_x[i] / 2,
+        ys[j] + width_y[j] / 2,
+        xs[i + 1] - width_x[i + 1] / 2,
+        ys[j + 1] - width_y[j + 1] / 2,
+      )
       u = block_rng.random()
-      kind = ("park" if u < cfg.park_fraction else
-              "parking_lot" if u < cfg.park_fraction + cfg.parking_lot_fraction else "built")
+      kind = (
+        "park"
+        if u < cfg.park_fraction
+        else "parking_lot"
+        if u < cfg.park_fraction + cfg.parking_lot_fraction
+        else "built"
+      )
       fronts = {side: float(sidewalk[street_of[side](i, j)]) for side in _SIDES}
       _fill_block(blocks, ground, cfg, rect, fronts, kind)
       for side in _SIDES:
@@ -632,10 +769,12 @@ def make_town(config: TownConfig = TownConfig(), seed: int = 0) -> Town:
   west, east = xs[0] - width_x[0] / 2, xs[-1] + width_x[-1] / 2
   south, north = ys[0] - width_y[0] / 2, ys[-1] + width_y[-1] / 2
   if d > 0:
-    strips = [((west - d, south, west, north), "E", ny + 1),
-              ((east, south, east + d, north), "W", ny + 1 + nx),
-              ((west, south - d, east, south), "N", 0),
-              ((west, north, east, north + d), "S", ny)]
+    strips = [
+      ((west - d, south, west, north), "E", ny + 1),
+      ((east, south, east + d, north), "W", ny + 1 + nx),
+      ((west, south - d, east, south), "N", 0),
+      ((west, north, east, north + d), "S", ny),
+    ]
     for rect, side, k in strips:
       fronts = {side: float(sidewalk[k])}
       _fill_block(blocks, ground, cfg, rect, fronts, "outskirts")

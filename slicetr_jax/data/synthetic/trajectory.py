@@ -29,21 +29,33 @@ def _region_edges(town: Town, region) -> np.ndarray:
   if region is None:
     return np.ones(len(g.edges), bool)
   region = np.asarray(region, np.float64)
-  if region.shape != (4,) or not np.isfinite(region).all() or not (
-      region[0] < region[2] and region[1] < region[3]):
-    raise ValueError("drive: region must be (x_min, y_min, x_max, y_max) with min < max, got "
-                     f"{region.tolist() if region.size < 10 else region.shape}")
-  inside = ((g.nodes[:, 0] >= region[0] - 1e-6) & (g.nodes[:, 0] <= region[2] + 1e-6)
-            & (g.nodes[:, 1] >= region[1] - 1e-6) & (g.nodes[:, 1] <= region[3] + 1e-6))
+  if (
+    region.shape != (4,)
+    or not np.isfinite(region).all()
+    or not (region[0] < region[2] and region[1] < region[3])
+  ):
+    raise ValueError(
+      "drive: region must be (x_min, y_min, x_max, y_max) with min < max, got "
+      f"{region.tolist() if region.size < 10 else region.shape}"
+    )
+  inside = (
+    (g.nodes[:, 0] >= region[0] - 1e-6)
+    & (g.nodes[:, 0] <= region[2] + 1e-6)
+    & (g.nodes[:, 1] >= region[1] - 1e-6)
+    & (g.nodes[:, 1] <= region[3] + 1e-6)
+  )
   mask = inside[g.edges[:, 0]] & inside[g.edges[:, 1]]
   if not mask.any():
-    raise ValueError(f"drive: region {region.tolist()} contains no street segment (both ends "
-                     "of a segment must lie inside; intersections are at town.streets.nodes)")
+    raise ValueError(
+      f"drive: region {region.tolist()} contains no street segment (both ends "
+      "of a segment must lie inside; intersections are at town.streets.nodes)"
+    )
   return mask
 
 
-def _route(town: Town, rng: np.random.Generator, length: float, edge_mask: np.ndarray,
-           start: int | None) -> tuple[list[int], list[int]]:
+def _route(
+  town: Town, rng: np.random.Generator, length: float, edge_mask: np.ndarray, start: int | None
+) -> tuple[list[int], list[int]]:
   """Node and edge sequence of a random walk at least `length` meters long."""
   g = town.streets
   adjacency = g.neighbors(edge_mask)
@@ -121,8 +133,14 @@ class _Path:
     return float(np.sum(self.lengths))
 
 
-def _build_path(town: Town, nodes: list[int], edges: list[int], rng: np.random.Generator,
-                speed: tuple[float, float], turn_radius: float) -> _Path:
+def _build_path(
+  town: Town,
+  nodes: list[int],
+  edges: list[int],
+  rng: np.random.Generator,
+  speed: tuple[float, float],
+  turn_radius: float,
+) -> _Path:
   g = town.streets
   p = [g.nodes[v] for v in nodes]
   u = [(p[k + 1] - p[k]) / np.linalg.norm(p[k + 1] - p[k]) for k in range(len(edges))]
@@ -165,18 +183,32 @@ def _build_path(town: Town, nodes: list[int], edges: list[int], rng: np.random.G
 
 
 def _check_pair(name, value, lo, hi):
-  ok = (isinstance(value, (tuple, list)) and len(value) == 2
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-        and lo < value[0] <= value[1] < hi)
+  ok = (
+    isinstance(value, (tuple, list))
+    and len(value) == 2
+    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    and lo < value[0] <= value[1] < hi
+  )
   if not ok:
-    raise ValueError(f"drive: {name} must be (low, high) with {lo} < low <= high < {hi}, "
-                     f"got {value!r}")
+    raise ValueError(
+      f"drive: {name} must be (low, high) with {lo} < low <= high < {hi}, got {value!r}"
+    )
 
 
-def drive(town: Town, seed: int, num_frames: int, *, frame_rate: float = 10.0,
-          speed: tuple[float, float] = (5.0, 12.0), mount_height: float = 1.73,
-          region: tuple[float, float, float, float] | None = None, start: int | None = None,
-          turn_radius: float = 8.0, weave: float = 0.15, max_accel: float = 1.5) -> np.ndarray:
+def drive(
+  town: Town,
+  seed: int,
+  num_frames: int,
+  *,
+  frame_rate: float = 10.0,
+  speed: tuple[float, float] = (5.0, 12.0),
+  mount_height: float = 1.73,
+  region: tuple[float, float, float, float] | None = None,
+  start: int | None = None,
+  turn_radius: float = 8.0,
+  weave: float = 0.15,
+  max_accel: float = 1.5,
+) -> np.ndarray:
   """Sensor poses of one drive (a "session") through `town`.
 
   Args:
@@ -197,18 +229,29 @@ def drive(town: Town, seed: int, num_frames: int, *, frame_rate: float = 10.0,
   Returns:
     (T, 6) float64 poses [x, y, z, roll, pitch, yaw] (sensor to world), yaw in [-π, π).
   """
-  if isinstance(num_frames, bool) or not isinstance(num_frames, (int, np.integer)) or (
-      num_frames < 1):
+  if (
+    isinstance(num_frames, bool)
+    or not isinstance(num_frames, (int, np.integer))
+    or (num_frames < 1)
+  ):
     raise ValueError(f"drive: num_frames must be an int >= 1, got {num_frames!r}")
   _check_pair("speed", speed, 0.0, 100.0)
-  for name, value, positive in (("frame_rate", frame_rate, True),
-                                ("mount_height", mount_height, True),
-                                ("turn_radius", turn_radius, True), ("max_accel", max_accel, True),
-                                ("weave", weave, False)):
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-            and math.isfinite(value) and (value > 0 if positive else value >= 0)):
-      raise ValueError(f"drive: {name} must be a finite number {'>' if positive else '>='} 0, "
-                       f"got {value!r}")
+  for name, value, positive in (
+    ("frame_rate", frame_rate, True),
+    ("mount_height", mount_height, True),
+    ("turn_radius", turn_radius, True),
+    ("max_accel", max_accel, True),
+    ("weave", weave, False),
+  ):
+    if not (
+      isinstance(value, (int, float))
+      and not isinstance(value, bool)
+      and math.isfinite(value)
+      and (value > 0 if positive else value >= 0)
+    ):
+      raise ValueError(
+        f"drive: {name} must be a finite number {'>' if positive else '>='} 0, got {value!r}"
+      )
   rng = np.random.default_rng([int(seed), 0x7A])
   edge_mask = _region_edges(town, region)
   duration = (num_frames - 1) / frame_rate
@@ -226,8 +269,12 @@ def drive(town: Town, seed: int, num_frames: int, *, frame_rate: float = 10.0,
     v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * max_accel * ds))
   time = np.concatenate([[0.0], np.cumsum(2 * ds / (v[1:] + v[:-1]))])
   # Start somewhere along the first segment.
-  t0 = np.interp(rng.uniform(0, 0.8) * float(np.linalg.norm(
-      town.streets.nodes[nodes[1]] - town.streets.nodes[nodes[0]])), s_grid, time)
+  t0 = np.interp(
+    rng.uniform(0, 0.8)
+    * float(np.linalg.norm(town.streets.nodes[nodes[1]] - town.streets.nodes[nodes[0]])),
+    s_grid,
+    time,
+  )
   s = np.interp(t0 + np.arange(num_frames) / frame_rate, time, s_grid)
   xy, heading, _ = path.evaluate(s)
 
@@ -247,7 +294,7 @@ def drive(town: Town, seed: int, num_frames: int, *, frame_rate: float = 10.0,
   left = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
   s_f, s_l = (grad * forward).sum(1), (grad * left).sum(1)
   pitch = -np.arctan(s_f)
-  roll = np.arcsin(s_l / np.sqrt(1 + (grad ** 2).sum(1)))
+  roll = np.arcsin(s_l / np.sqrt(1 + (grad**2).sum(1)))
   z = town.ground.height(xy) + mount_height
   yaw = geometry.wrap_angle(yaw)
   return np.stack([xy[:, 0], xy[:, 1], z, roll, pitch, yaw], axis=1)
