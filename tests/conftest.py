@@ -69,27 +69,33 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 
 
 # The slowest files first (longest first), so that the two xdist workers finish together:
-# `--dist loadfile` hands out whole files in collection order, and a long file collected last
-# would run alone at the end.
-# Ordered by the suite's --durations of 2026-12-16 (machine shared; the longest single items:
-# test_training's 8-device subprocess 288 s, test_model's learning test 136 s, test_distributed
-# 105 s, test_train's quickstart run 104 s); the registration files last, 1 to 1.5 min each.
+# `--dist loadfile` hands out whole files in the order of this list, and a long file handed out
+# last would run alone at the end. Ordered by the files' wall time in a fresh clone's `.ci/run`
+# of 2026-12-18 (19:53 UTC, 2-core EPYC): test_model 189 s (its learning test 100 s),
+# test_train 173 s, then 77 s down to 47 s; the rest are under 40 s each.
 SLOW_FIRST = (
-  "test_train.py",
   "test_model.py",
-  "test_training.py",
+  "test_train.py",
   "test_distributed.py",
-  "test_train_tasks.py",
-  "test_eval.py",
   "test_pointloc.py",
+  "test_training.py",
   "test_reliability.py",
   "test_model_options.py",
-  "test_registration_peers.py",
   "test_refine_eval.py",
-  "test_readme.py",
   "test_registration.py",
+  "test_eval.py",
+  "test_train_tasks.py",
+  "test_registration_peers.py",
+  "test_slicing.py",
   "test_notebook.py",
 )
+
+
+def pytest_configure(config):
+  # pytest-xdist (3.6 on) hands out loadfile's files by their number of tests, most first,
+  # unless told not to: that order, not SLOW_FIRST's, ran until 2026-12-18.
+  if hasattr(config.option, "loadscopereorder"):
+    config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(items):
