@@ -20,6 +20,30 @@ def test_voxel_downsample_matches_a_dictionary_of_voxels(seed, n, voxel):
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
+def _by_rows(points, voxel):
+  """voxel_downsample as it was written before 2026-12-18: np.unique over the cells as rows
+  (axis=0), the sums by np.add.at."""
+  cells = np.floor(points[:, :3] / voxel).astype(np.int64)
+  _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+  sums = np.zeros((len(counts), points.shape[1]), np.float64)
+  np.add.at(sums, inverse.reshape(-1), points)
+  return (sums / counts[:, None]).astype(np.float32)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize(
+  "scale, voxel",
+  [
+    (5.0, 0.1),  # every cell holds a few points
+    ((80.0, 80.0, 5.0, 1.0), 0.2),  # a scan's extent
+    (1e12, 1e-6),  # cells too far apart to pack into one key: sorted as rows
+  ],
+)
+def test_voxel_downsample_is_the_row_sort_bit_for_bit(dtype, scale, voxel):
+  points = (np.random.default_rng(0).normal(size=(20_000, 4)) * scale).astype(dtype)
+  np.testing.assert_array_equal(voxel_downsample(points, voxel), _by_rows(points, voxel))
+
+
 def test_bad_input():
   with pytest.raises(ValueError, match="voxel_size"):
     voxel_downsample(np.zeros((3, 3)), 0.0)

@@ -28,11 +28,34 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
   if len(points) == 0:
     return np.zeros((0, points.shape[1]), np.float32)
   cells = np.floor(points[:, :3] / voxel_size).astype(np.int64)
-  _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-  inverse = inverse.reshape(-1)
-  sums = np.zeros((len(counts), points.shape[1]), np.float64)
-  np.add.at(sums, inverse, points)
+  inverse, counts = _occupied(cells)
+  # bincount adds each column's rows in order, in float64, as np.add.at does, in a fifth of
+  # the time.
+  sums = np.stack(
+    [
+      np.bincount(inverse, weights=np.asarray(points[:, j], np.float64), minlength=len(counts))
+      for j in range(points.shape[1])
+    ],
+    axis=1,
+  )
   return (sums / counts[:, None]).astype(np.float32)
+
+
+def _occupied(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """The occupied cells of (N, 3) int64 ``cells``, sorted by row (x, then y, then z): (N,)
+  each row's cell index and (M,) the rows per cell. The rows are packed into one int64 key
+  that sorts as they do, since np.unique sorts 1-D keys several times faster than rows
+  (axis=0 views each row as a structured record); rows too wide to pack are sorted as rows."""
+  low, high = cells.min(axis=0), cells.max(axis=0)
+  # The span in float64: int64 would wrap for cells near its limits (a NaN's floor).
+  if np.prod(high.astype(np.float64) - low + 1) >= 2.0**62:
+    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+  else:
+    span = high - low + 1
+    c = cells - low
+    keys = (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+  return inverse.reshape(-1), counts
 
 
 class MapBuilder:
