@@ -32,22 +32,14 @@ sys.path.append(str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 
 import data_paths  # noqa: E402
 from _measure import cpu_name  # noqa: E402
+from maps_numpy import voxel_downsample_by_rows  # noqa: E402
 from registration import import_open3d  # noqa: E402
-
-
-def by_rows(points: np.ndarray, voxel: float) -> np.ndarray:
-  """The first NumPy a user would write: the cells' unique rows, sums by np.add.at."""
-  cells = np.floor(points[:, :3] / voxel).astype(np.int64)
-  _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-  sums = np.zeros((len(counts), points.shape[1]), np.float64)
-  np.add.at(sums, inverse.reshape(-1), points)
-  return (sums / counts[:, None]).astype(np.float32)
 
 
 def peers(voxel: float) -> tuple[dict[str, Callable[[np.ndarray], int]], list[str]]:
   """Each method: points (N, 3) float64 -> the number of voxels it kept; and notes."""
   methods = {
-    "NumPy, unique rows + add.at": lambda p: len(by_rows(p, voxel)),
+    "NumPy, unique rows + add.at": lambda p: len(voxel_downsample_by_rows(p, voxel)),
     "slicetr_jax maps.voxel_downsample": lambda p: len(maps.voxel_downsample(p, voxel)),
   }
   notes = []

@@ -7,6 +7,8 @@ from hypothesis import given, settings, strategies as st
 from slicetr_jax import geometry
 from slicetr_jax.data.maps import build_map, voxel_downsample
 
+from maps_numpy import voxel_downsample_by_rows
+
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 300), voxel=st.sampled_from([0.1, 0.5, 2.0]))
@@ -20,16 +22,6 @@ def test_voxel_downsample_matches_a_dictionary_of_voxels(seed, n, voxel):
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-def _by_rows(points, voxel):
-  """voxel_downsample as it was written before 2026-12-18: np.unique over the cells as rows
-  (axis=0), the sums by np.add.at."""
-  cells = np.floor(points[:, :3] / voxel).astype(np.int64)
-  _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-  sums = np.zeros((len(counts), points.shape[1]), np.float64)
-  np.add.at(sums, inverse.reshape(-1), points)
-  return (sums / counts[:, None]).astype(np.float32)
-
-
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize(
   "scale, voxel",
@@ -41,7 +33,9 @@ def _by_rows(points, voxel):
 )
 def test_voxel_downsample_is_the_row_sort_bit_for_bit(dtype, scale, voxel):
   points = (np.random.default_rng(0).normal(size=(20_000, 4)) * scale).astype(dtype)
-  np.testing.assert_array_equal(voxel_downsample(points, voxel), _by_rows(points, voxel))
+  np.testing.assert_array_equal(
+    voxel_downsample(points, voxel), voxel_downsample_by_rows(points, voxel)
+  )
 
 
 def test_bad_input():
