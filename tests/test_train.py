@@ -96,11 +96,19 @@ def test_bad_configs_fail_before_anything_is_built(argv, message):
     ({"mesh.rules": (("batch", "rows"),)}, r"mesh.rules\[0\]: expected a pair"),
     ({"optimizer.learning_rate": -1.0}, "learning_rate: expected > 0"),
     ({"train_split": "train+val"}, "no split 'val'"),
+    ({"manual_dir": " "}, "manual_dir=' ' is empty"),
   ],
 )
 def test_config_mistakes_are_one_clear_error(tfds_dir, tmp_path, overrides, message):
   with pytest.raises(loop.ConfigError, match=message):
     loop.build(config("pretext:tiny", tfds_dir, **overrides), tmp_path)
+
+
+def test_an_empty_data_dir_is_refused_not_taken_for_the_current_directory(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)  # where TFDS would have written the dataset
+  with pytest.raises(loop.ConfigError, match="data_dir='' is empty"):
+    loop.build(config("pretext:tiny", ""), tmp_path / "run")
+  assert list(tmp_path.iterdir()) == []
 
 
 def test_a_workdir_that_is_a_file_is_refused(tfds_dir, tmp_path):

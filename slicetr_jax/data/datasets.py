@@ -59,6 +59,17 @@ def prepare(
     ValueError: for a name that is not ``builder/config`` of a known dataset.
     FileNotFoundError: a real dataset that is not prepared, with no or an incomplete manual_dir.
   """
+  # An empty flag (--config.data_dir=, a shell variable that was unset) would mean the current
+  # directory to TFDS: a dataset written wherever the command ran.
+  if data_dir is not None and not str(data_dir).strip():
+    raise ValueError(
+      f"data_dir={str(data_dir)!r} is empty: give a folder, or leave it unset for TFDS's default"
+    )
+  if manual_dir is not None and not str(manual_dir).strip():
+    raise ValueError(
+      f"manual_dir={str(manual_dir)!r} is empty: give the folder of the download, or leave it "
+      "unset for a built-in or an already prepared dataset"
+    )
   builder_name, _, config = name.partition("/")
   known = {**BUILT_IN, **REAL}
   if builder_name not in known:
