@@ -18,7 +18,7 @@ from scenes import pad, street_frame
 TINY = model.get_preset("tiny")
 # The tests of the API and the wiring run one (transformer, MLP) pair: every block of the
 # network, in programs that compile in about half the time. The preset's own 3 pairs are the
-# learning test's, and the quickstart's (tests/test_train.py).
+# quickstart's (tests/test_train.py).
 SHALLOW = TINY.replace(num_pairs=1)
 TASKS = {
   "pretext": SHALLOW,
@@ -316,10 +316,15 @@ def test_kernels_carry_logical_axis_names():
 NUM_FRAMES = 8
 
 
-def test_tiny_preset_learns_the_pretext_task_on_8_frames():
-  """Adam 1e-3 (the recipe), batch 8, fresh labels every step: >= 90% accuracy on all
-  8 × 24 (frame, permutation) pairs, in eval mode, within 1000 steps (it takes ~700)."""
-  config = TINY
+def test_the_network_learns_the_pretext_task_on_8_frames():
+  """Adam 1e-3 (the recipe), batch 8, fresh labels every step: from chance to >= 90% accuracy
+  on all 8 × 24 (frame, permutation) pairs, in eval mode, within 1000 steps (it takes ~300).
+
+  The tiny widths on one (transformer, MLP) pair: every block of the network, at half the
+  preset's cost a step (38 s against 82 s alone, 2026-12-23). The preset's 3 pairs took ~600
+  steps; their training is pinned step by step by the quickstart's logged losses
+  (tests/test_train.py)."""
+  config = SHALLOW
   slicing = SliceConfig(points_per_slice=config.points_per_slice)
   # Padded to one length (valid masks), so that one compiled slicer serves all 8 frames; op by
   # op, each frame's own length compiled every slicing op again (~12 s).
@@ -366,6 +371,7 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
     return losses.accuracy(out["logits"], labels)
 
   params, stats, opt_state = v["params"], v["batch_stats"], tx.init(v["params"])
+  before = float(accuracy(params, stats))
   key, history = jax.random.key(1), []
   for _ in range(10):
     key, sub = jax.random.split(key)
@@ -374,7 +380,7 @@ def test_tiny_preset_learns_the_pretext_task_on_8_frames():
     if history[-1] >= 0.9:
       break
   assert history[-1] >= 0.9, f"accuracy every 100 steps: {history}"
-  assert history[0] < 0.5  # it learned; it did not start there
+  assert before < 0.2, before  # it learned; it did not start there (chance is 1/24)
 
 
 def test_docs_model_md_is_current():
