@@ -29,6 +29,23 @@ from slicetr_jax.data.real import bad_input as bad_input_lib
 
 B = TypeVar("B", bound=tfds.core.GeneratorBasedBuilder)
 
+# The format of every builder's examples (the features below): each builder declares
+# ``VERSION = builders.VERSION``. 1.1.0 stores ``points`` as raw float32 bytes, where TFDS's
+# default float list took 13.5 ms to serialize a 16,384-point frame against 0.17 ms, and twice
+# as long to decode (docs/data.md). A folder of 1.0.0 is not read; TFDS builds 1.1.0 beside it.
+VERSION = tfds.core.Version("1.1.0")
+RELEASE_NOTES = {
+  "1.0.0": "First release.",
+  "1.1.0": "points stored as raw float32 bytes (the same values; 80x faster to write).",
+}
+
+
+def points_feature() -> tfds.features.Tensor:
+  """Each example's ``points``, (N, 4) float32, stored as raw bytes (with the shape)."""
+  return tfds.features.Tensor(
+    shape=(None, 4), dtype=np.float32, encoding=tfds.features.Encoding.BYTES
+  )
+
 
 def check_data_dir(data_dir: str | os.PathLike) -> pathlib.Path:
   """The data_dir as a Path, or a clear error if it cannot hold a dataset."""
@@ -92,7 +109,7 @@ def localization_features() -> tfds.features.FeaturesDict:
   sensor-to-world; ``sequence_id``, ``frame_id``; ``num_points`` and ``empty``."""
   return tfds.features.FeaturesDict(
     {
-      "points": tfds.features.Tensor(shape=(None, 4), dtype=np.float32),
+      "points": points_feature(),
       "pose": tfds.features.Tensor(shape=(6,), dtype=np.float32),
       "pose_matrix": tfds.features.Tensor(shape=(4, 4), dtype=np.float32),
       "sequence_id": np.int32,
@@ -109,7 +126,7 @@ def object_features(class_names: Sequence[str]) -> tfds.features.FeaturesDict:
   ``num_points``."""
   return tfds.features.FeaturesDict(
     {
-      "points": tfds.features.Tensor(shape=(None, 4), dtype=np.float32),
+      "points": points_feature(),
       "label": tfds.features.ClassLabel(names=list(class_names)),
       "object_id": np.int32,
       "num_points": np.int32,

@@ -334,8 +334,8 @@ class ApolloSouthBay(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
   """Apollo-SouthBay LiDAR scans with ground-truth poses (see the module docstring)."""
 
   name = NAME
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "ColumbiaPark"
   MANUAL_DOWNLOAD_INSTRUCTIONS = """\

@@ -175,8 +175,8 @@ class _IndexedSequence:
 class KittiOdometry(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
   """KITTI odometry Velodyne scans with ground-truth poses (see the module docstring)."""
 
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   MANUAL_DOWNLOAD_INSTRUCTIONS = """\
 Register at https://www.cvlibs.net/datasets/kitti/eval_odometry.php and download
 data_odometry_velodyne.zip, data_odometry_calib.zip and data_odometry_poses.zip. Unpack all

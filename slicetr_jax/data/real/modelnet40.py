@@ -197,8 +197,8 @@ class ModelNet40(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
   """ModelNet40 from PointNet's HDF5 release (see the module docstring)."""
 
   name = "modelnet40"  # not TFDS's default from the class name, "model_net40"
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "default"
   MANUAL_DOWNLOAD_INSTRUCTIONS = f"""

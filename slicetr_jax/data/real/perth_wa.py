@@ -550,8 +550,8 @@ class PerthWA(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
   """Perth-WA LiDAR scans with 6DoF poses (see the module docstring)."""
 
   name = NAME
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "default"
   MANUAL_DOWNLOAD_INSTRUCTIONS = """\

@@ -152,8 +152,8 @@ class ScanObjectNN(builders.ManualDataMixin, tfds.core.GeneratorBasedBuilder):
   """ScanObjectNN from its h5 release (see the module docstring)."""
 
   name = "scanobjectnn"  # not TFDS's default from the class name, "scan_object_nn"
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "pb_t50_rs"
   MANUAL_DOWNLOAD_INSTRUCTIONS = f"""

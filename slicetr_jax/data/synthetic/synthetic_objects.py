@@ -396,8 +396,8 @@ def generate(spec: ObjectSpec, split: str, progress: bool = False) -> Iterator[t
 class SyntheticObjects(tfds.core.GeneratorBasedBuilder):
   """Partial LiDAR scans of single objects of the built-in world (see the module docstring)."""
 
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "tiny"
 

@@ -130,8 +130,8 @@ CONFIGS = {
 class SyntheticTown(tfds.core.GeneratorBasedBuilder):
   """The built-in procedural LiDAR town (see the module docstring)."""
 
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  VERSION = builders.VERSION
+  RELEASE_NOTES = builders.RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS.values())
   DEFAULT_CONFIG_NAME = "tiny"
 
