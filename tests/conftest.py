@@ -70,22 +70,23 @@ def tfds_dir(shared_dir) -> pathlib.Path:
 
 # The slowest files first (longest first), so that the two xdist workers finish together:
 # `--dist loadfile` hands out whole files in the order of this list, and a long file handed out
-# last would run alone at the end. Ordered by the files' wall time in a fresh clone's `.ci/run`
-# of 2026-12-18 (19:53 UTC, 2-core EPYC): test_model 189 s (its learning test 100 s),
-# test_train 173 s, then 77 s down to 47 s; the rest are under 40 s each.
+# last would run alone at the end. Ordered by the files' time in a fresh clone's `.ci/run` of
+# 2026-12-23 (14:50 UTC, 2-core EPYC; the sums of `--durations=80`), the learning test's new
+# 40 s in place of its 110 s: test_train 262 s (the two datasets' 35-s build included),
+# test_model about 130 s, then 93 s down to 23 s.
 SLOW_FIRST = (
-  "test_model.py",
   "test_train.py",
+  "test_model.py",
+  "test_training.py",
   "test_distributed.py",
   "test_pointloc.py",
-  "test_training.py",
-  "test_reliability.py",
-  "test_model_options.py",
-  "test_refine_eval.py",
+  "test_train_tasks.py",
   "test_registration.py",
   "test_eval.py",
-  "test_train_tasks.py",
+  "test_model_options.py",
+  "test_refine_eval.py",
   "test_registration_peers.py",
+  "test_reliability.py",
   "test_slicing.py",
   "test_notebook.py",
 )
