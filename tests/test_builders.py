@@ -27,7 +27,7 @@ def test_points_survive_the_byte_encoding_bit_for_bit(rows):
   features = builders.localization_features()
   rng = np.random.default_rng(rows)
   points = rng.normal(size=(rows, 4)).astype(np.float32)
-  points[:1, :1] = -0.0  # the sign of zero, and below a NaN payload, are kept
+  points[:1, :1] = -0.0  # a negative zero and a NaN come back as they went in
   points[1:2, 2:] = np.float32("nan")
   example = {
     "points": points,

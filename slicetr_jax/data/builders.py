@@ -1,5 +1,6 @@
-"""What the TFDS builders share: the data_dir check, construction by config name, the feature
-sets, and the ``python -m slicetr_jax.data.{synthetic,real}.<name>`` command lines.
+"""What the TFDS builders share: the format version, the data_dir check, construction by config
+name, the feature sets, and the ``python -m slicetr_jax.data.{synthetic,real}.<name>`` command
+lines.
 
 Both kinds of builder use it (the built-in ones in :mod:`slicetr_jax.data.synthetic`, the
 real-data ones in :mod:`slicetr_jax.data.real`), so it sits beside them rather than in either.
