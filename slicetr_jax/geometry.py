@@ -9,9 +9,12 @@ Conventions (design contract):
   * Point clouds are (..., N, C) with C >= 3; columns 0..2 are x, y, z and any
     further columns (intensity, ...) are carried through untouched.
 
-Every function is batched over leading dimensions, works under `jax.jit` and
-`jax.vmap`, and checks trailing dimensions at trace time (chex shape checks; a
-wrong shape raises `ValueError` naming the expected one). Integer or
+Every function is batched over leading dimensions, works under `jax.vmap`, and
+checks trailing dimensions at trace time (chex shape checks; a wrong shape
+raises `ValueError` naming the expected one). Every function but `wrap_angle`
+is jitted: called outside `jit` (a notebook, a dataset builder) it compiles one
+program per input shape instead of one per primitive (docs/performance.md),
+and inside `jit` it is traced into the caller's program as before. Integer or
 low-precision inputs are cast to float32; float32 stays float32 and float64
 stays float64 (the latter only exists when x64 is enabled; otherwise JAX
 already turns it into float32). `wrap_angle` alone also runs on the host:
@@ -122,6 +125,7 @@ _ATAN_COEFFS = tuple(
 )
 
 
+@jax.jit
 def azimuth(x: ArrayLike, y: ArrayLike) -> Array:
   """atan2(y, x) wrapped to [0, 2π), as a polynomial that vectorizes.
 
@@ -156,6 +160,7 @@ def azimuth(x: ArrayLike, y: ArrayLike) -> Array:
   return jnp.where(a >= 2 * math.pi, 0, a).astype(x.dtype)
 
 
+@jax.jit
 def cartesian_to_spherical(xyz: ArrayLike) -> tuple[Array, Array, Array]:
   """Converts Cartesian points to (azimuth, elevation, radius).
 
@@ -186,6 +191,7 @@ def cartesian_to_spherical(xyz: ArrayLike) -> tuple[Array, Array, Array]:
   return azimuth_, elevation, radius
 
 
+@jax.jit
 def spherical_to_cartesian(azimuth: ArrayLike, elevation: ArrayLike, radius: ArrayLike) -> Array:
   """Converts (azimuth, elevation, radius) to Cartesian points.
 
@@ -210,6 +216,7 @@ def spherical_to_cartesian(azimuth: ArrayLike, elevation: ArrayLike, radius: Arr
   )
 
 
+@jax.jit
 def rotation_z(angle: ArrayLike) -> Array:
   """Rotation matrices about +z (counter-clockwise for a positive angle).
 
@@ -232,6 +239,7 @@ def rotation_z(angle: ArrayLike) -> Array:
   )
 
 
+@jax.jit
 def rotate_z(points: ArrayLike, angle: ArrayLike) -> Array:
   """Rotates the xyz columns of point clouds about +z.
 
@@ -251,6 +259,7 @@ def rotate_z(points: ArrayLike, angle: ArrayLike) -> Array:
   return _replace_xyz(points, xyz)
 
 
+@jax.jit
 def euler_to_matrix(rpy: ArrayLike) -> Array:
   """Rotation matrices R = Rz(yaw) @ Ry(pitch) @ Rx(roll).
 
@@ -276,6 +285,7 @@ def euler_to_matrix(rpy: ArrayLike) -> Array:
   )
 
 
+@jax.jit
 def matrix_to_euler(rot: ArrayLike) -> Array:
   """Inverse of `euler_to_matrix`.
 
@@ -334,6 +344,7 @@ def _assemble(rot: Array, trans: Array) -> Array:
   return jnp.concatenate([top, bottom], axis=-2)
 
 
+@jax.jit
 def pose_to_matrix(pose: ArrayLike) -> Array:
   """Pose vectors to homogeneous transforms.
 
@@ -348,6 +359,7 @@ def pose_to_matrix(pose: ArrayLike) -> Array:
   return _assemble(euler_to_matrix(pose[..., 3:]), pose[..., :3])
 
 
+@jax.jit
 def matrix_to_pose(transform: ArrayLike) -> Array:
   """Homogeneous transforms to pose vectors (inverse of `pose_to_matrix`).
 
@@ -364,6 +376,7 @@ def matrix_to_pose(transform: ArrayLike) -> Array:
   return jnp.concatenate([transform[..., :3, 3], rpy], axis=-1)
 
 
+@jax.jit
 def invert_transform(transform: ArrayLike) -> Array:
   """Inverts rigid transforms as [[R^T, -R^T t], [0, 0, 0, 1]].
 
@@ -383,6 +396,7 @@ def invert_transform(transform: ArrayLike) -> Array:
   return _assemble(rot_t, trans)
 
 
+@jax.jit
 def transform_points(transform: ArrayLike, points: ArrayLike) -> Array:
   """Applies rigid transforms to the xyz columns of point clouds.
 
@@ -404,6 +418,7 @@ def transform_points(transform: ArrayLike, points: ArrayLike) -> Array:
   return _replace_xyz(points, xyz)
 
 
+@jax.jit
 def chain_transforms(relative: ArrayLike, initial: ArrayLike | None = None) -> Array:
   """Composes relative transforms into global poses.
 
@@ -445,6 +460,7 @@ def chain_transforms(relative: ArrayLike, initial: ArrayLike | None = None) -> A
   return jax.lax.associative_scan(_matmul, relative, axis=relative.ndim - 3)
 
 
+@jax.jit
 def kitti_camera_to_velodyne(poses_cam: ArrayLike, tr: ArrayLike) -> Array:
   """KITTI odometry cam0 poses to Velodyne poses.
 

@@ -8,6 +8,7 @@ order (label 0 is the identity), and shuffling puts input quadrant
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -28,8 +29,9 @@ INVERSE_LABELS = np.array(
 )
 
 
-def _check_labels(label) -> jax.Array:
-  label = jnp.asarray(label)
+def _check_labels(label) -> jax.Array | np.ndarray:
+  if not isinstance(label, jax.Array):  # host values stay on the host: jnp.asarray compiles
+    label = np.asarray(label)
   check_type(
     label,
     int,
@@ -42,11 +44,18 @@ def _check_labels(label) -> jax.Array:
       raise ValueError(
         f"labels must be in [0, {NUM_PERMUTATIONS}), got values {value.min()}..{value.max()}"
       )
-  return label.astype(jnp.int32)
+  return label
 
 
-def _permute_quadrants(slices: jax.Array, label: jax.Array, table: np.ndarray) -> jax.Array:
-  label = _check_labels(label)
+def _permute_quadrants(slices: jax.Array, label: jax.Array, inverse: bool) -> jax.Array:
+  # The labels' range is checked here, outside jit, while they are still concrete.
+  return _take_quadrants(slices, _check_labels(label), inverse)
+
+
+@functools.partial(jax.jit, static_argnames="inverse")
+def _take_quadrants(slices: jax.Array, label: jax.Array, inverse: bool) -> jax.Array:
+  table = INVERSE_PERMUTATIONS if inverse else PERMUTATIONS
+  label = label.astype(jnp.int32)
   axis = label.ndim  # slices = label.shape + (S, ...)
   check_shape(
     slices,
@@ -76,12 +85,12 @@ def shuffle_quadrants(slices: jax.Array, label: jax.Array) -> jax.Array:
   Returns:
     The shuffled slices, same shape and dtype.
   """
-  return _permute_quadrants(slices, label, PERMUTATIONS)
+  return _permute_quadrants(slices, label, inverse=False)
 
 
 def unshuffle_quadrants(shuffled: jax.Array, label: jax.Array) -> jax.Array:
   """The inverse of :func:`shuffle_quadrants` for the same label. Shapes as there."""
-  return _permute_quadrants(shuffled, label, INVERSE_PERMUTATIONS)
+  return _permute_quadrants(shuffled, label, inverse=True)
 
 
 def sample_labels(key: jax.Array, batch: int) -> jax.Array:

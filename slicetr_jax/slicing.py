@@ -190,6 +190,7 @@ def _check_points(points: jax.Array, valid: jax.Array | None, batched: bool, nam
     )
 
 
+@functools.partial(jax.jit, static_argnames="config")
 def keep_mask(points: jax.Array, valid: jax.Array | None, config: SliceConfig) -> jax.Array:
   """Rows that slicing keeps: valid, finite in every column, min_radius <= |xyz| <= max_radius.
 
@@ -210,6 +211,7 @@ def keep_mask(points: jax.Array, valid: jax.Array | None, config: SliceConfig) -
   return keep
 
 
+@functools.partial(jax.jit, static_argnames="config")
 def slice_frame(
   points: jax.Array,
   valid: jax.Array | None = None,
@@ -297,6 +299,7 @@ def slice_frame(
   return slices, counts.astype(jnp.int32)
 
 
+@functools.partial(jax.jit, static_argnames="config")
 def slice_frames(
   points: jax.Array,
   valid: jax.Array | None = None,
@@ -331,6 +334,7 @@ def slice_frames(
 INPUT_CHANNELS = ("xyz", "spherical")
 
 
+@functools.partial(jax.jit, static_argnames=("channels", "scale"))
 def input_channels(slices: jax.Array, channels: str = "xyz", scale: float = 1.0) -> jax.Array:
   """The network's input from sliced points.
 
@@ -370,6 +374,7 @@ def input_channels(slices: jax.Array, channels: str = "xyz", scale: float = 1.0)
 OBJECT_MAX_RADIUS = 1.5
 
 
+@jax.jit
 def normalize_objects(points: jax.Array, valid: jax.Array | None = None) -> jax.Array:
   """Centres every object on its centroid and scales it into the unit ball.
 

@@ -16,6 +16,8 @@ import pytest
 
 from slicetr_jax import geometry
 
+import compiles  # tests/: the programs a block compiles
+
 # jit compiles make the first example slow; a fixed shape per test keeps
 # recompiles (and the run time) down.
 PROPERTY = settings(max_examples=50, deadline=None)
@@ -34,10 +36,11 @@ def _jit_to_numpy(fn):
   return _to_numpy(jax.jit(fn))
 
 
-# The property tests call jitted versions: one compile per shape is several
-# times cheaper than eager mode's one compile per primitive. The hand cases (the
-# chex.TestCase classes) run with and without jit through chex.variants, and
-# `test_eager_matches_jit` compares the two paths on random inputs.
+# The functions are jitted themselves (one compile per shape; eager mode would compile one
+# program per primitive). The hand cases (the chex.TestCase classes) run them called
+# directly and inside an outer jit through chex.variants, and
+# `test_a_call_outside_jit_compiles_one_program_and_equals_the_call_inside_one` compares the
+# two on random inputs.
 
 
 J = {
@@ -547,20 +550,45 @@ def test_shape_errors_raise_at_trace_time():
 # ------------------------------------------------------------------ jit, vmap
 
 
-def test_eager_matches_jit():
-  rng = np.random.default_rng(5)
-  pose = rng.normal(size=(4, 6)).astype(np.float32)
-  points = rng.normal(size=(4, 20, 4)).astype(np.float32)
-  # Eager mode compiles every primitive separately, so only a few functions.
-  cases = [
-    (geometry.pose_to_matrix, (pose,)),
-    (geometry.cartesian_to_spherical, (points,)),
-  ]
-  for fn, args in cases:
+# Every public function but wrap_angle, with arguments of a shape no other test uses.
+_RNG = np.random.default_rng(5)
+_POSE = _RNG.normal(size=(3, 6)).astype(np.float32)
+_CLOUD = _RNG.normal(size=(3, 17, 4)).astype(np.float32)
+_MATRIX = np.asarray(geometry.pose_to_matrix(_POSE))
+JITTED_CALLS = {
+  "azimuth": (_CLOUD[..., 0], _CLOUD[..., 1]),
+  "cartesian_to_spherical": (_CLOUD,),
+  "spherical_to_cartesian": (_POSE[:, 3], _POSE[:, 4], _POSE[:, 5]),
+  "rotation_z": (_POSE[:, 5],),
+  "rotate_z": (_CLOUD, _POSE[:, 5]),
+  "euler_to_matrix": (_POSE[:, 3:],),
+  "matrix_to_euler": (_MATRIX[:, :3, :3],),
+  "pose_to_matrix": (_POSE[:2],),
+  "matrix_to_pose": (_MATRIX,),
+  "invert_transform": (_MATRIX,),
+  "transform_points": (_MATRIX, _CLOUD),
+  "chain_transforms": (_MATRIX, _MATRIX[0]),
+  "kitti_camera_to_velodyne": (_MATRIX, _MATRIX[0]),
+}
+
+
+def test_a_call_outside_jit_compiles_one_program_and_equals_the_call_inside_one():
+  """Outside jit each function compiles one program per shape (not one per primitive), and
+  gives the bits the same call gives traced into a larger program."""
+  with compiles.recorded() as names:
+    direct = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
+    again = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
+  assert names == [f"jit({name})" for name in JITTED_CALLS]  # the second round: none
+  for name, args in JITTED_CALLS.items():
+    inside = jax.jit(lambda *a, f=getattr(geometry, name): jax.tree.map(jnp.negative, f(*a)))
     jax.tree.map(
-      lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
-      fn(*args),
-      J[fn.__name__](*args),
+      lambda a, b, c: (
+        np.testing.assert_array_equal(a, -np.asarray(c), err_msg=name),
+        np.testing.assert_array_equal(b, a, err_msg=name),
+      ),
+      direct[name],
+      again[name],
+      inside(*args),
     )
 
 

@@ -36,6 +36,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if __name__ == "__main__":  # the workers import what the tests do
   sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
+import compiles  # noqa: E402  (tests/: the programs a block compiles)
 from slicetr_jax.training import checkpoint, monitor  # noqa: E402
 from slicetr_jax.training.state import TrainState  # noqa: E402
 
@@ -325,17 +326,10 @@ def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_not
     params={"w": np.full((13, 7), 2.0, np.float32)}, opt_state={"mu": np.ones((11,), np.float32)}
   )
   on_device = jax.device_put(state)
-  compiles = []
-  listener = lambda event, duration, **kw: (
-    event.endswith("backend_compile_duration") and compiles.append(kw.get("fun_name"))
-  )
-  jax.monitoring.register_event_duration_secs_listener(listener)
-  try:
+  with compiles.recorded() as names:
     mngr = checkpoint.manager(tmp_path)
     fresh = checkpoint.save(mngr, on_device, Position())
-  finally:
-    jax.monitoring.unregister_event_duration_listener(listener)
-  assert compiles == []
+  assert names == []
   for a, b in zip(jax.tree_util.tree_leaves(on_device), jax.tree_util.tree_leaves(fresh)):
     assert a.unsafe_buffer_pointer() != b.unsafe_buffer_pointer()
   # Overwrite the returned buffers in place at once, as train.py's next step does.

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from slicetr_jax import slicing, sort_kernel
+from slicetr_jax import pretext, slicing, sort_kernel
 from slicetr_jax.data.real import kitti
 from slicetr_jax.slicing import SliceConfig, input_channels, slice_frame, slice_frames
 
+import compiles  # tests/: the programs a block compiles
 from conftest import KITTI_SCANS
 from scenes import NMAX, pad, random_frame
 from slicing_numpy import slice_frame_numpy  # tests/ helper: the per-slice NumPy oracle
@@ -180,6 +181,30 @@ def test_shapes_dtypes_and_static_under_jit_and_vmap():
   t_slices, _ = slice_batch_jit(*batch, config=CFG, key=key)
   k0 = jax.random.split(key, 2)[0]
   np.testing.assert_array_equal(t_slices[0], slice_jit(points, valid, config=CFG, key=k0)[0])
+
+
+def test_calls_outside_jit_compile_one_program_each_and_equal_the_calls_inside_one():
+  """The slicer's functions and the pretext shuffle, called outside jit (a notebook, eval.py's
+  point counts), compile one program per shape, and give the bits of the same call traced
+  into a larger program."""
+  points, valid = pad(random_frame(4, 333), nmax=700)  # a shape no other test uses
+  args = (points, valid, jax.random.key(1))
+  calls = {
+    "keep_mask": lambda p, v, k: slicing.keep_mask(p, v, CFG),
+    "slice_frame": lambda p, v, k: slice_frame(p, v, CFG),
+    "slice_frames": lambda p, v, k: slice_frames(p[None], v[None], CFG, k),
+    "input_channels": lambda p, v, k: input_channels(p[:72, :3].reshape(2, 36, 1, 3)),
+    "normalize_objects": lambda p, v, k: slicing.normalize_objects(p[None], v[None]),
+    "_take_quadrants": lambda p, v, k: pretext.shuffle_quadrants(p[:72], 5),
+  }
+  host = (points, valid)  # NumPy, so that the calls' own indexing compiles nothing
+  with compiles.recorded() as names:
+    direct = {name: call(*host, args[2]) for name, call in calls.items()}
+    again = {name: call(*host, args[2]) for name, call in calls.items()}
+  assert names == [f"jit({name})" for name in calls]  # the second round: none
+  # The inputs as arguments, not constants: XLA would fold constants in its own order.
+  inside = jax.jit(lambda *a: {name: call(*a) for name, call in calls.items()})(*args)
+  chex.assert_trees_all_equal(direct, again, inside)
 
 
 def test_bad_rows_are_dropped_and_not_counted():
