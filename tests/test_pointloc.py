@@ -124,9 +124,9 @@ def test_summary_parameters_add_up(name):
 
 
 def test_analytic_flops_are_the_matrix_products_of_xla_cost_analysis():
-  fn = jax.jit(lambda v, x: model.apply(v, x, model_config=TINY))
-  cost = fn.lower(model.abstract_variables(TINY), model.sample_input(TINY)).compile()
-  cost = cost.cost_analysis()
+  # One frame without the batch axis: the program the API test above compiled, so a cache hit.
+  frame = jax.ShapeDtypeStruct(model.sample_input(TINY).shape[1:], jnp.float32)
+  cost = run.lower(model.abstract_variables(TINY), frame, TINY).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, list) else cost
   # XLA also counts normalization, activations, distances and index arithmetic.
   assert 0.6 < summary.total_flops(TINY) / cost["flops"] <= 1.0

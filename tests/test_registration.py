@@ -49,6 +49,11 @@ def town(tfds_dir):
   }
 
 
+def _matrices(poses):
+  """(B, 6) pose vectors as the (B, 4, 4) float32 transforms the solver also takes."""
+  return np.asarray(geometry.pose_to_matrix(poses), np.float32)
+
+
 def _perturbed(pose, dx, dy, dyaw):
   p = np.array(pose, np.float64)
   p[:, 0] += dx
@@ -63,7 +68,10 @@ def town_solved(town):
   offsets = np.array([[2.5, 0.0, 0.21], [-1.5, 2.0, -0.21], [0.0, -2.5, 0.15], [1.8, 1.8, -0.1]])
   priors = np.stack([_perturbed(town["pose"][i : i + 1], *o)[0] for i, o in enumerate(offsets)])
   points, valid = _pad(town["points"])
-  batch = jax.device_get(reg.prepare_and_register(town["map"], points, valid, priors, CONFIG))
+  # Batches of four start from (4, 4, 4) transforms, as refine_frames passes them: one program.
+  batch = jax.device_get(
+    reg.prepare_and_register(town["map"], points, valid, _matrices(priors), CONFIG)
+  )
   single = [
     jax.device_get(
       reg.prepare_and_register(
@@ -142,7 +150,7 @@ def test_bad_input_is_flagged_and_leaves_the_rest_of_the_batch_alone(town, town_
   for half in (slice(0, 4), slice(4, 8)):
     points, valid = _pad(frames[half])
     part = jax.device_get(
-      reg.prepare_and_register(town["map"], points, valid, priors[half], CONFIG)
+      reg.prepare_and_register(town["map"], points, valid, _matrices(priors[half]), CONFIG)
     )
     out = {k: np.concatenate([out[k], v]) if k in out else v for k, v in part.items()}
   for key, value in out.items():
@@ -151,7 +159,7 @@ def test_bad_input_is_flagged_and_leaves_the_rest_of_the_batch_alone(town, town_
     assert not out["converged"][i] and out["fitness"][i] == 0.0, i
   alone = jax.device_get(
     reg.prepare_and_register(
-      town["map"], *_pad([good] * 4), np.repeat(start[None], 4, axis=0), CONFIG
+      town["map"], *_pad([good] * 4), _matrices(np.repeat(start[None], 4, axis=0)), CONFIG
     )
   )
   for i in (0, 4, 7):  # the good frames: as if the bad ones were not there
