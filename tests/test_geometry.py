@@ -550,7 +550,7 @@ def test_shape_errors_raise_at_trace_time():
 # ------------------------------------------------------------------ jit, vmap
 
 
-# Every public function but wrap_angle, with arguments of a shape no other test uses.
+# Every public function but wrap_angle, on small random arguments.
 _RNG = np.random.default_rng(5)
 _POSE = _RNG.normal(size=(3, 6)).astype(np.float32)
 _CLOUD = _RNG.normal(size=(3, 17, 4)).astype(np.float32)
@@ -575,10 +575,14 @@ JITTED_CALLS = {
 def test_a_call_outside_jit_compiles_one_program_and_equals_the_call_inside_one():
   """Outside jit each function compiles one program per shape (not one per primitive), and
   gives the bits the same call gives traced into a larger program."""
-  with compiles.recorded() as names:
+  with compiles.recorded() as first:
     direct = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
+  with compiles.recorded() as second:
     again = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
-  assert names == [f"jit({name})" for name in JITTED_CALLS]  # the second round: none
+  # One program per function at most (none where an earlier test compiled the shape), and
+  # none the second time; op by op, the primitives would compile (`jit(sin)`, ...).
+  assert set(first) <= {f"jit({name})" for name in JITTED_CALLS}, first
+  assert len(first) == len(set(first)) and second == [], (first, second)
   for name, args in JITTED_CALLS.items():
     inside = jax.jit(lambda *a, f=getattr(geometry, name): jax.tree.map(jnp.negative, f(*a)))
     jax.tree.map(
