@@ -32,10 +32,6 @@ def _to_numpy(fn):
   return lambda *args: jax.tree.map(np.asarray, fn(*args))
 
 
-def _jit_to_numpy(fn):
-  return _to_numpy(jax.jit(fn))
-
-
 # The functions are jitted themselves (one compile per shape; eager mode would compile one
 # program per primitive). The hand cases (the chex.TestCase classes) run them called
 # directly and inside an outer jit through chex.variants, and
@@ -44,7 +40,7 @@ def _jit_to_numpy(fn):
 
 
 J = {
-  name: _jit_to_numpy(getattr(geometry, name))
+  name: _to_numpy(getattr(geometry, name))
   for name in (
     "cartesian_to_spherical",
     "spherical_to_cartesian",
@@ -574,26 +570,15 @@ JITTED_CALLS = {
 
 def test_a_call_outside_jit_compiles_one_program_and_equals_the_call_inside_one():
   """Outside jit each function compiles one program per shape (not one per primitive), and
-  gives the bits the same call gives traced into a larger program."""
-  with compiles.recorded() as first:
-    direct = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
-  with compiles.recorded() as second:
-    again = {name: getattr(geometry, name)(*args) for name, args in JITTED_CALLS.items()}
-  # One program per function at most (none where an earlier test compiled the shape), and
-  # none the second time; op by op, the primitives would compile (`jit(sin)`, ...).
-  assert set(first) <= {f"jit({name})" for name in JITTED_CALLS}, first
-  assert len(first) == len(set(first)) and second == [], (first, second)
-  for name, args in JITTED_CALLS.items():
-    inside = jax.jit(lambda *a, f=getattr(geometry, name): jax.tree.map(jnp.negative, f(*a)))
-    jax.tree.map(
-      lambda a, b, c: (
-        np.testing.assert_array_equal(a, -np.asarray(c), err_msg=name),
-        np.testing.assert_array_equal(b, a, err_msg=name),
-      ),
-      direct[name],
-      again[name],
-      inside(*args),
-    )
+  gives the bits the same call gives traced into a larger program (every call in one)."""
+  direct, again = compiles.run_twice(
+    {name: lambda f=getattr(geometry, name), a=args: f(*a) for name, args in JITTED_CALLS.items()}
+  )
+  # The inputs as arguments, not constants: XLA would fold constants in its own order.
+  inside = jax.jit(
+    lambda calls: {name: getattr(geometry, name)(*args) for name, args in calls.items()}
+  )(JITTED_CALLS)
+  chex.assert_trees_all_equal(direct, again, inside)
 
 
 def test_vmap_matches_batched():

@@ -187,8 +187,8 @@ def test_calls_outside_jit_compile_one_program_each_and_equal_the_calls_inside_o
   """The slicer's functions and the pretext shuffle, called outside jit (a notebook, eval.py's
   point counts), compile one program per shape, and give the bits of the same call traced
   into a larger program."""
-  points, valid = pad(random_frame(4, 333), nmax=700)
-  args = (points, valid, jax.random.key(1))
+  points, valid = pad(random_frame(4, 333), nmax=700)  # NumPy: the calls' indexing compiles nothing
+  key = jax.random.key(1)
   calls = {
     "keep_mask": lambda p, v, k: slicing.keep_mask(p, v, CFG),
     "slice_frame": lambda p, v, k: slice_frame(p, v, CFG),
@@ -197,17 +197,11 @@ def test_calls_outside_jit_compile_one_program_each_and_equal_the_calls_inside_o
     "normalize_objects": lambda p, v, k: slicing.normalize_objects(p[None], v[None]),
     "_take_quadrants": lambda p, v, k: pretext.shuffle_quadrants(p[:72], 5),
   }
-  host = (points, valid)  # NumPy, so that the calls' own indexing compiles nothing
-  with compiles.recorded() as first:
-    direct = {name: call(*host, args[2]) for name, call in calls.items()}
-  with compiles.recorded() as second:
-    again = {name: call(*host, args[2]) for name, call in calls.items()}
-  # One program per function at most (none where an earlier test compiled the shape), and
-  # none the second time; op by op, every primitive would compile on its own.
-  assert set(first) <= {f"jit({name})" for name in calls}, first
-  assert len(first) == len(set(first)) and second == [], (first, second)
+  direct, again = compiles.run_twice(
+    {name: lambda call=call: call(points, valid, key) for name, call in calls.items()}
+  )
   # The inputs as arguments, not constants: XLA would fold constants in its own order.
-  inside = jax.jit(lambda *a: {name: call(*a) for name, call in calls.items()})(*args)
+  inside = jax.jit(lambda *a: {name: call(*a) for name, call in calls.items()})(points, valid, key)
   chex.assert_trees_all_equal(direct, again, inside)
 
 
