@@ -13,6 +13,7 @@ from slicetr_jax import losses, model, pretext
 from slicetr_jax.model import batched_init, layers, summary
 from slicetr_jax.slicing import SliceConfig, slice_frame
 
+from compiles import recorded
 from scenes import pad, street_frame
 
 TINY = model.get_preset("tiny")
@@ -46,7 +47,8 @@ def batch(seed=0, b=4, d=TINY.points_per_slice):
 
 class _Mixed(nn.Module):
   """Every kind of initial value the networks have: the positional embedding's normal, kernels
-  with lecun-normal and xavier-uniform draws (three of one shape), biases, BatchNorm."""
+  with lecun-normal and xavier-uniform draws (three of one shape), a flax initializer of no
+  shared draw, biases, BatchNorm, and two scalar constants."""
 
   @nn.compact
   def __call__(self, x, train=False):
@@ -55,9 +57,17 @@ class _Mixed(nn.Module):
       x = layers.dense(x.shape[-1], ("embed", "channels"), dtype=jnp.float32)(x)
     x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=True, name="bn")(x)
     x = layers.bn_relu(train, "channels", dtype=jnp.float32, fused=False, name="flax_bn")(x)
-    return layers.dense(
-      5, ("channels", "classes"), dtype=jnp.float32, kernel_init=nn.initializers.xavier_uniform()
+    x = layers.dense(
+      7, ("channels", "hidden"), dtype=jnp.float32, kernel_init=nn.initializers.he_normal()
     )(x)
+    s_t, s_r = model.PoseLossWeights(init_s_t=0.5, init_s_r=-3.0)()
+    return (
+      layers.dense(
+        5, ("hidden", "classes"), dtype=jnp.float32, kernel_init=batched_init.xavier_uniform()
+      )(x)
+      * s_t
+      + s_r
+    )
 
 
 def test_batched_init_draws_flax_s_own_values_and_shards_them():
@@ -81,13 +91,50 @@ def test_batched_init_draws_flax_s_own_values_and_shards_them():
   assert not np.array_equal(
     other["params"]["Dense_0"]["kernel"].value, want["params"]["Dense_0"]["kernel"].value
   )
-  with pytest.raises(ValueError, match="2 shardings for 17 variables"):
+  with pytest.raises(ValueError, match="2 shardings for 21 variables"):
     batched_init.initialize(init_fn, key, sample, [one, one])
   # Under a trace the key is not concrete: flax's init runs as it is.
   traced = jax.jit(lambda k: batched_init.initialize(init_fn, k, sample))(key)
   np.testing.assert_array_equal(
     traced["params"]["Dense_2"]["kernel"].value, want["params"]["Dense_2"]["kernel"].value
   )
+
+
+@pytest.mark.parametrize(
+  "name, init",
+  [
+    ("lecun_normal", batched_init.lecun_normal),
+    ("xavier_uniform", batched_init.xavier_uniform),
+    ("normal", lambda: batched_init.normal(0.02)),
+  ],
+)
+def test_shared_draws_are_flax_s_values_for_any_shape(name, init):
+  """A value is the prefix of one shared draw of a power-of-two size: flax's own value, bit for
+  bit, for sizes below, at and past a power of two and for kernels with a receptive field."""
+  flax_init = getattr(nn.initializers, name)(*(0.02,) * (name == "normal"))
+  ours, key = init(), jax.random.key(11)
+  for shape in [(1, 1), (3, 5), (32, 32), (33, 31), (1025, 3), (2, 3, 4, 6)]:
+    want = jax.jit(lambda k: flax_init(k, shape, jnp.float32))(key)
+    got = ours.draw(key, shape, jnp.dtype(jnp.float32), None)
+    assert got.shape == shape and np.array_equal(got, want), shape
+    # Outside initialize (here traced, as in jax.jit(model.init)), flax's own initializer.
+    np.testing.assert_array_equal(jax.jit(lambda k: ours(k, shape))(key), want)
+
+
+def test_a_network_s_init_compiles_a_few_shared_programs_then_none():
+  """The network's kernels draw through one program per distribution and power-of-two size
+  (8 for the one-pair pretext network, against 16 per kernel shape before); constants are
+  filled on the host; the eval-mode BatchNorm arithmetic is traced, not run op by op. Another
+  seed compiles nothing again."""
+  batched_init._shared_draw.cache_clear()  # as in a fresh process
+  with recorded() as first:
+    model.init(SHALLOW, jax.random.key(5))
+  draws = [n for n in first if n == "jit(<lambda>)"]
+  assert 0 < len(draws) <= 10, first
+  assert not {"jit(rsqrt)", "jit(multiply)", "jit(subtract)"} & set(first), first
+  with recorded() as again:
+    model.init(SHALLOW, jax.random.key(6))
+  assert again == [], again
 
 
 # --- presets ---------------------------------------------------------------------------------

@@ -17,9 +17,8 @@ from slicetr_jax.training import checkpoint
 from train_runs import FAST, metrics, train
 
 TINY = pointloc.get_preset("tiny")
-# Compiled once each: op by op, every shape of the loops and gathers would compile on its own.
+# Compiled once: op by op, every shape of the loops and gathers would compile on its own.
 sample = jax.jit(pointloc.sample_points, static_argnums=2)
-init = jax.jit(model.init, static_argnums=0)
 
 
 # --- sampling and grouping -------------------------------------------------------------------
@@ -94,7 +93,9 @@ def run(variables, points, model_config, train=False):
 @pytest.fixture(scope="module")
 def tiny():
   points = jax.random.normal(jax.random.key(1), (4, TINY.num_points, 3)) * 10.0
-  return init(TINY, jax.random.key(0)), points
+  # model.init's shared draws, which the train.py run below reuses (a jitted init would compile
+  # one large program of its own).
+  return model.init(TINY, jax.random.key(0)), points
 
 
 def test_the_api_dispatches_on_the_config_and_outputs_have_static_shapes(tiny):

@@ -6,7 +6,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from slicetr_jax.model.batched_init import deferred
+from slicetr_jax.model import batched_init
 from slicetr_jax.model.layers import ConvStack, SliceAttention, SliceMLP, bn_relu, dense
 
 
@@ -48,7 +48,7 @@ class InputEmbedding(nn.Module):
 
 
 # One object for every init, so that batched_init's cached draw serves them all.
-_EMBEDDING_INIT = deferred(nn.initializers.normal(0.02))
+_EMBEDDING_INIT = batched_init.normal(0.02)
 
 
 class SlicePositionalEmbedding(nn.Module):

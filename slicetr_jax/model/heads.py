@@ -7,9 +7,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from slicetr_jax.model import batched_init
 from slicetr_jax.model.layers import ConvStack, bn_relu, dense, layer_norm
 
-_xavier = nn.initializers.xavier_uniform()
+_xavier = batched_init.xavier_uniform()
 
 
 class ClassificationHead(nn.Module):
@@ -126,6 +127,6 @@ class PoseLossWeights(nn.Module):
   @nn.compact
   def __call__(self) -> tuple[jax.Array, jax.Array]:
     """Returns the () float32 scalars (s_t, s_r)."""
-    s_t = self.param("s_t", nn.initializers.constant(self.init_s_t), (), jnp.float32)
-    s_r = self.param("s_r", nn.initializers.constant(self.init_s_r), (), jnp.float32)
+    s_t = self.param("s_t", batched_init.constant(self.init_s_t), (), jnp.float32)
+    s_r = self.param("s_r", batched_init.constant(self.init_s_r), (), jnp.float32)
     return s_t, s_r

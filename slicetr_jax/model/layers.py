@@ -24,6 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from slicetr_jax.model import batched_init
 from slicetr_jax.model.batched_init import deferred
 
 Initializer = Callable[..., jax.Array]
@@ -35,7 +36,7 @@ def dense(
   *,
   dtype,
   name: str | None = None,
-  kernel_init: Initializer = nn.initializers.lecun_normal(),
+  kernel_init: Initializer = batched_init.lecun_normal(),
   use_bias: bool = True,
 ) -> nn.Dense:
   """nn.Dense whose kernel (in, out) and bias (out,) are named ``axes`` for sharding rules."""
@@ -45,7 +46,7 @@ def dense(
     dtype=dtype,
     name=name,
     kernel_init=nn.with_logical_partitioning(deferred(kernel_init), axes),
-    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axes[1],)),
+    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axes[1],)),
   )
 
 
@@ -57,8 +58,8 @@ def batch_norm(train: bool, axis_name: str, *, dtype, name: str | None = None) -
     epsilon=1e-5,
     dtype=dtype,
     name=name,
-    scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
-    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)),
+    scale_init=nn.with_logical_partitioning(batched_init.constant(1.0), (axis_name,)),
+    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axis_name,)),
   )
 
 
@@ -67,8 +68,8 @@ def layer_norm(axis_name: str, *, dtype, name: str | None = None) -> nn.LayerNor
     epsilon=1e-5,
     dtype=dtype,
     name=name,
-    scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (axis_name,)),
-    bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axis_name,)),
+    scale_init=nn.with_logical_partitioning(batched_init.constant(1.0), (axis_name,)),
+    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axis_name,)),
   )
 
 
@@ -132,18 +133,21 @@ class BatchNormReLU(nn.Module):
     c = x.shape[-1]
     scale = self.param(
       "scale",
-      nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+      nn.with_logical_partitioning(batched_init.constant(1.0), (self.axis_name,)),
       (c,),
       jnp.float32,
     )
     bias = self.param(
       "bias",
-      nn.with_logical_partitioning(nn.initializers.zeros_init(), (self.axis_name,)),
+      nn.with_logical_partitioning(batched_init.constant(0.0), (self.axis_name,)),
       (c,),
       jnp.float32,
     )
-    ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
-    ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+    # Constants of batched_init: under model.init they are placeholders, so the eval-mode
+    # arithmetic below is traced, not run (and compiled) op by op on concrete arrays.
+    zeros, ones = batched_init.constant(0.0), batched_init.constant(1.0)
+    ra_mean = self.variable("batch_stats", "mean", lambda: zeros(None, (c,), jnp.float32))
+    ra_var = self.variable("batch_stats", "var", lambda: ones(None, (c,), jnp.float32))
     x = x.astype(self.dtype)
     if not self.train:
       a = scale * jax.lax.rsqrt(ra_var.value + self.epsilon)

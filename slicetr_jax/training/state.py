@@ -71,9 +71,10 @@ def create(
   shardings: TrainState,
   key: jax.Array,
 ) -> TrainState:
-  """A fresh state, created directly in ``shardings`` (from :func:`state_shardings`), with no
-  full copy on one device first: flax's init and ``tx.init`` value for value, each variable
-  drawn by a small cached program (``model/batched_init.py``) rather than one large one."""
+  """A fresh state in ``shardings`` (from :func:`state_shardings`), with no copy of the whole
+  state on one device first: flax's init and ``tx.init`` value for value, each variable drawn
+  by a small shared program (``model/batched_init.py``) rather than one large one, and placed
+  in its sharding as it is drawn."""
   init_key, state_key = jax.random.split(key)
   variable_shardings = {"params": shardings.params, "batch_stats": shardings.batch_stats}
   variables = nn.unbox(
