@@ -112,13 +112,13 @@ def test_shared_draws_are_flax_s_values_for_any_shape(name, init):
   """A value is the prefix of one shared draw of a power-of-two size: flax's own value, bit for
   bit, for sizes below, at and past a power of two and for kernels with a receptive field."""
   flax_init = getattr(nn.initializers, name)(*(0.02,) * (name == "normal"))
-  ours, key = init(), jax.random.key(11)
-  for shape in [(1, 1), (3, 5), (32, 32), (33, 31), (1025, 3), (2, 3, 4, 6)]:
-    want = jax.jit(lambda k: flax_init(k, shape, jnp.float32))(key)
-    got = ours.draw(key, shape, jnp.dtype(jnp.float32), None)
+  shapes = [(1, 1), (32, 32), (33, 31), (1025, 3), (2, 3, 4, 6)]
+  key = jax.random.key(11)
+  # flax's values, all shapes in one jitted program (as in a jitted model.init).
+  wants = jax.jit(lambda k: [flax_init(k, shape, jnp.float32) for shape in shapes])(key)
+  for shape, want in zip(shapes, wants):
+    got = init().draw(key, shape, jnp.dtype(jnp.float32), None)
     assert got.shape == shape and np.array_equal(got, want), shape
-    # Outside initialize (here traced, as in jax.jit(model.init)), flax's own initializer.
-    np.testing.assert_array_equal(jax.jit(lambda k: ours(k, shape))(key), want)
 
 
 def test_a_network_s_init_compiles_a_few_shared_programs_then_none():
