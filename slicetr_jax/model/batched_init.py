@@ -114,7 +114,13 @@ class _Scaled(Deferred):
   """flax's ``at_once`` initializer, written as ``distribution(key, shape) * factor(shape)``."""
 
   def __init__(
-    self, at_once: Initializer, distribution: str, factor: Callable, constant: bool, min_rank=0
+    self,
+    at_once: Initializer,
+    distribution: str,
+    factor: Callable[[tuple[int, ...], jnp.dtype], np.ndarray],
+    *,
+    constant: bool,
+    min_rank: int = 0,
   ):
     self._at_once, self.distribution, self._factor = at_once, distribution, factor
     self._min_rank = min_rank  # fans need (in, out): flax's own error for fewer axes
@@ -151,7 +157,9 @@ def lecun_normal() -> Deferred:
   factor = lambda shape, dtype: (
     np.sqrt(_variance(1.0, "fan_in", shape, dtype)) / np.asarray(0.87962566103423978, dtype)
   )
-  return _Scaled(nn.initializers.lecun_normal(), "truncated_normal", factor, False, 2)
+  return _Scaled(
+    nn.initializers.lecun_normal(), "truncated_normal", factor, constant=False, min_rank=2
+  )
 
 
 def xavier_uniform() -> Deferred:
@@ -159,13 +167,13 @@ def xavier_uniform() -> Deferred:
   factor = lambda shape, dtype: np.sqrt(
     np.asarray(3, dtype) * _variance(1.0, "fan_avg", shape, dtype)
   )
-  return _Scaled(nn.initializers.xavier_uniform(), "uniform", factor, False, 2)
+  return _Scaled(nn.initializers.xavier_uniform(), "uniform", factor, constant=False, min_rank=2)
 
 
 def normal(stddev: float) -> Deferred:
   """flax's ``nn.initializers.normal(stddev)``."""
   factor = lambda shape, dtype: np.asarray(stddev, dtype)
-  return _Scaled(nn.initializers.normal(stddev), "normal", factor, True)
+  return _Scaled(nn.initializers.normal(stddev), "normal", factor, constant=True)
 
 
 class _Constant(Deferred):
