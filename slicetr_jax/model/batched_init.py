@@ -76,6 +76,10 @@ class _Wrapped(Deferred):
   def at_once(self, key, shape, dtype):
     return self._init(key, shape, dtype)
 
+  def draw(self, key, shape, dtype, sharding):
+    # Keyed on the wrapped function: every wrapper of one initializer shares its programs.
+    return _drawer(self._init, shape, dtype, sharding)(key)
+
 
 def deferred(init: Initializer) -> Deferred:
   """``init`` (key, shape, dtype) -> array, recorded for a later draw when called under

@@ -25,9 +25,10 @@ import jax
 import jax.numpy as jnp
 
 from slicetr_jax.model import batched_init
-from slicetr_jax.model.batched_init import deferred
 
 Initializer = Callable[..., jax.Array]
+# Filled on the host under model.init (batched_init.constant).
+_ZEROS, _ONES = batched_init.constant(0.0), batched_init.constant(1.0)
 
 
 def dense(
@@ -45,8 +46,8 @@ def dense(
     use_bias=use_bias,
     dtype=dtype,
     name=name,
-    kernel_init=nn.with_logical_partitioning(deferred(kernel_init), axes),
-    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axes[1],)),
+    kernel_init=nn.with_logical_partitioning(batched_init.deferred(kernel_init), axes),
+    bias_init=nn.with_logical_partitioning(_ZEROS, (axes[1],)),
   )
 
 
@@ -58,8 +59,8 @@ def batch_norm(train: bool, axis_name: str, *, dtype, name: str | None = None) -
     epsilon=1e-5,
     dtype=dtype,
     name=name,
-    scale_init=nn.with_logical_partitioning(batched_init.constant(1.0), (axis_name,)),
-    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axis_name,)),
+    scale_init=nn.with_logical_partitioning(_ONES, (axis_name,)),
+    bias_init=nn.with_logical_partitioning(_ZEROS, (axis_name,)),
   )
 
 
@@ -68,8 +69,8 @@ def layer_norm(axis_name: str, *, dtype, name: str | None = None) -> nn.LayerNor
     epsilon=1e-5,
     dtype=dtype,
     name=name,
-    scale_init=nn.with_logical_partitioning(batched_init.constant(1.0), (axis_name,)),
-    bias_init=nn.with_logical_partitioning(batched_init.constant(0.0), (axis_name,)),
+    scale_init=nn.with_logical_partitioning(_ONES, (axis_name,)),
+    bias_init=nn.with_logical_partitioning(_ZEROS, (axis_name,)),
   )
 
 
@@ -133,21 +134,20 @@ class BatchNormReLU(nn.Module):
     c = x.shape[-1]
     scale = self.param(
       "scale",
-      nn.with_logical_partitioning(batched_init.constant(1.0), (self.axis_name,)),
+      nn.with_logical_partitioning(_ONES, (self.axis_name,)),
       (c,),
       jnp.float32,
     )
     bias = self.param(
       "bias",
-      nn.with_logical_partitioning(batched_init.constant(0.0), (self.axis_name,)),
+      nn.with_logical_partitioning(_ZEROS, (self.axis_name,)),
       (c,),
       jnp.float32,
     )
-    # Constants of batched_init: under model.init they are placeholders, so the eval-mode
+    # batched_init constants: under model.init they are placeholders, so the eval-mode
     # arithmetic below is traced, not run (and compiled) op by op on concrete arrays.
-    zeros, ones = batched_init.constant(0.0), batched_init.constant(1.0)
-    ra_mean = self.variable("batch_stats", "mean", lambda: zeros(None, (c,), jnp.float32))
-    ra_var = self.variable("batch_stats", "var", lambda: ones(None, (c,), jnp.float32))
+    ra_mean = self.variable("batch_stats", "mean", lambda: _ZEROS(None, (c,), jnp.float32))
+    ra_var = self.variable("batch_stats", "var", lambda: _ONES(None, (c,), jnp.float32))
     x = x.astype(self.dtype)
     if not self.train:
       a = scale * jax.lax.rsqrt(ra_var.value + self.epsilon)

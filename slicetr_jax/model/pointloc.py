@@ -28,8 +28,8 @@ import jax.numpy as jnp
 
 from slicetr_jax._arrays import check_shape, shape_message
 from slicetr_jax.losses import ROTATION_LOSSES
-from slicetr_jax.model.heads import PoseLossWeights
 from slicetr_jax.model import batched_init
+from slicetr_jax.model.heads import PoseLossWeights
 from slicetr_jax.model.layers import ConvStack, dense
 
 Variables = Mapping[str, Any]
