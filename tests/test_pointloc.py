@@ -9,11 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax.traverse_util import flatten_dict
 
-from slicetr_jax import losses, model, tasks
-from slicetr_jax.evaluation import runner
+from slicetr_jax import model, tasks
+from slicetr_jax.evaluation import inference, runner
 from slicetr_jax.model import pointloc, summary
-from slicetr_jax.training import checkpoint
+from slicetr_jax.training import checkpoint, recipe
 from train_runs import FAST, metrics, train
 
 TINY = pointloc.get_preset("tiny")
@@ -133,33 +134,6 @@ def test_analytic_flops_are_the_matrix_products_of_xla_cost_analysis():
   assert 0.6 < summary.total_flops(TINY) / cost["flops"] <= 1.0
 
 
-def test_gradients_of_the_pose_loss_are_finite(tiny):
-  variables, points = tiny
-  target = jnp.zeros((4, 6))
-
-  @jax.jit
-  def grads(params):
-    def loss_fn(p):
-      out, stats = model.apply(
-        {"params": p, "batch_stats": variables["batch_stats"]},
-        points,
-        model_config=TINY,
-        train=True,
-      )
-      return losses.pose_loss(out["pose"], target, out["s_t"], out["s_r"])[0], stats
-
-    return jax.grad(loss_fn, has_aux=True)(params)
-
-  g, stats = grads(variables["params"])
-  assert jax.tree_util.tree_structure(stats) == jax.tree_util.tree_structure(
-    variables["batch_stats"]
-  )  # train mode returns the new BatchNorm statistics
-  leaves = jax.tree_util.tree_leaves(g)
-  assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
-  first = g["backbone"]["sa0"]["mlp"]["conv0"]["kernel"]
-  assert float(jnp.abs(first).sum()) > 0  # gradients reach the first layer through the balls
-
-
 @pytest.mark.parametrize(
   "changes, field",
   [
@@ -180,25 +154,47 @@ def test_invalid_configs_name_the_field(changes, field):
 # --- a train.py run and its eval, through localize's code ------------------------------------
 
 
-def test_pointloc_trains_and_evaluates_with_the_localize_reports(tfds_dir, tmp_path):
+@pytest.fixture(scope="module")
+def trained(tfds_dir, tmp_path_factory):
+  """A 10-step train.py run of the tiny PointLoc: (workdir, its summary)."""
+  workdir = tmp_path_factory.mktemp("pointloc")
+  return workdir, train("pointloc:tiny", tfds_dir, workdir, FAST, num_steps=10)  # FAST: no pairs
+
+
+def test_pointloc_trains_and_evaluates_with_the_localize_reports(trained):
   task = tasks.get("pointloc")
   assert task.predicts_poses and isinstance(task, tasks.Localize)
-  summary_ = train("pointloc:tiny", tfds_dir, tmp_path, FAST, num_steps=10)  # FAST: no pairs
-  last = metrics(tmp_path)[-1]
+  workdir, summary_ = trained
+  last = metrics(workdir)[-1]
   assert last["step"] == 10 and np.isfinite(last["loss"]) and np.isfinite(last["grad_norm"])
   assert last["eval_translation_error_m"] > 0 and 0 <= last["eval_rotation_error_deg"] <= 180
   assert summary_["steps"] == 10
-  meta = checkpoint.read_meta(checkpoint.manager(tmp_path))
+  meta = checkpoint.read_meta(checkpoint.manager(workdir))
   assert (meta["task"], meta["model"]) == ("pointloc", "tiny")
   assert len(meta["translation_mean"]) == 3
-  scores = runner.evaluate(None, tmp_path, show_progress=False)  # eval.py --workdir alone
-  out = tmp_path / "eval" / "test"
+  scores = runner.evaluate(None, workdir, show_progress=False)  # eval.py --workdir alone
+  out = workdir / "eval" / "test"
   saved = json.loads((out / "metrics.json").read_text())
   assert (saved["split"], saved["step"], saved["examples"]) == ("test", 10, 60)
   assert saved["metrics"]["overall"] == scores["test"]["overall"]
   assert saved["metrics"]["overall"]["num_frames"] == 60
   assert "Table II" in (out / "report.md").read_text()
   assert (out / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_pose_loss_s_gradients_reach_every_parameter(trained):
+  """The run's steps moved every parameter from its initial value, the first layer's through
+  the sampling and the balls: Adam leaves a parameter whose gradients are all zero where it
+  was (a separate gradient program would compile for 15 s). Train mode moved the BatchNorm
+  statistics, and nothing became non-finite."""
+  workdir, _ = trained
+  seed = recipe.from_json(checkpoint.read_meta(checkpoint.manager(workdir))["config"]).seed
+  init = flatten_dict(model.init(TINY, jax.random.split(jax.random.key(seed))[0]))
+  got = flatten_dict(inference.load(workdir)[0])
+  assert got.keys() == init.keys()
+  assert all(np.isfinite(np.asarray(x)).all() for x in got.values())
+  still = [k for k in init if np.array_equal(got[k], init[k])]
+  assert not still, still
 
 
 def test_points_used_is_the_task_s_own_count():

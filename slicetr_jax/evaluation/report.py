@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from slicetr_jax.evaluation import metrics, plots
+from slicetr_jax.evaluation import metrics
 
 PREDICTIONS = "predictions.csv"
 TRAJECTORY, CDF, HISTOGRAMS = "trajectory.png", "error_cdf.png", "axis_errors.png"
@@ -288,6 +288,8 @@ def localization_files(
   map_xy: np.ndarray | None = None,
 ) -> list[str]:
   """The trajectory, error CDF and per-axis plots; returns the report body."""
+  from slicetr_jax.evaluation import plots  # matplotlib, imported where a report draws
+
   pred = result["prediction"]
   e = metrics.pose_errors(pred, result["pose"])
   plots.trajectory(
@@ -323,6 +325,8 @@ def classification_files(
   per: str = "class",
 ) -> list[str]:
   """The confusion matrix plot; returns the report body (:func:`classification_lines`)."""
+  from slicetr_jax.evaluation import plots
+
   plots.confusion_matrix(
     out / CONFUSION,
     np.asarray(scores["confusion"]),
@@ -359,6 +363,8 @@ def write(
   (out / "metrics.json").write_text(json.dumps({**header, "metrics": scores}, indent=1) + "\n")
   body = task.write_files(out, result, scores, header, **context)
   if training_log:
+    from slicetr_jax.evaluation import plots
+
     try:
       plots.training_curves(out / CURVES, list(training_log))
       body += [f"![training curves]({CURVES})"]
