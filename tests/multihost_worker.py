@@ -39,7 +39,8 @@ count, index = jax.process_count(), jax.process_index()
 print("PLAN", plan.mode, count, flush=True)
 
 # One (transformer, MLP) pair (tests/train_runs.py, SHALLOW): the program compiles in half the time.
-config, tx = model.get_preset("tiny", num_pairs=1), optax.adam(1e-3)
+# SGD: no moments to compile, save and restore; what is shared and resumed does not depend on it.
+config, tx = model.get_preset("tiny", num_pairs=1), optax.sgd(1e-3)
 slicing = SliceConfig(points_per_slice=config.points_per_slice, sort=args.sort)
 mesh = mesh_lib.make_mesh()  # data over every process's devices
 abstract_state, shardings = state_lib.state_shardings(config, tx, mesh)
