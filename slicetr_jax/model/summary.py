@@ -21,9 +21,10 @@ work of its sampling and grouping, which is not a matrix product and is counted 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
-from typing import Any
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -70,11 +71,13 @@ def _own_macs(module: nn.Module, args: tuple) -> int:
   return 0
 
 
-def _trace(config: NetworkConfig) -> tuple[list[_Call], Any]:
+@functools.lru_cache(maxsize=32)
+def _trace(config: NetworkConfig) -> tuple[tuple[_Call, ...], Any]:
   """Every module call of one frame's forward pass, and the abstract params tree.
 
   Both come from one ``jax.eval_shape`` of ``init``, which runs the forward pass on a batch of
-  one (nothing is computed or allocated).
+  one (nothing is computed or allocated). Kept per config: a trace of the paper preset takes
+  about a second, and the table, the FLOP count and the parameter count each ask for it.
   """
   # The attention implementation and remat change neither shapes nor the products; the default
   # XLA path traces on any backend (cuDNN attention would not on a CPU host).
@@ -91,14 +94,14 @@ def _trace(config: NetworkConfig) -> tuple[list[_Call], Any]:
   with nn.intercept_methods(record):
     # A trace of its own: model.abstract_variables' cached shapes would record no calls.
     variables = jax.eval_shape(lambda k: init(config, k), jax.random.key(0))
-  return calls, variables["params"]
+  return tuple(calls), variables["params"]
 
 
-def _under(calls: list[_Call], path: tuple[str, ...]) -> list[_Call]:
+def _under(calls: Sequence[_Call], path: tuple[str, ...]) -> list[_Call]:
   return [c for c in calls if c.path[: len(path)] == path]
 
 
-def _instances(calls: list[_Call], cls: type[nn.Module]) -> list[_Call]:
+def _instances(calls: Sequence[_Call], cls: type[nn.Module]) -> list[_Call]:
   return [c for c in calls if type(c.module) is cls]
 
 
