@@ -188,13 +188,17 @@ def test_the_pose_loss_s_gradients_reach_every_parameter(trained):
   was (a separate gradient program would compile for 15 s). Train mode moved the BatchNorm
   statistics, and nothing became non-finite."""
   workdir, _ = trained
-  seed = recipe.from_json(checkpoint.read_meta(checkpoint.manager(workdir))["config"]).seed
-  init = flatten_dict(model.init(TINY, jax.random.split(jax.random.key(seed))[0]))
+  config = recipe.from_json(checkpoint.read_meta(checkpoint.manager(workdir))["config"])
+  init = flatten_dict(model.init(TINY, jax.random.split(jax.random.key(config.seed))[0]))
   got = flatten_dict(inference.load(workdir)[0])
   assert got.keys() == init.keys()
   assert all(np.isfinite(np.asarray(x)).all() for x in got.values())
   still = [k for k in init if np.array_equal(got[k], init[k])]
   assert not still, still
+  # These are the run's own initial values (state.create's key), not others that differ
+  # everywhere: Adam moves a parameter by about the learning rate a step, 10 steps here.
+  moved = max(float(np.abs(got[k] - init[k]).max()) for k in init if k[0] == "params")
+  assert moved < 10 * 4 * config.optimizer.learning_rate, moved
 
 
 def test_points_used_is_the_task_s_own_count():
