@@ -14,7 +14,7 @@ from flax.traverse_util import flatten_dict
 from slicetr_jax import model, tasks
 from slicetr_jax.evaluation import inference, runner
 from slicetr_jax.model import pointloc, summary
-from slicetr_jax.training import checkpoint, recipe
+from slicetr_jax.training import checkpoint, mesh as mesh_lib, optim, recipe, state as state_lib
 from train_runs import FAST, metrics, train
 
 TINY = pointloc.get_preset("tiny")
@@ -189,14 +189,17 @@ def test_the_pose_loss_s_gradients_reach_every_parameter(trained):
   statistics, and nothing became non-finite."""
   workdir, _ = trained
   config = recipe.from_json(checkpoint.read_meta(checkpoint.manager(workdir))["config"])
-  init = flatten_dict(model.init(TINY, jax.random.split(jax.random.key(config.seed))[0]))
+  # The run's initial state, as train.py creates it from the seed.
+  tx = optim.make_optimizer(config.optimizer, steps_per_epoch=1)
+  _, shardings = state_lib.state_shardings(TINY, tx, mesh_lib.make_mesh())
+  start = state_lib.create(TINY, tx, shardings, jax.random.key(config.seed))
+  init = flatten_dict({"params": start.params, "batch_stats": start.batch_stats})
   got = flatten_dict(inference.load(workdir)[0])
   assert got.keys() == init.keys()
   assert all(np.isfinite(np.asarray(x)).all() for x in got.values())
   still = [k for k in init if np.array_equal(got[k], init[k])]
   assert not still, still
-  # These are the run's own initial values (state.create's key), not others that differ
-  # everywhere: Adam moves a parameter by about the learning rate a step, 10 steps here.
+  # Adam moves a parameter by about the learning rate a step, 10 steps here.
   moved = max(float(np.abs(got[k] - init[k]).max()) for k in init if k[0] == "params")
   assert moved < 10 * 4 * config.optimizer.learning_rate, moved
 
