@@ -30,6 +30,7 @@ import time
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -318,6 +319,29 @@ def test_the_checksums_take_every_dtype_of_a_state(tmp_path):
   assert same(restored, state) and restored.params["w"].dtype == ml_dtypes.bfloat16
   sums = json.loads((tmp_path / "checkpoints" / "0" / "sums" / "metadata").read_text())["crc32"]
   assert set(sums) == {"step", "params/w", "batch_stats/m", "opt_state/mu", "rng"}
+
+
+def test_the_shapes_kept_with_the_sums_are_orbax_s_and_older_steps_read_orbax_s(tmp_path):
+  """The partial restores (init_from, inference) compare shapes before reading. They take
+  them from the ``sums`` item, not from Orbax's metadata, which opens every array. An optax
+  state (tuples, an empty state) must read the same both ways, and so must a step saved before
+  the sums kept shapes."""
+  params = {"w": np.ones((3, 2), np.float32), "b": np.zeros((2,), np.float32)}
+  tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-3))
+  state = toy_state().replace(params=params, opt_state=tx.init(params))
+  mngr = checkpoint.manager(tmp_path)
+  checkpoint.save(mngr, jax.device_put(state), Position())
+  mngr.wait_until_finished()
+  sums = tmp_path / "checkpoints" / "0" / "sums" / "metadata"
+  kept = json.loads(sums.read_text())
+  assert kept["shape"]["opt_state/1/0/mu/w"] == [3, 2] and kept["shape"]["step"] == []
+  fast = checkpoint.saved_shapes(tmp_path)
+  assert fast["params"] == {"w": (3, 2), "b": (2,)}
+  assert fast["opt_state"]["1"]["0"]["nu"] == {"w": (3, 2), "b": (2,)}
+  sums.write_text(json.dumps({"crc32": kept["crc32"]}))  # as steps were saved before
+  assert checkpoint.saved_shapes(tmp_path) == fast
+  shutil.rmtree(sums.parent)  # and before the sums
+  assert checkpoint.saved_shapes(tmp_path) == fast
 
 
 def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_nothing(tmp_path):

@@ -12,6 +12,8 @@ A step whose files were damaged afterwards (a truncated copy, a bad disk) raises
 :class:`CheckpointError`, naming the step, the file and why. Each step also holds a CRC-32 of
 every array (item ``sums``), checked on every read: TensorStore's zstd chunks carry no checksum,
 so flipped bits inside a data file could otherwise decode to other numbers without an error.
+The same item keeps every array's global shape, which the partial restores compare with their
+target before reading: Orbax's own metadata opens each array (1.8 s for the tiny state).
 :func:`resume` then tries the next older step, and sets the damaged ones aside in
 ``<workdir>/checkpoints_damaged/`` (never deleted) so that the run can save those steps again.
 """
@@ -295,9 +297,14 @@ def _copied(state: Any) -> Any:
 
 
 def _sums(state: Any) -> dict[str, Any]:
-  """``{'crc32': {name: hex}}`` of every array one host holds whole (~3 GB/s)."""
-  arrays = {name: _host_copy(leaf) for name, leaf in _leaves(state).items()}
-  return {"crc32": {name: _crc(a) for name, a in arrays.items() if a is not None}}
+  """``{'crc32': {name: hex}, 'shape': {name: [dims]}}``: the CRC of every array one host holds
+  whole (~3 GB/s), and the global shape of every array."""
+  leaves = _leaves(state)
+  arrays = {name: _host_copy(leaf) for name, leaf in leaves.items()}
+  return {
+    "crc32": {name: _crc(a) for name, a in arrays.items() if a is not None},
+    "shape": {name: list(np.shape(leaf)) for name, leaf in leaves.items()},
+  }
 
 
 def _restore_checked(
@@ -468,15 +475,23 @@ def find(
 
 
 def saved_shapes(source: str | pathlib.Path, step: int | None = None) -> dict[str, Any]:
-  """The shape of every array of a checkpoint's state (from its metadata; reads no arrays)."""
+  """The shape of every array of a checkpoint's state, as nested dicts keyed by the state's
+  names (a tuple's entries by their index: ``opt_state['1']['0']['mu']``). Reads no arrays."""
   directory, mngr, step = find(source, "checkpoint", step)
-  return _saved_shapes(directory, step, hint=_other_steps(mngr, step))
+  return _nest(_saved_shapes(directory, step, hint=_other_steps(mngr, step)))
 
 
 def _saved_shapes(
   directory: pathlib.Path, step: int, what: str = "", hint: str = ""
-) -> dict[str, Any]:
+) -> dict[str, tuple[int, ...]]:
+  """``{'params/backbone/.../kernel': shape}`` of a step's state, from its ``sums`` item;
+  from Orbax's metadata for steps saved before that item kept the shapes."""
   with _reading(directory / str(step), step, ("state",), what, hint):
+    sums = directory / str(step) / "sums" / "metadata"
+    if sums.is_file():  # _reading checked that it parses
+      shapes = json.loads(sums.read_bytes()).get("shape")
+      if isinstance(shapes, dict):
+        return {name: tuple(shape) for name, shape in shapes.items()}
     # A handler for every item, or Orbax warns about the ones it was not given.
     saved = ocp.CheckpointManager(
       directory,
@@ -488,11 +503,19 @@ def _saved_shapes(
       },
     ).item_metadata(step)["state"]
     saved = getattr(saved, "tree", saved)
-    return _shapes(dict(saved))
+    return {name: tuple(leaf.shape) for name, leaf in _leaves(dict(saved)).items()}
 
 
-def _shapes(tree: Any) -> Any:
-  return jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+  """``{'a/b': x}`` to ``{'a': {'b': x}}``."""
+  tree: dict[str, Any] = {}
+  for name, value in flat.items():
+    *parents, last = name.split("/")
+    node = tree
+    for part in parents:
+      node = node.setdefault(part, {})
+    node[last] = value
+  return tree
 
 
 def _partial_restore(
@@ -506,14 +529,13 @@ def _partial_restore(
 ) -> Any:
   # Compare shapes from the metadata first: a failed partial restore leaves Orbax's reads
   # dangling, with a wall of tracebacks.
-  want = _shapes(target)
+  want = {name: tuple(leaf.shape) for name, leaf in _leaves(target).items()}
   hint = _other_steps(mngr, step)
   what_failed = "" if what == "checkpoint" else what  # "checkpoint: checkpoint step" reads badly
-  try:
-    got = _select(_saved_shapes(directory, step, what_failed, hint), want)
-  except (KeyError, TypeError):
-    raise ValueError(f"{what}: {directory / str(step)} does not hold {holds}; {fix}") from None
-  if got != want:
+  saved = _saved_shapes(directory, step, what_failed, hint)
+  if not set(want) <= set(saved):
+    raise ValueError(f"{what}: {directory / str(step)} does not hold {holds}; {fix}")
+  if any(saved[name] != shape for name, shape in want.items()):
     raise ValueError(
       f"{what}: the arrays in {directory / str(step)} have other shapes than this model's; {fix}"
     )
@@ -531,13 +553,6 @@ def _partial_restore(
       what_failed,
       hint,
     )
-
-
-def _select(saved: Any, like: Any) -> Any:
-  """The subtree of ``saved`` with the keys of ``like`` (KeyError where one is missing)."""
-  if isinstance(like, dict):
-    return {k: _select(saved[k], v) for k, v in like.items()}
-  return saved
 
 
 def load_backbone(
