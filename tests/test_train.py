@@ -36,12 +36,16 @@ from slicetr_jax.training import (
 CONFIGS_DIR = ROOT / "configs"
 
 
-def restore_params(workdir, task="pretext", num_pairs=3):
+def _abstract_state(task="pretext", num_pairs=3):
   config_ = model.get_preset(
     "tiny", head="pose" if task == "localize" else "classification", num_pairs=num_pairs
   )
   tx = optim.make_optimizer(recipe.base(task, "tiny").optimizer, steps_per_epoch=1)
-  abstract, shardings = state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
+  return state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
+
+
+def restore_params(workdir, task="pretext", num_pairs=3):
+  abstract, shardings = _abstract_state(task, num_pairs)
   mngr = checkpoint.manager(workdir)
 
   class Iterator:
@@ -304,13 +308,12 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
   (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
   second = train("pretext:tiny", tfds_dir, tmp_path, QUICKSTART_RUN)
   assert second["resumed_at"] == 10 and seen == [(20, 20)]
-  a, b = restore_params(workdir), restore_params(tmp_path)
-  assert int(a.step) == int(b.step) == 20
-  for x, y in zip(
-    jax.tree_util.tree_leaves((a.params, a.batch_stats, a.opt_state, a.rng)),
-    jax.tree_util.tree_leaves((b.params, b.batch_stats, b.opt_state, b.rng)),
-  ):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  # The same numbers in every array of the two step-20 states: their checkpoints' CRC-32s
+  # (one per array, of the bytes saved), without two restores of 1,458 arrays (~2 s each).
+  a, b = [json.loads((w / "checkpoints/20/sums/metadata").read_text()) for w in (workdir, tmp_path)]
+  assert a["crc32"].keys() == a["shape"].keys()  # every array has its CRC
+  assert len(a["crc32"]) == len(jax.tree_util.tree_leaves(_abstract_state()[0]))
+  assert a == b
   assert metrics(tmp_path)[-2:] == [
     dict(m, frames_per_s=n["frames_per_s"])
     for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])
