@@ -36,16 +36,14 @@ from slicetr_jax.training import (
 CONFIGS_DIR = ROOT / "configs"
 
 
-def _abstract_state(task="pretext", num_pairs=3):
-  config_ = model.get_preset(
-    "tiny", head="pose" if task == "localize" else "classification", num_pairs=num_pairs
-  )
-  tx = optim.make_optimizer(recipe.base(task, "tiny").optimizer, steps_per_epoch=1)
-  return state_lib.state_shardings(config_, tx, mesh_lib.make_mesh())
+def _abstract_state():
+  """(abstract state, shardings) of the quickstart's pretext run (the `straight` run's)."""
+  tx = optim.make_optimizer(recipe.base("pretext", "tiny").optimizer, steps_per_epoch=1)
+  return state_lib.state_shardings(model.get_preset("tiny"), tx, mesh_lib.make_mesh())
 
 
-def restore_params(workdir, task="pretext", num_pairs=3):
-  abstract, shardings = _abstract_state(task, num_pairs)
+def restore_params(workdir):
+  abstract, shardings = _abstract_state()
   mngr = checkpoint.manager(workdir)
 
   class Iterator:
@@ -348,25 +346,32 @@ def test_a_run_of_another_task_in_the_workdir_is_refused(tfds_dir, straight, tmp
     loop.build(config("localize:tiny", tfds_dir), tmp_path)
 
 
-def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tfds_dir, tmp_path):
-  """An absurd learning rate, a checkpoint every step: step 1's loss is finite and its update
-  overflows the parameters, step 2's loss is non-finite, and the run stops naming step 2,
-  without saving it over step 1. (A SHALLOW run: the learning rate is a constant of the step,
-  which compiles for it alone.)"""
-  workdir = tmp_path / "run"
-  with pytest.raises(interrupts.Diverged, match=r"non-finite.*at step 2\b") as e:
-    train(
-      "pretext:tiny",
-      tfds_dir,
-      workdir,
-      num_steps=10,
-      checkpoint_every=1,
-      **{"optimizer.learning_rate": 1e38},
-    )
-  assert "last good checkpoint is step 1" in str(e.value)
-  assert steps_saved(workdir) == [1]
-  restored = restore_params(workdir, num_pairs=1)
-  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(restored.params))
+def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
+  tfds_dir, straight, tmp_path, monkeypatch
+):
+  """The straight run's step-10 checkpoint, resumed into the parameters an absurd update
+  leaves (each one times 1e30: finite, but the forward pass overflows), with a checkpoint
+  every step: step 11's loss is non-finite, and the run stops naming step 11, without saving
+  over step 10. The quickstart's own steps, which the straight run compiled: a learning rate
+  that overflows would be a constant of a step that compiles for it alone (16 s)."""
+  workdir, _ = straight
+  shutil.copytree(workdir / "checkpoints", tmp_path / "checkpoints")
+  shutil.rmtree(tmp_path / "checkpoints" / "20")
+  resume = checkpoint.resume
+
+  def overflowed(*args, **kwargs):
+    state, meta, step = resume(*args, **kwargs)
+    # On the host: an eager multiply would compile a program per leaf shape.
+    big = lambda x: jax.device_put(np.asarray(x) * np.float32(1e30), x.sharding)
+    return state.replace(params=jax.tree_util.tree_map(big, state.params)), meta, step
+
+  monkeypatch.setattr(checkpoint, "resume", overflowed)
+  with pytest.raises(interrupts.Diverged, match=r"non-finite.*at step 11\b") as e:
+    train("pretext:tiny", tfds_dir, tmp_path, {**QUICKSTART_RUN, "checkpoint_every": 1})
+  assert "last good checkpoint is step 10" in str(e.value)
+  assert steps_saved(tmp_path) == [10]
+  sums = lambda w: (w / "checkpoints/10/sums/metadata").read_text()
+  assert sums(tmp_path) == sums(workdir)  # step 10 as it was saved
 
 
 def _wait_for(predicate, proc, timeout=300):
