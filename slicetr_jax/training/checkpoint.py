@@ -28,6 +28,7 @@ import zlib
 from typing import Any, Callable
 
 from absl import logging
+from flax.traverse_util import unflatten_dict
 import grain
 import jax
 import numpy as np
@@ -478,7 +479,7 @@ def saved_shapes(source: str | pathlib.Path, step: int | None = None) -> dict[st
   """The shape of every array of a checkpoint's state, as nested dicts keyed by the state's
   names (a tuple's entries by their index: ``opt_state['1']['0']['mu']``). Reads no arrays."""
   directory, mngr, step = find(source, "checkpoint", step)
-  return _nest(_saved_shapes(directory, step, hint=_other_steps(mngr, step)))
+  return unflatten_dict(_saved_shapes(directory, step, hint=_other_steps(mngr, step)), sep="/")
 
 
 def _saved_shapes(
@@ -503,19 +504,12 @@ def _saved_shapes(
       },
     ).item_metadata(step)["state"]
     saved = getattr(saved, "tree", saved)
-    return {name: tuple(leaf.shape) for name, leaf in _leaves(dict(saved)).items()}
+    return _shapes(dict(saved))
 
 
-def _nest(flat: dict[str, Any]) -> dict[str, Any]:
-  """``{'a/b': x}`` to ``{'a': {'b': x}}``."""
-  tree: dict[str, Any] = {}
-  for name, value in flat.items():
-    *parents, last = name.split("/")
-    node = tree
-    for part in parents:
-      node = node.setdefault(part, {})
-    node[last] = value
-  return tree
+def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+  """``{name: shape}`` of a tree whose leaves have a ``shape`` (arrays, their metadata)."""
+  return {name: tuple(leaf.shape) for name, leaf in _leaves(tree).items()}
 
 
 def _partial_restore(
@@ -529,7 +523,7 @@ def _partial_restore(
 ) -> Any:
   # Compare shapes from the metadata first: a failed partial restore leaves Orbax's reads
   # dangling, with a wall of tracebacks.
-  want = {name: tuple(leaf.shape) for name, leaf in _leaves(target).items()}
+  want = _shapes(target)
   hint = _other_steps(mngr, step)
   what_failed = "" if what == "checkpoint" else what  # "checkpoint: checkpoint step" reads badly
   saved = _saved_shapes(directory, step, what_failed, hint)
