@@ -389,10 +389,12 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   tfds_dir, compilation_cache, tmp_path
 ):
   # The recipe's own settings on one (transformer, MLP) pair (train_runs.SHALLOW): the first
-  # process compiles its steps, the second loads them from the persistent cache.
+  # process compiles its steps, the second loads them from the persistent cache. A checkpoint
+  # every 10 steps (not 5): the kill lands once step 10's is complete, the steps after it are
+  # lost; each save more cost ~3 s of CPU and tested nothing new.
   flags = [
     "--config.num_steps=400",
-    "--config.checkpoint_every=5",
+    "--config.checkpoint_every=10",
     "--config.eval_every=1000",
     "--config.num_pairs=1",
   ]
