@@ -415,6 +415,8 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   proc.send_signal(signal.SIGKILL)
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
+  # The killed run may have logged past the resumed step; wait for rows only the new run writes.
+  logged = max([m["step"] for m in metrics(tmp_path)], default=0)
 
   proc = subprocess.Popen(
     command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
@@ -423,7 +425,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
     stderr=subprocess.PIPE,
     text=True,
   )
-  _wait_for(lambda: any(m["step"] > complete[-1] + 5 for m in metrics(tmp_path)), proc)
+  _wait_for(lambda: any(m["step"] > max(logged, complete[-1] + 5) for m in metrics(tmp_path)), proc)
   proc.send_signal(signal.SIGTERM)
   out, err = proc.communicate(timeout=300)
   assert f"at step {complete[-1]}" in err, err[-3000:]
