@@ -374,6 +374,13 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
   assert sums(tmp_path) == sums(workdir)  # step 10 as it was saved
 
 
+def _last_logged(workdir) -> int:
+  """The last step in ``metrics.jsonl`` (0 if none), skipping a line that a kill cut short."""
+  path = pathlib.Path(workdir) / "metrics.jsonl"
+  lines = path.read_text().splitlines() if path.exists() else []
+  return max([json.loads(line)["step"] for line in lines if line.endswith("}")], default=0)
+
+
 def _wait_for(predicate, proc, timeout=300):
   deadline = time.monotonic() + timeout
   while not predicate():
@@ -415,8 +422,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   proc.send_signal(signal.SIGKILL)
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
-  # The killed run may have logged past the resumed step; wait for rows only the new run writes.
-  logged = max([m["step"] for m in metrics(tmp_path)], default=0)
+  logged = _last_logged(tmp_path)  # the killed run may have logged past its last checkpoint
 
   proc = subprocess.Popen(
     command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
@@ -425,7 +431,10 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
     stderr=subprocess.PIPE,
     text=True,
   )
-  _wait_for(lambda: any(m["step"] > max(logged, complete[-1] + 5) for m in metrics(tmp_path)), proc)
+  # The resumed run first drops the rows past its checkpoint, then logs its own. (A poll that
+  # misses the shortened log waits for the new run to pass the old one.)
+  _wait_for(lambda: _last_logged(tmp_path) <= complete[-1] or _last_logged(tmp_path) > logged, proc)
+  _wait_for(lambda: _last_logged(tmp_path) > complete[-1] + 5, proc)
   proc.send_signal(signal.SIGTERM)
   out, err = proc.communicate(timeout=300)
   assert f"at step {complete[-1]}" in err, err[-3000:]
