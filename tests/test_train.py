@@ -42,6 +42,11 @@ def _abstract_state():
   return state_lib.state_shardings(model.get_preset("tiny"), tx, mesh_lib.make_mesh())
 
 
+def _sums(workdir, step: int) -> dict:
+  """A checkpoint's ``sums`` item: every array's CRC-32 and shape, by name."""
+  return json.loads((workdir / "checkpoints" / str(step) / "sums" / "metadata").read_text())
+
+
 def restore_params(workdir):
   abstract, shardings = _abstract_state()
   mngr = checkpoint.manager(workdir)
@@ -308,7 +313,7 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
   assert second["resumed_at"] == 10 and seen == [(20, 20)]
   # The same numbers in every array of the two step-20 states: their checkpoints' CRC-32s
   # (one per array, of the bytes saved), without two restores of 1,458 arrays (~2 s each).
-  a, b = [json.loads((w / "checkpoints/20/sums/metadata").read_text()) for w in (workdir, tmp_path)]
+  a, b = _sums(workdir, 20), _sums(tmp_path, 20)
   assert a["crc32"].keys() == a["shape"].keys()  # every array has its CRC
   assert len(a["crc32"]) == len(jax.tree_util.tree_leaves(_abstract_state()[0]))
   assert a == b
@@ -370,15 +375,13 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
     train("pretext:tiny", tfds_dir, tmp_path, {**QUICKSTART_RUN, "checkpoint_every": 1})
   assert "last good checkpoint is step 10" in str(e.value)
   assert steps_saved(tmp_path) == [10]
-  sums = lambda w: (w / "checkpoints/10/sums/metadata").read_text()
-  assert sums(tmp_path) == sums(workdir)  # step 10 as it was saved
+  assert _sums(tmp_path, 10) == _sums(workdir, 10)  # step 10 as it was saved
 
 
 def _last_logged(workdir) -> int:
-  """The last step in ``metrics.jsonl`` (0 if none), skipping a line that a kill cut short."""
-  path = pathlib.Path(workdir) / "metrics.jsonl"
-  lines = path.read_text().splitlines() if path.exists() else []
-  return max([json.loads(line)["step"] for line in lines if line.endswith("}")], default=0)
+  """The last step in ``metrics.jsonl`` (0 if none); a line that a kill cut short is skipped."""
+  records = monitor.read_metrics(workdir)
+  return records[-1]["step"] if records else 0
 
 
 def _wait_for(predicate, proc, timeout=300):
@@ -433,7 +436,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   )
   # The resumed run first drops the rows past its checkpoint, then logs its own. (A poll that
   # misses the shortened log waits for the new run to pass the old one.)
-  _wait_for(lambda: _last_logged(tmp_path) <= complete[-1] or _last_logged(tmp_path) > logged, proc)
+  _wait_for(lambda: (last := _last_logged(tmp_path)) <= complete[-1] or last > logged, proc)
   _wait_for(lambda: _last_logged(tmp_path) > complete[-1] + 5, proc)
   proc.send_signal(signal.SIGTERM)
   out, err = proc.communicate(timeout=300)
