@@ -36,7 +36,7 @@ from absl import app, flags, logging  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from slicetr_jax.evaluation import runner  # noqa: E402
-from slicetr_jax.training import monitor, recipe  # noqa: E402
+from slicetr_jax.training import compile_cache, monitor, recipe  # noqa: E402
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS
@@ -74,6 +74,12 @@ flags.DEFINE_string(
   "The map for --refine or --scans (a build_map .npz; default for "
   "--refine: built from the dataset's refine.map_split).",
 )
+flags.DEFINE_string(
+  "compilation_cache",
+  None,
+  "Compiled programs are kept here for the next run ('' turns it off; default: "
+  "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/slicetr_jax/jax).",
+)
 flags.mark_flags_as_required(["workdir"])
 
 
@@ -81,6 +87,7 @@ def main(argv: list[str]) -> None:
   del argv
   logging.set_verbosity(logging.WARNING)
   started = time.perf_counter()
+  compile_cache.enable(FLAGS.compilation_cache)
   if FLAGS.batch_size is not None and FLAGS.batch_size < 1:
     raise SystemExit(f"eval.py: --batch_size={FLAGS.batch_size} must be a positive integer")
   if not FLAGS.scans and (FLAGS.out or FLAGS.bad_input):

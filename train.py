@@ -27,7 +27,14 @@ from absl import app, flags, logging  # noqa: E402
 import jax  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
-from slicetr_jax.training import distributed, interrupts, loop, monitor, recipe  # noqa: E402
+from slicetr_jax.training import (  # noqa: E402
+  compile_cache,
+  distributed,
+  interrupts,
+  loop,
+  monitor,
+  recipe,
+)
 
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent / "configs"
 FLAGS = flags.FLAGS
@@ -38,12 +45,19 @@ flags.DEFINE_string("workdir", None, "Checkpoints and metrics go here; a run res
 flags.DEFINE_string("coordinator_address", None, "Multi-host: host:port of process 0.")
 flags.DEFINE_integer("num_processes", None, "Multi-host: number of processes.")
 flags.DEFINE_integer("process_id", None, "Multi-host: this process's index.")
+flags.DEFINE_string(
+  "compilation_cache",
+  None,
+  "Compiled programs are kept here for the next run ('' turns it off; default: "
+  "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/slicetr_jax/jax).",
+)
 flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv: list[str]) -> None:
   del argv
   logging.set_verbosity(logging.WARNING)  # Orbax logs every file it writes at INFO
+  compile_cache.enable(FLAGS.compilation_cache)
   try:
     plan = distributed.plan(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
   except ValueError as e:  # the multi-host flags: a usage error, one line

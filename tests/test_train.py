@@ -399,15 +399,19 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   tfds_dir, compilation_cache, tmp_path
 ):
   # The recipe's own settings on one (transformer, MLP) pair (train_runs.SHALLOW): the first
-  # process compiles its steps, the second loads them from the persistent cache. A checkpoint
-  # every 10 steps (not 5): the kill lands once step 10's is complete, the steps after it are
-  # lost; each save more cost ~3 s of CPU and tested nothing new.
+  # process compiles its steps into --compilation_cache (which wins over the session's
+  # JAX_COMPILATION_CACHE_DIR), the second loads them from there. A checkpoint every 10 steps
+  # (not 5): the kill lands once step 10's is complete, the steps after it are lost; each save
+  # more cost ~3 s of CPU and tested nothing new.
+  cache = tmp_path / "compiled"
   flags = [
     "--config.num_steps=400",
     "--config.checkpoint_every=10",
     "--config.eval_every=1000",
     "--config.num_pairs=1",
+    f"--compilation_cache={cache}",
   ]
+  train_steps = lambda: sorted(p.name for p in cache.glob("jit_train_step-*-cache"))
   env = process_env(compilation_cache)
   proc = subprocess.Popen(
     command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
@@ -426,6 +430,8 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   proc.communicate()
   complete = steps_saved(tmp_path)  # finalized step directories only; partial ones are tmp dirs
   logged = _last_logged(tmp_path)  # the killed run may have logged past its last checkpoint
+  compiled = train_steps()
+  assert len(compiled) == 1, compiled
 
   proc = subprocess.Popen(
     command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),
@@ -445,6 +451,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   assert "stopped by SIGTERM" in out
   stopped_at = steps_saved(tmp_path)[-1]
   assert stopped_at > complete[-1] + 5 and stopped_at >= metrics(tmp_path)[-1]["step"]
+  assert train_steps() == compiled  # the resumed run's step came from the cache
 
 
 @pytest.mark.parametrize(
