@@ -74,12 +74,7 @@ flags.DEFINE_string(
   "The map for --refine or --scans (a build_map .npz; default for "
   "--refine: built from the dataset's refine.map_split).",
 )
-flags.DEFINE_string(
-  "compilation_cache",
-  None,
-  "Compiled programs are kept here for the next run ('' turns it off; default: "
-  "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/slicetr_jax/jax).",
-)
+flags.DEFINE_string("compilation_cache", None, compile_cache.FLAG_HELP)
 flags.mark_flags_as_required(["workdir"])
 
 

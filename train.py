@@ -45,12 +45,7 @@ flags.DEFINE_string("workdir", None, "Checkpoints and metrics go here; a run res
 flags.DEFINE_string("coordinator_address", None, "Multi-host: host:port of process 0.")
 flags.DEFINE_integer("num_processes", None, "Multi-host: number of processes.")
 flags.DEFINE_integer("process_id", None, "Multi-host: this process's index.")
-flags.DEFINE_string(
-  "compilation_cache",
-  None,
-  "Compiled programs are kept here for the next run ('' turns it off; default: "
-  "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/slicetr_jax/jax).",
-)
+flags.DEFINE_string("compilation_cache", None, compile_cache.FLAG_HELP)
 flags.mark_flags_as_required(["config", "workdir"])
 
 

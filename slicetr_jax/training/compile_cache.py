@@ -21,6 +21,11 @@ DEFAULT = "~/.cache/slicetr_jax/jax"
 # The default folder's cap: JAX then drops the least recently used programs (a tiny step is
 # about 1.5 MB, a paper step tens of MB).
 MAX_BYTES = 4 << 30
+# The help of the entry points' --compilation_cache flag.
+FLAG_HELP = (
+  "Compiled programs are kept here for the next run ('' turns it off; default: "
+  "$JAX_COMPILATION_CACHE_DIR, else ~/.cache/slicetr_jax/jax)."
+)
 
 
 def enable(directory: str | None = None) -> pathlib.Path | None:
