@@ -54,6 +54,14 @@ def test_a_folder_jax_was_given_is_kept(settings, tmp_path):
   assert jax.config.jax_compilation_cache_max_size == -1  # the user's folder, the user's size
 
 
+def test_a_cache_jax_was_told_to_leave_off_stays_off(settings, monkeypatch, tmp_path):
+  monkeypatch.setenv("HOME", str(tmp_path))
+  jax.config.update("jax_compilation_cache_dir", None)
+  jax.config.update("jax_enable_compilation_cache", False)  # JAX_ENABLE_COMPILATION_CACHE=false
+  assert compile_cache.enable() is None and not jax.config.jax_enable_compilation_cache
+  assert not (tmp_path / ".cache").exists()
+
+
 def test_an_explicit_folder_wins_and_an_empty_one_turns_the_cache_off(settings, tmp_path):
   jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
   folder = compile_cache.enable(str(tmp_path / "flag"))

@@ -32,9 +32,10 @@ def enable(directory: str | None = None) -> pathlib.Path | None:
   """Turns on JAX's persistent compilation cache. Call it before anything compiles.
 
   Args:
-    directory: the folder; None keeps the one JAX was already given (the
-      ``JAX_COMPILATION_CACHE_DIR`` variable), else uses :data:`DEFAULT`, capped at
-      :data:`MAX_BYTES`; ``''`` turns the cache off.
+    directory: the folder; None keeps JAX's own settings where they were given (the
+      ``JAX_COMPILATION_CACHE_DIR`` variable's folder, or ``JAX_ENABLE_COMPILATION_CACHE=false``)
+      and otherwise uses :data:`DEFAULT`, capped at :data:`MAX_BYTES`; ``''`` turns the cache
+      off.
 
   Returns:
     The folder in use, or None when the cache is off (also when the folder cannot be made,
@@ -45,6 +46,8 @@ def enable(directory: str | None = None) -> pathlib.Path | None:
   if directory == "":
     jax.config.update("jax_enable_compilation_cache", False)
     return None
+  if directory is None and not jax.config.jax_enable_compilation_cache:
+    return None  # JAX_ENABLE_COMPILATION_CACHE=false: the user turned it off
   if directory is None and jax.config.jax_compilation_cache_dir:
     return pathlib.Path(jax.config.jax_compilation_cache_dir)
   path = pathlib.Path(directory or DEFAULT).expanduser()
