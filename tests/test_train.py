@@ -451,7 +451,8 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
   assert "stopped by SIGTERM" in out
   stopped_at = steps_saved(tmp_path)[-1]
   assert stopped_at > complete[-1] + 5 and stopped_at >= metrics(tmp_path)[-1]["step"]
-  assert train_steps() == compiled  # the resumed run's step came from the cache
+  # The same entry, read without JAX's warning: the resumed run's step came from the cache.
+  assert train_steps() == compiled and "Error reading persistent compilation" not in err
 
 
 @pytest.mark.parametrize(
