@@ -82,11 +82,11 @@ def main(argv: list[str]) -> None:
   del argv
   logging.set_verbosity(logging.WARNING)
   started = time.perf_counter()
-  compile_cache.enable(FLAGS.compilation_cache)
   if FLAGS.batch_size is not None and FLAGS.batch_size < 1:
     raise SystemExit(f"eval.py: --batch_size={FLAGS.batch_size} must be a positive integer")
   if not FLAGS.scans and (FLAGS.out or FLAGS.bad_input):
     raise SystemExit("eval.py: --out and --bad_input go with --scans")
+  compile_cache.enable(FLAGS.compilation_cache)  # after the usage errors, before any compile
   try:
     if FLAGS.scans:
       runner.localize_scans(

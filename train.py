@@ -52,11 +52,11 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv: list[str]) -> None:
   del argv
   logging.set_verbosity(logging.WARNING)  # Orbax logs every file it writes at INFO
-  compile_cache.enable(FLAGS.compilation_cache)
   try:
     plan = distributed.plan(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)
   except ValueError as e:  # the multi-host flags: a usage error, one line
     raise SystemExit(f"train.py: {e}") from None
+  compile_cache.enable(FLAGS.compilation_cache)  # after the usage errors, before any compile
   try:
     distributed.initialize(plan)
     summary = loop.train_and_evaluate(FLAGS.config, FLAGS.workdir)
