@@ -150,6 +150,36 @@ def random_checkpoint(workdir: pathlib.Path, config, step: int, **task_meta) -> 
   mngr.close()
 
 
+def save_as_before_packing(workdir, state, position, meta, sums=("crc32", "shape")) -> None:
+  """A step as checkpoint.save wrote it before small arrays were packed, by a process of its
+  own: the state as Orbax's tree of the TrainState, and ``sums`` holding the CRCs and shapes
+  (or less: older still)."""
+  import orbax.checkpoint as ocp
+
+  mngr = checkpoint.manager(workdir)
+  leaves = checkpoint._leaves(state)
+  kept = {
+    "crc32": {n: checkpoint._crc(np.asarray(x)) for n, x in leaves.items()},
+    "shape": {n: list(np.shape(x)) for n, x in leaves.items()},
+  }
+  items = dict(
+    state=ocp.args.StandardSave(state),
+    data=grain_save(position),
+    meta=ocp.args.JsonSave(meta),
+  )
+  if sums:
+    items["sums"] = ocp.args.JsonSave({k: kept[k] for k in sums})
+  mngr.save(int(state.step), args=ocp.args.Composite(**items), force=True)
+  mngr.wait_until_finished()
+  mngr.close()
+
+
+def grain_save(position):
+  import grain
+
+  return grain.checkpoint.CheckpointSave(checkpoint._Position(position, position.get_state()))
+
+
 # --- damaged checkpoints ---------------------------------------------------------------------
 
 # Every file of an Orbax step directory, by kind; the test checks that this covers them all, so
@@ -338,10 +368,11 @@ def test_the_shapes_kept_with_the_sums_are_orbax_s_and_older_steps_read_orbax_s(
   fast = checkpoint.saved_shapes(tmp_path)
   assert fast["params"] == {"w": (3, 2), "b": (2,)}
   assert fast["opt_state"]["1"]["0"]["nu"] == {"w": (3, 2), "b": (2,)}
-  sums.write_text(json.dumps({"crc32": kept["crc32"]}))  # as steps were saved before
-  assert checkpoint.saved_shapes(tmp_path) == fast
-  shutil.rmtree(sums.parent)  # and before the sums
-  assert checkpoint.saved_shapes(tmp_path) == fast
+  for sums in (("crc32",), ()):  # as steps were saved before the shapes, and before the sums
+    shutil.rmtree(tmp_path / "checkpoints")
+    save_as_before_packing(tmp_path, jax.device_put(state), Position(), {}, sums)
+    assert (tmp_path / "checkpoints" / "0" / "sums").exists() == bool(sums)
+    assert checkpoint.saved_shapes(tmp_path) == fast
 
 
 def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_nothing(tmp_path):
@@ -368,11 +399,56 @@ def test_save_returns_copies_that_a_donating_step_may_overwrite_and_compiles_not
   assert same(restored, state)
 
 
-def test_a_step_saved_before_the_checksums_restores_unchecked(saved, tmp_path):
-  shutil.copytree(saved[0] / "checkpoints", tmp_path / "checkpoints")
-  shutil.rmtree(tmp_path / "checkpoints" / "3" / "sums")
-  state = checkpoint.restore(checkpoint.manager(tmp_path), *toy_abstract(), Position())
-  assert same(state, saved[1][3])
+@pytest.mark.parametrize("sums", [("crc32", "shape"), ("crc32",), ()])
+def test_a_step_saved_before_packing_restores_and_resumes(saved, tmp_path, sums):
+  """Steps saved before small arrays were packed (and before the shapes, and the checksums)
+  restore whole, load their variables, and a run resumed from one saves packed steps beside it."""
+  states = saved[1]
+  save_as_before_packing(tmp_path, jax.device_put(states[3]), Position(3), {"task": "toy"}, sums)
+  mngr = checkpoint.manager(tmp_path)
+  assert not (tmp_path / "checkpoints" / "3" / "state" / "packed").exists()
+  state, meta, step = checkpoint.resume(mngr, *toy_abstract(), Position(), report=pytest.fail)
+  assert step == 3 and same(state, states[3])
+  abstract = toy_abstract()[0]
+  variables = {"params": abstract.params, "batch_stats": abstract.batch_stats}
+  got, _ = checkpoint.load_variables(tmp_path, variables)
+  assert same(got, {"params": states[3].params, "batch_stats": states[3].batch_stats})
+  checkpoint.save(mngr, jax.device_put(advance(state)), Position(4), {"task": "toy"})
+  mngr.wait_until_finished()
+  assert same(checkpoint.restore(mngr, *toy_abstract(), Position()), advance(states[3]))
+  if "crc32" in sums:  # the old steps' checksums are still checked
+    path = tmp_path / "checkpoints" / "3" / "sums" / "metadata"
+    kept = json.loads(path.read_text())
+    kept["crc32"]["batch_stats/m"] = "00000000"
+    path.write_text(json.dumps(kept))
+    with pytest.raises(checkpoint.CheckpointError, match="'batch_stats/m' reads back other"):
+      checkpoint.restore(mngr, *toy_abstract(), Position(), step=3)
+  mngr.close()
+
+
+def test_small_arrays_are_packed_and_large_or_sharded_ones_saved_as_themselves(saved):
+  """The toy state's two 1-MB arrays are saved as themselves, its three small ones in one
+  vector per field and dtype, and ``sums`` says where each sits."""
+  step_dir = saved[0] / "checkpoints" / "3"
+  sums = json.loads((step_dir / "sums" / "metadata").read_text())
+  assert sums["packed"] == {
+    "step": ["step", "int32", 0],
+    "batch_stats/m": ["batch_stats", "float32", 0],
+    "rng": ["rng", "uint32", 0],
+  }
+  assert (
+    set(sums["crc32"])
+    == set(sums["shape"])
+    == {"step", "params/w", "batch_stats/m", "opt_state/mu", "rng"}
+  )
+  tree, _ = checkpoint._packed(checkpoint._leaves(jax.device_put(saved[1][3])))
+  assert set(tree["arrays"]) == {"params", "opt_state"}
+  np.testing.assert_array_equal(
+    tree["packed"]["batch_stats"]["float32"], saved[1][3].batch_stats["m"]
+  )
+  assert not checkpoint._packable(np.zeros(checkpoint.PACK_BELOW_BYTES // 4, np.float32))
+  assert checkpoint._packable(np.zeros(checkpoint.PACK_BELOW_BYTES // 4 - 1, np.float32))
+  assert not checkpoint._packable(jax.random.key(0))  # typed keys: Orbax's own handler
 
 
 def test_when_no_step_restores_the_error_names_each_and_nothing_moves(saved, tmp_path):

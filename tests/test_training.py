@@ -102,6 +102,10 @@ SCRIPT = textwrap.dedent('''
       mngr = checkpoint.manager(sys.argv[3])
       checkpoint.save(mngr, state, It())
       mngr.wait_until_finished()
+      # The arrays split over 'model' are saved as themselves, the small replicated ones packed.
+      sums = json.load(open(f"{sys.argv[3]}/checkpoints/1/sums/metadata"))
+      split = {n for n, x in checkpoint._leaves(state).items() if not x.sharding.is_fully_replicated}
+      assert split and not split & set(sums["packed"]) and len(sums["packed"]) > len(split)
       abstract, data_shardings = state_lib.state_shardings(run.model_config, sgd,
                                                            mesh_lib.make_mesh(8, 1))
       it = It()

@@ -14,6 +14,14 @@ every array (item ``sums``), checked on every read: TensorStore's zstd chunks ca
 so flipped bits inside a data file could otherwise decode to other numbers without an error.
 The same item keeps every array's global shape, which the partial restores compare with their
 target before reading: Orbax's own metadata opens each array (1.8 s for the tiny state).
+
+Small arrays are saved packed. Orbax spends about 2 ms of CPU on every array it writes or
+reads, whatever its size, so the tiny state's 1,458 arrays took ~3 s a save and ~4 s a restore.
+Every array under :data:`PACK_BELOW_BYTES` that is replicated (or on one device) is instead
+copied into one vector per top-level field and dtype (``state/packed/params/float32``); the
+``sums`` item records where each one sits. Larger arrays, which hold nearly all of a big model's
+bytes, and sharded ones are saved as themselves under ``state/arrays/<name>``. Steps saved
+before this (the state as Orbax's tree of the TrainState) restore as before.
 :func:`resume` then tries the next older step, and sets the damaged ones aside in
 ``<workdir>/checkpoints_damaged/`` (never deleted) so that the run can save those steps again.
 """
@@ -41,6 +49,10 @@ from slicetr_jax.training.state import TrainState
 _LEGACY_POSITION = "metadata"
 # Where :func:`resume` moves the steps it could not restore, beside ``checkpoints/``.
 DAMAGED_DIR = "checkpoints_damaged"
+# Replicated arrays smaller than this are saved packed (see above). At ~2 ms an array, Orbax's
+# fixed cost is about that of writing 1 MB; the tiny state keeps 6 arrays of its 1,458 apart,
+# the paper preset 150 (2.4 GB of its 2.4 GB).
+PACK_BELOW_BYTES = 1 << 20
 
 
 class CheckpointError(ValueError):
@@ -119,13 +131,14 @@ def save(
   meta = json.loads(json.dumps(meta or {}))
   position = _Position(data_iterator, data_iterator.get_state())
   fresh = _copied(state)  # before Orbax starts reading
+  tree, sums = _packed(_leaves(state))
   mngr.save(
     step,
     args=ocp.args.Composite(
-      state=ocp.args.StandardSave(state),
+      state=ocp.args.PyTreeSave(tree),  # PyTree args throughout: a manager takes one kind
       data=grain.checkpoint.CheckpointSave(position),
       meta=ocp.args.JsonSave(meta),
-      sums=ocp.args.JsonSave(_sums(state)),
+      sums=ocp.args.JsonSave(sums),
     ),
     force=True,
   )
@@ -155,12 +168,12 @@ def restore(
   legacy = step_dir / "data" / _LEGACY_POSITION
   hint = _other_steps(mngr, step)
   with _reading(step_dir, step, ("state", "data"), hint=hint):
-    items = {"state": ocp.args.StandardRestore(target)}
+    items = {}
     if legacy.exists():
       data_iterator.set_state(legacy.read_text().encode())
     else:
       items["data"] = grain.checkpoint.CheckpointRestore(_Position(data_iterator))
-    return _restore_checked(mngr, step, items, hint=hint)
+    return _restore_checked(mngr, step, target, items, hint=hint)
 
 
 def resume(
@@ -297,41 +310,166 @@ def _copied(state: Any) -> Any:
   )
 
 
-def _sums(state: Any) -> dict[str, Any]:
-  """``{'crc32': {name: hex}, 'shape': {name: [dims]}}``: the CRC of every array one host holds
-  whole (~3 GB/s), and the global shape of every array."""
-  leaves = _leaves(state)
-  arrays = {name: _host_copy(leaf) for name, leaf in leaves.items()}
-  return {
-    "crc32": {name: _crc(a) for name, a in arrays.items() if a is not None},
-    "shape": {name: list(np.shape(leaf)) for name, leaf in leaves.items()},
-  }
+def _packable(leaf: Any) -> bool:
+  """Whether ``leaf`` goes into a packed vector: a numeric array under PACK_BELOW_BYTES that
+  each host holds whole."""
+  dtype = getattr(leaf, "dtype", None)
+  if dtype is None or jax.dtypes.issubdtype(dtype, jax.dtypes.extended):
+    return False
+  if isinstance(leaf, jax.Array) and not leaf.sharding.is_fully_replicated:
+    return False
+  return int(np.prod(np.shape(leaf), dtype=np.int64)) * np.dtype(dtype).itemsize < PACK_BELOW_BYTES
+
+
+def _packed(leaves: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+  """(the tree Orbax saves, the ``sums`` item) of a state's ``{name: leaf}``.
+
+  The tree is ``{'packed': {field: {dtype: (n,) vector}}, 'arrays': {nested names: array}}``,
+  either part left out when empty. The sums are ``{'crc32': {name: hex}, 'shape': {name:
+  [dims]}, 'packed': {name: [field, dtype, offset]}}``: the CRC of every array one host holds
+  whole, every array's global shape, and where each packed one sits.
+  """
+  small = [name for name, leaf in leaves.items() if _packable(leaf)]
+  on_host = jax.device_get([_addressable(leaves[name]) for name in small])  # one transfer
+  parts, layout, ends = {}, {}, {}
+  crc = {}
+  for name, value in zip(small, on_host):
+    value = np.ascontiguousarray(value)
+    field, dtype = name.split("/")[0], value.dtype.name
+    at = ends.get((field, dtype), 0)
+    layout[name], ends[(field, dtype)] = [field, dtype, at], at + value.size
+    parts.setdefault(field, {}).setdefault(dtype, []).append(value.reshape(-1))
+    crc[name] = _crc(value)
+  arrays = {name: leaf for name, leaf in leaves.items() if name not in layout}
+  for name, leaf in arrays.items():
+    whole = _host_copy(leaf)
+    if whole is not None:
+      crc[name] = _crc(whole)
+  tree = {}
+  if parts:
+    tree["packed"] = {f: {d: np.concatenate(v) for d, v in ds.items()} for f, ds in parts.items()}
+  if arrays:
+    tree["arrays"] = unflatten_dict(arrays, sep="/")
+  shapes = {name: list(np.shape(leaf)) for name, leaf in leaves.items()}
+  return tree, {"crc32": crc, "shape": shapes, "packed": layout}
+
+
+def _addressable(leaf: Any) -> Any:
+  if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+    return leaf.addressable_data(0)  # replicated: every host holds it whole
+  return leaf
+
+
+def _damaged_array(step: int, step_dir: pathlib.Path, name: str, what: str, hint: str):
+  return CheckpointError(
+    step,
+    step_dir / "state",
+    f"array {name!r} reads back other "
+    "numbers than were saved (CRC-32 mismatch): a data file is damaged",
+    what=what,
+    hint=hint,
+  )
 
 
 def _restore_checked(
-  mngr: ocp.CheckpointManager, step: int, items: dict[str, Any], what: str = "", hint: str = ""
+  mngr: ocp.CheckpointManager,
+  step: int,
+  target: Any,
+  items: dict[str, Any],
+  what: str = "",
+  hint: str = "",
+  partial: bool = False,
 ) -> Any:
-  """``mngr.restore`` of ``items`` (``state`` among them), then each restored array checked
-  against the CRC saved with it; the state, or a CheckpointError naming the array."""
+  """Restores ``target`` (a tree of ShapeDtypeStructs with shardings; with ``partial`` a
+  subtree of the saved state) and ``items``, then checks each restored array against the
+  CRC-32 saved with it; the state, or a CheckpointError naming the array."""
   step_dir = mngr.directory / str(step)
-  checked = (step_dir / "sums").is_dir()
-  if checked:
-    items = {**items, "sums": ocp.args.JsonRestore()}
+  sums_file = step_dir / "sums" / "metadata"
+  sums = json.loads(sums_file.read_bytes()) if sums_file.is_file() else None  # parsed before
+  if sums is not None and "packed" in sums:
+    return _unpacked(mngr, step, target, items, sums, what, hint)
+  # A step saved before packing: the state is Orbax's tree of the TrainState.
+  items["state"] = ocp.args.PyTreeRestore(
+    item=target,
+    restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+    partial_restore=partial,
+  )
   restored = mngr.restore(step, args=ocp.args.Composite(**items))
-  if checked:
-    saved = restored["sums"].get("crc32", {})
-    for name, leaf in _leaves(restored["state"]).items():
-      array = _host_copy(leaf) if name in saved else None
-      if array is not None and _crc(array) != saved[name]:
-        raise CheckpointError(
-          step,
-          step_dir / "state",
-          f"array {name!r} reads back other "
-          "numbers than were saved (CRC-32 mismatch): a data file is damaged",
-          what=what,
-          hint=hint,
-        )
+  saved = (sums or {}).get("crc32", {})
+  for name, leaf in _leaves(restored["state"]).items():
+    array = _host_copy(leaf) if name in saved else None
+    if array is not None and _crc(array) != saved[name]:
+      raise _damaged_array(step, step_dir, name, what, hint)
   return restored["state"]
+
+
+def _unpacked(
+  mngr: ocp.CheckpointManager,
+  step: int,
+  target: Any,
+  items: dict[str, Any],
+  sums: dict[str, Any],
+  what: str,
+  hint: str,
+) -> Any:
+  """:func:`_restore_checked` of a packed step: reads the vectors of the fields ``target``
+  draws on and its large arrays, checks the CRCs on the host, and places every array."""
+  step_dir = mngr.directory / str(step)
+  layout, shapes, crc = sums["packed"], sums["shape"], sums.get("crc32", {})
+  treedef = jax.tree_util.tree_structure(target)
+  names, wanted = map(list, zip(*_leaves(target).items()))
+  for name, want in zip(names, wanted):
+    if name not in shapes:
+      raise CheckpointError(
+        step, step_dir / "state", f"holds no array {name!r}", what=what, hint=hint
+      )
+    if tuple(shapes[name]) != tuple(want.shape):
+      raise CheckpointError(
+        step,
+        step_dir / "state",
+        f"array {name!r} was saved with shape {tuple(shapes[name])}, not {tuple(want.shape)}",
+        what=what,
+        hint=hint,
+      )
+  sizes = {}
+  for name, (field, dtype, at) in layout.items():
+    end = at + int(np.prod(shapes[name], dtype=np.int64))
+    sizes[(field, dtype)] = max(sizes.get((field, dtype), 0), end)
+  fields = {tuple(layout[name][:2]) for name in names if name in layout}
+  large = {name: want for name, want in zip(names, wanted) if name not in layout}
+  tree, args = {}, {}
+  for field, dtype in sorted(fields):
+    vector = jax.ShapeDtypeStruct((sizes[(field, dtype)],), np.dtype(dtype))
+    tree.setdefault("packed", {}).setdefault(field, {})[dtype] = vector
+    args.setdefault("packed", {}).setdefault(field, {})[dtype] = ocp.RestoreArgs(
+      restore_type=np.ndarray
+    )
+  if large:
+    tree["arrays"] = unflatten_dict(large, sep="/")
+    args["arrays"] = ocp.checkpoint_utils.construct_restore_args(tree["arrays"])
+  items["state"] = ocp.args.PyTreeRestore(item=tree, restore_args=args, partial_restore=True)
+  restored = mngr.restore(step, args=ocp.args.Composite(**items))["state"]
+  vectors = restored.get("packed", {})
+  read = _leaves(restored.get("arrays", {}))
+  host, leaves = [], {}
+  for name, want in zip(names, wanted):
+    if name in layout:
+      field, dtype, at = layout[name]
+      value = np.asarray(vectors[field][dtype][at : at + int(np.prod(want.shape, dtype=np.int64))])
+      value = value.reshape(want.shape)
+      if name in crc and _crc(value) != crc[name]:
+        raise _damaged_array(step, step_dir, name, what, hint)
+      host.append((name, value.astype(want.dtype, copy=False), want.sharding))
+    else:
+      leaf = read[name]
+      whole = _host_copy(leaf) if name in crc else None
+      if whole is not None and _crc(whole) != crc[name]:
+        raise _damaged_array(step, step_dir, name, what, hint)
+      leaves[name] = leaf
+  if host:
+    placed = jax.device_put([v for _, v, _ in host], [s for _, _, s in host], may_alias=False)
+    leaves.update((name, array) for (name, _, _), array in zip(host, placed))
+  return jax.tree_util.tree_unflatten(treedef, [leaves[name] for name in names])
 
 
 # --- Naming what failed -----------------------------------------------------------------------
@@ -534,19 +672,7 @@ def _partial_restore(
       f"{what}: the arrays in {directory / str(step)} have other shapes than this model's; {fix}"
     )
   with _reading(directory / str(step), step, ("state",), what_failed, hint):
-    return _restore_checked(
-      mngr,
-      step,
-      {
-        "state": ocp.args.PyTreeRestore(
-          item=target,
-          restore_args=ocp.checkpoint_utils.construct_restore_args(target),
-          partial_restore=True,
-        )
-      },
-      what_failed,
-      hint,
-    )
+    return _restore_checked(mngr, step, target, {}, what_failed, hint, partial=True)
 
 
 def load_backbone(
