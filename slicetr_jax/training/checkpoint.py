@@ -14,6 +14,8 @@ every array (item ``sums``), checked on every read: TensorStore's zstd chunks ca
 so flipped bits inside a data file could otherwise decode to other numbers without an error.
 The same item keeps every array's global shape, which the partial restores compare with their
 target before reading: Orbax's own metadata opens each array (1.8 s for the tiny state).
+:func:`resume` then tries the next older step, and sets the damaged ones aside in
+``<workdir>/checkpoints_damaged/`` (never deleted) so that the run can save those steps again.
 
 Small arrays are saved packed. Orbax spends about 2 ms of CPU on every array it writes or
 reads, whatever its size, so the tiny state's 1,458 arrays took ~3 s a save and ~4 s a restore.
@@ -22,8 +24,6 @@ copied into one vector per top-level field and dtype (``state/packed/params/floa
 ``sums`` item records where each one sits. Larger arrays, which hold nearly all of a big model's
 bytes, and sharded ones are saved as themselves under ``state/arrays/<name>``. Steps saved
 before this (the state as Orbax's tree of the TrainState) restore as before.
-:func:`resume` then tries the next older step, and sets the damaged ones aside in
-``<workdir>/checkpoints_damaged/`` (never deleted) so that the run can save those steps again.
 """
 
 from __future__ import annotations
@@ -417,7 +417,7 @@ def _unpacked(
   step_dir = mngr.directory / str(step)
   layout, shapes, crc = sums["packed"], sums["shape"], sums.get("crc32", {})
   treedef = jax.tree_util.tree_structure(target)
-  names, wanted = map(list, zip(*_leaves(target).items()))
+  names, wanted = list(_leaves(target)), list(_leaves(target).values())
   for name, want in zip(names, wanted):
     if name not in shapes:
       raise CheckpointError(
