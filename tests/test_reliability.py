@@ -332,6 +332,13 @@ def test_an_array_that_reads_back_other_numbers_is_named_by_its_crc(saved, tmp_p
   assert step == 3 and same(
     got, {"params": saved[1][3].params, "batch_stats": saved[1][3].batch_stats}
   )
+  # A packed array is checked too, on the host, before it is placed.
+  saved_sums = json.loads((saved[0] / "checkpoints" / "3" / "sums" / "metadata").read_text())
+  assert "batch_stats/m" in saved_sums["packed"]
+  saved_sums["crc32"]["batch_stats/m"] = "00000000"
+  sums.write_text(json.dumps(saved_sums))
+  with pytest.raises(checkpoint.CheckpointError, match="array 'batch_stats/m' reads back other"):
+    checkpoint.load_variables(tmp_path, variables)
 
 
 def test_the_checksums_take_every_dtype_of_a_state(tmp_path):
@@ -415,6 +422,7 @@ def test_a_step_saved_before_packing_restores_and_resumes(saved, tmp_path, sums)
   assert same(got, {"params": states[3].params, "batch_stats": states[3].batch_stats})
   checkpoint.save(mngr, jax.device_put(advance(state)), Position(4), {"task": "toy"})
   mngr.wait_until_finished()
+  assert "packed" in json.loads((tmp_path / "checkpoints/4/sums/metadata").read_text())
   assert same(checkpoint.restore(mngr, *toy_abstract(), Position()), advance(states[3]))
   if "crc32" in sums:  # the old steps' checksums are still checked
     path = tmp_path / "checkpoints" / "3" / "sums" / "metadata"
@@ -449,6 +457,33 @@ def test_small_arrays_are_packed_and_large_or_sharded_ones_saved_as_themselves(s
   assert not checkpoint._packable(np.zeros(checkpoint.PACK_BELOW_BYTES // 4, np.float32))
   assert checkpoint._packable(np.zeros(checkpoint.PACK_BELOW_BYTES // 4 - 1, np.float32))
   assert not checkpoint._packable(jax.random.key(0))  # typed keys: Orbax's own handler
+
+
+def test_a_packed_step_without_its_sums_is_damaged_and_the_resume_goes_on(saved, tmp_path):
+  # The layout of the packed arrays is in ``sums``: without it the step cannot be read whole.
+  shutil.copytree(saved[0] / "checkpoints", tmp_path / "checkpoints")
+  shutil.rmtree(tmp_path / "checkpoints" / "3" / "sums")
+  reports = []
+  mngr = checkpoint.manager(tmp_path)
+  state, _, step = checkpoint.resume(mngr, *toy_abstract(), Position(), report=reports.append)
+  assert step == 2 and same(state, saved[1][2])
+  assert reports[0].startswith(f"checkpoint step 3: {tmp_path / 'checkpoints' / '3'}"), reports
+  mngr.close()
+
+
+def test_a_packed_step_refuses_a_target_of_other_shapes_or_names(saved):
+  mngr = checkpoint.manager(saved[0])
+  abstract, shardings = toy_abstract()
+  other = abstract.replace(batch_stats={"m": jax.ShapeDtypeStruct((3,), np.float32)})
+  with pytest.raises(
+    checkpoint.CheckpointError, match=r"3/state: array 'batch_stats/m' was saved with shape"
+  ):
+    checkpoint.restore(mngr, other, shardings, Position())
+  more = abstract.replace(batch_stats={"m": abstract.batch_stats["m"], "v": abstract.step})
+  more_shardings = shardings.replace(batch_stats={"m": shardings.step, "v": shardings.step})
+  with pytest.raises(checkpoint.CheckpointError, match="holds no array 'batch_stats/v'"):
+    checkpoint.restore(mngr, more, more_shardings, Position())
+  mngr.close()
 
 
 def test_when_no_step_restores_the_error_names_each_and_nothing_moves(saved, tmp_path):
