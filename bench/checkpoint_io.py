@@ -75,9 +75,7 @@ def main() -> None:
   try:
     mngr = checkpoint.manager(os.path.join(root, "packed"))
     plain = ocp.StandardCheckpointer()
-    target = jax.tree_util.tree_map(
-      lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
-    )
+    target = checkpoint._abstract(abstract, shardings)
     for i in range(args.rounds):
       state = state.replace(step=state.step + 1)
 

@@ -281,8 +281,18 @@ def _host_copy(leaf: Any) -> np.ndarray | None:
   if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
     if not leaf.sharding.is_fully_replicated:
       return None
-    leaf = leaf.addressable_data(0)
-  return np.ascontiguousarray(np.asarray(leaf))
+  return np.ascontiguousarray(np.asarray(_addressable(leaf)))
+
+
+def _addressable(leaf: Any) -> Any:
+  """``leaf``, or this host's whole copy of a replicated array that spans processes."""
+  if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+    return leaf.addressable_data(0)
+  return leaf
+
+
+def _size(shape: Any) -> int:
+  return int(np.prod(shape, dtype=np.int64))
 
 
 def _crc(array: np.ndarray) -> str:
@@ -318,7 +328,7 @@ def _packable(leaf: Any) -> bool:
     return False
   if isinstance(leaf, jax.Array) and not leaf.sharding.is_fully_replicated:
     return False
-  return int(np.prod(np.shape(leaf), dtype=np.int64)) * np.dtype(dtype).itemsize < PACK_BELOW_BYTES
+  return _size(np.shape(leaf)) * np.dtype(dtype).itemsize < PACK_BELOW_BYTES
 
 
 def _packed(leaves: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -354,21 +364,20 @@ def _packed(leaves: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
   return tree, {"crc32": crc, "shape": shapes, "packed": layout}
 
 
-def _addressable(leaf: Any) -> Any:
-  if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
-    return leaf.addressable_data(0)  # replicated: every host holds it whole
-  return leaf
-
-
-def _damaged_array(step: int, step_dir: pathlib.Path, name: str, what: str, hint: str):
-  return CheckpointError(
-    step,
-    step_dir / "state",
-    f"array {name!r} reads back other "
-    "numbers than were saved (CRC-32 mismatch): a data file is damaged",
-    what=what,
-    hint=hint,
-  )
+def _check_crc(
+  array: np.ndarray | None, crc: dict[str, str], name: str, step: int, step_dir, what, hint
+) -> None:
+  """Raises a CheckpointError naming ``name`` when ``array`` (None: not whole on this host) has
+  another CRC-32 than the one saved for it (none saved: unchecked)."""
+  if array is not None and name in crc and _crc(array) != crc[name]:
+    raise CheckpointError(
+      step,
+      step_dir / "state",
+      f"array {name!r} reads back other "
+      "numbers than were saved (CRC-32 mismatch): a data file is damaged",
+      what=what,
+      hint=hint,
+    )
 
 
 def _restore_checked(
@@ -397,9 +406,7 @@ def _restore_checked(
   restored = mngr.restore(step, args=ocp.args.Composite(**items))
   saved = (sums or {}).get("crc32", {})
   for name, leaf in _leaves(restored["state"]).items():
-    array = _host_copy(leaf) if name in saved else None
-    if array is not None and _crc(array) != saved[name]:
-      raise _damaged_array(step, step_dir, name, what, hint)
+    _check_crc(_host_copy(leaf) if name in saved else None, saved, name, step, step_dir, what, hint)
   return restored["state"]
 
 
@@ -417,8 +424,8 @@ def _unpacked(
   step_dir = mngr.directory / str(step)
   layout, shapes, crc = sums["packed"], sums["shape"], sums.get("crc32", {})
   treedef = jax.tree_util.tree_structure(target)
-  names, wanted = list(_leaves(target)), list(_leaves(target).values())
-  for name, want in zip(names, wanted):
+  wanted = _leaves(target)
+  for name, want in wanted.items():
     if name not in shapes:
       raise CheckpointError(
         step, step_dir / "state", f"holds no array {name!r}", what=what, hint=hint
@@ -433,10 +440,10 @@ def _unpacked(
       )
   sizes = {}
   for name, (field, dtype, at) in layout.items():
-    end = at + int(np.prod(shapes[name], dtype=np.int64))
+    end = at + _size(shapes[name])
     sizes[(field, dtype)] = max(sizes.get((field, dtype), 0), end)
-  fields = {tuple(layout[name][:2]) for name in names if name in layout}
-  large = {name: want for name, want in zip(names, wanted) if name not in layout}
+  fields = {tuple(layout[name][:2]) for name in wanted if name in layout}
+  large = {name: want for name, want in wanted.items() if name not in layout}
   tree, args = {}, {}
   for field, dtype in sorted(fields):
     vector = jax.ShapeDtypeStruct((sizes[(field, dtype)],), np.dtype(dtype))
@@ -452,24 +459,19 @@ def _unpacked(
   vectors = restored.get("packed", {})
   read = _leaves(restored.get("arrays", {}))
   host, leaves = [], {}
-  for name, want in zip(names, wanted):
+  for name, want in wanted.items():
     if name in layout:
       field, dtype, at = layout[name]
-      value = np.asarray(vectors[field][dtype][at : at + int(np.prod(want.shape, dtype=np.int64))])
-      value = value.reshape(want.shape)
-      if name in crc and _crc(value) != crc[name]:
-        raise _damaged_array(step, step_dir, name, what, hint)
+      value = np.asarray(vectors[field][dtype][at : at + _size(want.shape)]).reshape(want.shape)
+      _check_crc(value, crc, name, step, step_dir, what, hint)
       host.append((name, value.astype(want.dtype, copy=False), want.sharding))
     else:
-      leaf = read[name]
-      whole = _host_copy(leaf) if name in crc else None
-      if whole is not None and _crc(whole) != crc[name]:
-        raise _damaged_array(step, step_dir, name, what, hint)
-      leaves[name] = leaf
+      leaf = leaves[name] = read[name]
+      _check_crc(_host_copy(leaf) if name in crc else None, crc, name, step, step_dir, what, hint)
   if host:
     placed = jax.device_put([v for _, v, _ in host], [s for _, _, s in host], may_alias=False)
     leaves.update((name, array) for (name, _, _), array in zip(host, placed))
-  return jax.tree_util.tree_unflatten(treedef, [leaves[name] for name in names])
+  return jax.tree_util.tree_unflatten(treedef, [leaves[name] for name in wanted])
 
 
 # --- Naming what failed -----------------------------------------------------------------------
