@@ -30,6 +30,7 @@ def run(tfds_dir, tmp_path_factory):
   workdir = tmp_path_factory.mktemp("refine") / "localize"
   config = recipe.load("localize:tiny", ROOT / "configs")
   config.data_dir = str(tfds_dir)
+  config.num_pairs = 1  # what registration refines does not depend on the depth; compiles faster
   config.refine.num_points = 1024
   config.refine.search_radius = 160.0  # an untrained network's poses: anywhere in the town
   make_checkpoint(workdir, config, step=3, translation_mean=stats.mean, translation_std=stats.std)

@@ -172,6 +172,10 @@ class ConvStack(nn.Module):
   """1×1 convs on the last (channel) axis, BN + ReLU after each but optionally the last.
 
   Input (..., C_in), output (..., widths[-1]). BatchNorm statistics run over all leading axes.
+  With ``fused_bn`` the stack runs on rows, (prod(...), C): XLA's CPU products and their
+  gradients are faster on 2-D operands than on (B, D, C) ones, 1.15-1.25× a train step
+  (docs/performance.md). Flax's unfused BatchNorm keeps the (..., C) layout that the
+  quickstart's reference losses were recorded with (tests/test_train.py).
   """
 
   widths: Sequence[int]
@@ -182,12 +186,15 @@ class ConvStack(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    lead = x.shape[:-1]
+    if self.fused_bn:
+      x = x.reshape(-1, x.shape[-1])
     for i, (width, axes) in enumerate(zip(self.widths, self.axes)):
       x = dense(width, axes, dtype=self.dtype, name=f"conv{i}")(x)
       if self.linear_last and i == len(self.widths) - 1:
         break
       x = bn_relu(train, axes[1], dtype=self.dtype, fused=self.fused_bn, name=f"bn{i}")(x)
-    return x
+    return x.reshape(*lead, x.shape[-1])
 
 
 class SliceMLP(nn.Module):
