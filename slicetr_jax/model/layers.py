@@ -173,9 +173,10 @@ class ConvStack(nn.Module):
 
   Input (..., C_in), output (..., widths[-1]). BatchNorm statistics run over all leading axes.
   With ``fused_bn`` the stack runs on rows, (prod(...), C): XLA's CPU products and their
-  gradients are faster on 2-D operands than on (B, D, C) ones, 1.15-1.25× a train step
-  (docs/performance.md). Flax's unfused BatchNorm keeps the (..., C) layout that the
-  quickstart's reference losses were recorded with (tests/test_train.py).
+  gradients are faster on 2-D operands than on (B, D, C) ones, about 1.18× the tiny step at
+  batch 16 and the small step at batch 8 (docs/performance.md). Flax's unfused BatchNorm keeps
+  the (..., C) layout that the quickstart's reference losses were recorded with
+  (tests/test_train.py).
   """
 
   widths: Sequence[int]
