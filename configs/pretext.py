@@ -20,5 +20,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # (docs/pretext.md); a bounded jitter, in degrees, does not. 0 turns it off.
   c.yaw_jitter_deg = 0.0
   c.batch_size = 8
-  c.num_epochs = 70 if tiny else 100  # tiny: 2,940 steps, 6-12 minutes on 2 CPU cores
+  c.num_epochs = 70 if tiny else 100  # tiny: 2,940 steps, 5-12 minutes on 2 CPU cores
   return c

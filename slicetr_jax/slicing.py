@@ -41,6 +41,12 @@ _KEY_BITS = 32
 SORTS = ("auto", "xla", "host", "native")
 
 
+# Without the kernel, "auto" sorts on the host only above this many rows: the callback's round
+# trip costs more than XLA's sort below it (in the tiny train step, 8 frames: equal at 65,536
+# rows, 17% slower at 32,768, 19% at 16,384; docs/slicing.md).
+HOST_SORT_ABOVE = 65_536
+
+
 def _xla_sort(keys: jax.Array) -> jax.Array:
   return jax.lax.sort(keys, is_stable=False)
 
@@ -82,7 +88,7 @@ def sort_and_search(
   host = functools.partial(_sort_then_search, _host_sort)
   native = sort_kernel.sort_and_search
   if how == "auto":
-    cpu = native if sort_kernel.available() else host
+    cpu = native if sort_kernel.available() else host if keys.shape[-1] > HOST_SORT_ABOVE else xla
     return jax.lax.platform_dependent(keys, bounds, cpu=cpu, default=xla)
   return {"xla": xla, "host": host, "native": native}[how](keys, bounds)
 
@@ -106,8 +112,9 @@ class SliceConfig:
       ``"native"``: the package's CPU kernel (:mod:`slicetr_jax.sort_kernel`), a
       counting sort inside the compiled program; CPU only.
       ``"auto"`` (default): on the CPU backend, where XLA's comparator sort is
-      about 10x slower than NumPy's, native where it was built and host
-      otherwise; XLA elsewhere. The keys are unique, so every choice gives
+      about 10x slower than NumPy's, native where it was built; otherwise host
+      for frames of more than ``HOST_SORT_ABOVE`` rows and XLA for smaller ones.
+      XLA on every other backend. The keys are unique, so every choice gives
       bit-identical slices.
   """
 

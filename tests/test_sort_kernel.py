@@ -111,13 +111,20 @@ def test_native_slices_equal_the_xla_sorts(seed, n):
   np.testing.assert_array_equal(a[1], b[1])
 
 
-def test_auto_sorts_on_the_host_where_the_kernel_is_missing(monkeypatch):
+@pytest.mark.parametrize(
+  "n, on_host",
+  [(slicing.HOST_SORT_ABOVE + 1, True), (slicing.HOST_SORT_ABOVE, False), (4096, False)],
+)
+def test_auto_sorts_large_frames_on_the_host_where_the_kernel_is_missing(monkeypatch, n, on_host):
+  """Without the kernel: NumPy's sort through a callback above HOST_SORT_ABOVE rows, XLA's sort
+  at and below it; the same results either way."""
   rng = np.random.default_rng(2)
-  keys, bounds = packed(rng, 4096), np.arange(0, 2**32 - 1, 2**28, dtype=np.uint32)
+  keys, bounds = packed(rng, n), np.arange(0, 2**32 - 1, 2**28, dtype=np.uint32)
   monkeypatch.setattr(sort_kernel, "available", lambda: False)
   lowered = jax.jit(lambda k, b: slicing.sort_and_search(k, b, "auto")).lower(keys, bounds)
   text = lowered.as_text()
-  assert sort_kernel.TARGET not in text and "callback" in text  # NumPy's sort, on the host
+  assert sort_kernel.TARGET not in text
+  assert ("callback" in text) == on_host and ("stablehlo.sort" in text) != on_host, text[:2000]
   order, positions = lowered.compile()(keys, bounds)
   want_order, want_positions = expected(keys, bounds)
   np.testing.assert_array_equal(order, want_order)

@@ -51,10 +51,10 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.prefetch = 2
 
   # Slicing geometry (slicetr_jax.slicing.SliceConfig); D must equal the model preset's.
-  # sort 'auto' sorts with the package's kernel on CPU (NumPy on the host where it was not
-  # built), with lax.sort elsewhere; 'xla' always lax.sort. Measured inside the train step on
-  # the CPU (docs/performance.md): the kernel pays off for 131,072-point frames; for tiny's
-  # 16,384-point frames it is within noise of 'xla' (+5%), so tiny keeps 'xla'.
+  # sort 'auto' sorts with the package's kernel on CPU (where it was not built: NumPy on the
+  # host for large frames, lax.sort for small ones), with lax.sort elsewhere; 'xla' always
+  # lax.sort. The slices are the same bits either way. Inside the tiny train step on the CPU
+  # the kernel is 5-6% faster than lax.sort at batch 8 (docs/performance.md, 2026-12-24).
   c.slicing = ml_collections.ConfigDict(
     dict(
       num_slices=36,
@@ -63,7 +63,7 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
       max_radius=70.0,
       min_radius=0.0,
       points_per_slice=64 if tiny else 2048,
-      sort="xla" if tiny else "auto",
+      sort="auto",
     )
   )
 
