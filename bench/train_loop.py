@@ -1,12 +1,13 @@
 """End-to-end training throughput: train.py itself (input pipeline, host-to-device transfer,
 on-device slicing, logging) with and without prefetching, against the bare step.
 
-    python bench/train_loop.py [--recipe=pretext:tiny] [--steps=200]
+    python bench/train_loop.py [--recipe=pretext:tiny] [--steps=200] [--rounds=3]
 
-Every row comes from one run on one machine:
+Every row comes from one run on one machine, the rows alternated round by round:
 
 - **bare step**: ``bench/train_step.py``'s median step time for the recipe's preset, with the
-  recipe's slicing sort (a fresh subprocess);
+  recipe's slicing sort (a fresh subprocess, with the huge-page tunable that ``train.py`` sets
+  for itself);
 - **train.py, prefetch N**: a real ``train.py`` run of ``--steps`` steps in a temporary
   workdir, with evaluation and checkpoints pushed past the end. The figure is the median of
   the frames/s that train.py logs (it leaves out compilation, evaluation and saving).
@@ -49,8 +50,24 @@ def train_py_fps(recipe: str, steps: int, prefetch: int, workdir: pathlib.Path) 
   return statistics.median(fps)
 
 
+def step_environment() -> dict[str, str]:
+  """The environment train.py runs in: this one, with the huge-page tunable that train.py
+  re-executes itself with where it helps (slicetr_jax/training/host_memory.py). The bare step
+  needs it too, or the comparison measures glibc's page faults, not the loop."""
+  from slicetr_jax.training import host_memory
+
+  env = dict(os.environ, PYTHONPATH=str(ROOT))
+  if sys.platform.startswith("linux"):
+    env = (
+      host_memory.huge_page_environment(env, host_memory.glibc_version(), host_memory.thp_mode())
+      or env
+    )
+  return env
+
+
 def bare_step_fps(preset: str, sort: str, task: str) -> float:
-  """The bare train step's frames/s, from bench/train_step.py in a subprocess."""
+  """The bare train step's frames/s, from bench/train_step.py in a subprocess, in the
+  environment train.py runs in."""
   with tempfile.TemporaryDirectory() as tmp:
     out = pathlib.Path(tmp) / "step.json"
     subprocess.run(
@@ -67,7 +84,7 @@ def bare_step_fps(preset: str, sort: str, task: str) -> float:
       check=True,
       capture_output=True,
       text=True,
-      env=dict(os.environ, PYTHONPATH=str(ROOT)),
+      env=step_environment(),
     )
     return json.loads(out.read_text())["presets"][preset]["derived"]["train_fps"]
 
@@ -77,29 +94,32 @@ def main() -> None:
   parser.add_argument("--recipe", default="pretext:tiny")
   parser.add_argument("--steps", type=int, default=200)
   parser.add_argument("--prefetch", default="0,2", help="prefetch depths to compare")
+  parser.add_argument("--rounds", type=int, default=3, help="alternated rounds of every run")
   args = parser.parse_args()
   sys.path.insert(0, str(ROOT))
   from slicetr_jax.training import recipe as recipe_lib  # noqa: E402 (after the path)
 
   config = recipe_lib.load(args.recipe, ROOT / "configs")
   sort = config.slicing.sort
-  bare = bare_step_fps(config.model, sort, config.task)
-  rows = [("bare step (bench/train_step.py)", bare)]
-  for depth in (int(d) for d in args.prefetch.split(",")):
-    with tempfile.TemporaryDirectory() as tmp:
-      rows.append(
-        (
-          f"train.py, prefetch {depth}",
-          train_py_fps(args.recipe, args.steps, depth, pathlib.Path(tmp)),
-        )
-      )
+  depths = [int(d) for d in args.prefetch.split(",")]
+  names = ["bare step (bench/train_step.py)"] + [f"train.py, prefetch {d}" for d in depths]
+  runs: dict[str, list[float]] = {name: [] for name in names}
+  # Rounds alternate the runs, so that a drift in the machine's speed hits all of them alike.
+  for _ in range(args.rounds):
+    runs[names[0]].append(bare_step_fps(config.model, sort, config.task))
+    for name, depth in zip(names[1:], depths):
+      with tempfile.TemporaryDirectory() as tmp:
+        runs[name].append(train_py_fps(args.recipe, args.steps, depth, pathlib.Path(tmp)))
   print(
     f"# {args.recipe}: batch {config.batch_size}, Nmax {config.max_points}, slicing sort "
-    f"{sort}, {args.steps} steps; {os.cpu_count()} cores"
+    f"{sort}, {args.steps} steps, {args.rounds} alternated rounds; {os.cpu_count()} cores"
   )
-  print("| run | frames/s | of the bare step |\n| --- | ---: | ---: |")
-  for name, fps in rows:
-    print(f"| {name} | {fps:.1f} | {fps / bare:.0%} |")
+  bare = statistics.median(runs[names[0]])
+  print("| run | frames/s (median) | per round | of the bare step |\n| --- | ---: | --- | ---: |")
+  for name, values in runs.items():
+    fps = statistics.median(values)
+    each = ", ".join(f"{v:.1f}" for v in values)
+    print(f"| {name} | {fps:.1f} | {each} | {fps / bare:.0%} |")
 
 
 if __name__ == "__main__":
