@@ -42,8 +42,8 @@ SORTS = ("auto", "xla", "host", "native")
 
 
 # Without the kernel, "auto" sorts on the host only above this many rows: the callback's round
-# trip costs more than XLA's sort below it (in the tiny train step, 8 frames: equal at 65,536
-# rows, 17% slower at 32,768, 19% at 16,384; docs/slicing.md).
+# trip costs more than XLA's sort below it (the tiny train step, 8 frames, took as long at 65,536
+# rows, 17% longer at 32,768 and 23% longer at 16,384; docs/performance.md).
 HOST_SORT_ABOVE = 65_536
 
 
