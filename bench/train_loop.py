@@ -57,12 +57,11 @@ def step_environment() -> dict[str, str]:
   from slicetr_jax.training import host_memory
 
   env = dict(os.environ, PYTHONPATH=str(ROOT))
-  if sys.platform.startswith("linux"):
-    env = (
-      host_memory.huge_page_environment(env, host_memory.glibc_version(), host_memory.thp_mode())
-      or env
-    )
-  return env
+  # None outside glibc >= 2.35 with THP on, or where the tunable is set already.
+  tuned = host_memory.huge_page_environment(
+    env, host_memory.glibc_version(), host_memory.thp_mode()
+  )
+  return tuned or env
 
 
 def bare_step_fps(preset: str, sort: str, task: str) -> float:

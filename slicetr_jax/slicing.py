@@ -88,7 +88,10 @@ def sort_and_search(
   host = functools.partial(_sort_then_search, _host_sort)
   native = sort_kernel.sort_and_search
   if how == "auto":
-    cpu = native if sort_kernel.available() else host if keys.shape[-1] > HOST_SORT_ABOVE else xla
+    if sort_kernel.available():
+      cpu = native
+    else:
+      cpu = host if keys.shape[-1] > HOST_SORT_ABOVE else xla
     return jax.lax.platform_dependent(keys, bounds, cpu=cpu, default=xla)
   return {"xla": xla, "host": host, "native": native}[how](keys, bounds)
 
