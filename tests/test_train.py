@@ -169,8 +169,8 @@ def test_every_task_is_one_object_and_no_entry_point_names_one():
 # first rows of the full 2,940-step run.
 #
 # XLA compiles for the host CPU, and its vector width changes the rounding: the same code logs
-# other numbers on an AVX-512 Xeon and an AVX2 EPYC. So each CPU kind has its own reference, each
-# logged by that commit on such a machine. The runs use flax's BatchNorm then ReLU
+# other numbers on an AVX-512 Xeon, an AVX2 EPYC and an AVX-512 EPYC. So each CPU kind has its own
+# reference, each logged by that commit on such a machine. The runs use flax's BatchNorm then ReLU
 # (fused_bn=False), the arithmetic that code had: the fused op computes the same formula in fewer
 # passes, which rounds alike on the Xeon but not on the EPYC (its step-1 loss there is 2e-5
 # off, and Adam's lr·sign(g) steps grow that); tests/test_model_options.py compares the two.
@@ -187,10 +187,17 @@ QUICKSTART = {
     15: (3.9553139209747314, 0.0, 8685.0830078125),
     20: (4.029295921325684, 0.07500000298023224, 6828.5908203125),
   },
+  "AuthenticAMD avx512": {  # 2026-12-24, AMD EPYC (Zen 5, KVM), 2 cores
+    5: (3.3437302112579346, 0.02500000037252903, 16213.5546875),
+    10: (3.378690004348755, 0.0, 10359.3935546875),
+    15: (3.788618564605713, 0.05000000074505806, 7846.02880859375),
+    20: (3.6856117248535156, 0.02500000037252903, 5814.875),
+  },
 }
 QUICKSTART_EVAL = {
   "GenuineIntel avx512": {10: (4.916006565093994, 0.0), 20: (5.568742752075195, 0.0)},
   "AuthenticAMD avx2": {10: (4.910825252532959, 0.0), 20: (5.467757940292358, 0.0)},
+  "AuthenticAMD avx512": {10: (4.773801565170288, 0.0), 20: (4.721825361251831, 0.0)},
 }
 
 
