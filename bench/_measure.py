@@ -42,6 +42,17 @@ def cpu_name() -> str:
   return platform.processor() or "unknown CPU"
 
 
+def huge_pages() -> str:
+  """glibc's huge-page tunable as this process started: ``hugetlb=1`` (what ``train.py`` and
+  the step benchmarks re-execute themselves with, slicetr_jax/training/host_memory.py) or
+  ``off``."""
+  for item in os.environ.get("GLIBC_TUNABLES", "").split(":"):
+    name, _, value = item.partition("=")
+    if name == "glibc.malloc.hugetlb":
+      return "off" if value == "0" else f"hugetlb={value}"
+  return "off"
+
+
 def physical_memory_bytes() -> int:
   return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 

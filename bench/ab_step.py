@@ -16,6 +16,10 @@ which is exact and per variant, where a process peak would mix the variants.
 
 Shared machines drift by ±10-20% over minutes (docs/performance.md): differences under the
 interquartile ranges are noise.
+
+Like ``train.py``, it re-executes itself with glibc's huge-page tunable
+(``slicetr_jax/training/host_memory.py``), so that its steps run in the memory setup of
+training; ``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` opts out. The header says which.
 """
 
 from __future__ import annotations
@@ -29,6 +33,13 @@ import time
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE)]
+
+from slicetr_jax.training import host_memory  # noqa: E402 (imports nothing heavy)
+
+if __name__ == "__main__":
+  # The step in train.py's memory setup (glibc's huge pages), before JAX allocates anything;
+  # GLIBC_TUNABLES=glibc.malloc.hugetlb=0 opts out.
+  host_memory.reexec_with_huge_pages()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -105,7 +116,8 @@ def main() -> int:
   print(
     f"# {args.preset} {args.task} train step, batch {args.batch}, sort={args.sort}: "
     f"{args.rounds} interleaved rounds × {args.steps} steps per variant; {m.cpu_name()}, "
-    f"{os.cpu_count()} cores (load {os.getloadavg()[0]:.1f} at the end); jax {jax.__version__}"
+    f"{os.cpu_count()} cores (load {os.getloadavg()[0]:.1f} at the end); jax {jax.__version__}; "
+    f"glibc huge pages {m.huge_pages()}"
   )
   print("# matmul peak: " + ", ".join(f"{d} {p / 1e9:.1f} GFLOP/s" for d, p in peaks.items()))
   print(

@@ -18,6 +18,10 @@ JAX records in its metadata:
 
 Times are the sum of the operations' durations over every thread, per step. On a multi-core
 CPU, operations of one step overlap, so the sum may exceed the wall time; the table gives both.
+
+Like ``train.py``, it re-executes itself with glibc's huge-page tunable
+(``slicetr_jax/training/host_memory.py``), so that its steps run in the memory setup of
+training; ``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` opts out. The header says which.
 """
 
 from __future__ import annotations
@@ -33,6 +37,13 @@ import time
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE)]
+
+from slicetr_jax.training import host_memory  # noqa: E402 (imports nothing heavy)
+
+if __name__ == "__main__":
+  # The step in train.py's memory setup (glibc's huge pages), before JAX allocates anything;
+  # GLIBC_TUNABLES=glibc.malloc.hugetlb=0 opts out.
+  host_memory.reexec_with_huge_pages()
 
 import jax  # noqa: E402
 
@@ -155,7 +166,8 @@ def main() -> int:
   print(
     f"# {args.preset}, {args.variant}, sort={args.sort}: {args.task} train step, "
     f"batch {args.batch}, "
-    f"{args.steps} profiled steps; {m.cpu_name()}; jax {jax.__version__}"
+    f"{args.steps} profiled steps; {m.cpu_name()}; jax {jax.__version__}; "
+    f"glibc huge pages {m.huge_pages()}"
   )
   print(
     f"# wall {wall * 1e3:.1f} ms/step; operations {total / 1e6:.1f} ms/step summed over "

@@ -50,23 +50,10 @@ def train_py_fps(recipe: str, steps: int, prefetch: int, workdir: pathlib.Path) 
   return statistics.median(fps)
 
 
-def step_environment() -> dict[str, str]:
-  """The environment train.py runs in: this one, with the huge-page tunable that train.py
-  re-executes itself with where it helps (slicetr_jax/training/host_memory.py). The bare step
-  needs it too, or the comparison measures glibc's page faults, not the loop."""
-  from slicetr_jax.training import host_memory
-
-  env = dict(os.environ, PYTHONPATH=str(ROOT))
-  # None outside glibc >= 2.35 with THP on, or where the tunable is set already.
-  tuned = host_memory.huge_page_environment(
-    env, host_memory.glibc_version(), host_memory.thp_mode()
-  )
-  return tuned or env
-
-
 def bare_step_fps(preset: str, sort: str, task: str) -> float:
-  """The bare train step's frames/s, from bench/train_step.py in a subprocess, in the
-  environment train.py runs in."""
+  """The bare train step's frames/s, from bench/train_step.py in a subprocess: it re-executes
+  itself with the huge-page tunable train.py sets, or the comparison would measure glibc's page
+  faults, not the loop."""
   with tempfile.TemporaryDirectory() as tmp:
     out = pathlib.Path(tmp) / "step.json"
     subprocess.run(
@@ -83,7 +70,7 @@ def bare_step_fps(preset: str, sort: str, task: str) -> float:
       check=True,
       capture_output=True,
       text=True,
-      env=step_environment(),
+      env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
     return json.loads(out.read_text())["presets"][preset]["derived"]["train_fps"]
 

@@ -41,6 +41,10 @@ Runs one preset at a time, each in a fresh subprocess (so that peak memory is it
 paper preset takes minutes on a CPU and may not fit a small machine at batch 8:
 ``--max_rss_gb`` (default 80 % of physical memory) caps each child's address space on the CPU
 so that the child fails, not the machine. Progress goes to stderr, the table to stdout.
+
+Like ``train.py``, it re-executes itself with glibc's huge-page tunable
+(``slicetr_jax/training/host_memory.py``), so that its steps run in the memory setup of
+training; ``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` opts out. The header says which.
 """
 
 from __future__ import annotations
@@ -63,6 +67,13 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 # Runnable as `python bench/train_step.py` from a checkout without `pip install -e .`.
 sys.path[:0] = [str(ROOT), str(HERE)]
+
+from slicetr_jax.training import host_memory  # noqa: E402 (imports nothing heavy)
+
+if __name__ == "__main__":
+  # The step in train.py's memory setup (glibc's huge pages), before JAX allocates anything;
+  # GLIBC_TUNABLES=glibc.malloc.hugetlb=0 opts out.
+  host_memory.reexec_with_huge_pages()
 
 # Importing these initializes no JAX backend: the parent process never touches the device,
 # whose memory (on a GPU) its children need.
@@ -641,7 +652,7 @@ def main() -> int:
     f"# {started:%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, {os.cpu_count()} cores (load "
     f"{load[0]:.1f} at the end); {machine['device_count']} × {machine['platform']} "
     f"({machine['device_kind']}); jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
-    f"flax {flax.__version__}, optax {optax.__version__}",
+    f"flax {flax.__version__}, optax {optax.__version__}; glibc huge pages {m.huge_pages()}",
     f"# matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes}; each row's MFU "
     "denominator is the peak of its compute dtype"
     + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),

@@ -1,7 +1,7 @@
 """The pretext train step against the same architecture in plain PyTorch (eager), interleaved in
 one process, with the speed ratio per preset: what a user choosing between the two would ask.
 
-    python bench/vs_pytorch.py [--presets=tiny,small,paper] [--rounds=5] [--steps=2]
+    python bench/vs_pytorch.py [--presets=tiny,small,paper] [--rounds=5] [--steps=4]
         [--warmup=2] [--batch=8] [--quick] [--json=PATH]
 
 Needs PyTorch, which the library never does: ``pip install -e '.[bench]'``.
@@ -40,6 +40,12 @@ Measure on a quiet machine: under load (more runnable threads than cores) torch'
 threads wait on each other at every operation, and its step slows several times more than
 XLA's, which inflates the ratio. The header gives the load before and after, and says so when
 the machine was busy.
+
+Both sides run in the memory setup ``train.py`` gives itself: the script re-executes itself with
+glibc's huge-page tunable (``slicetr_jax/training/host_memory.py``), which one process's two
+sides share. ``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` times both without it; the header says
+which. A side that runs after the other may take a few slow steps while the kernel finds
+huge pages again: the medians are over 20 steps a side by default.
 """
 
 from __future__ import annotations
@@ -56,6 +62,13 @@ from typing import Any
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE)]
+
+from slicetr_jax.training import host_memory  # noqa: E402 (imports nothing heavy)
+
+if __name__ == "__main__":
+  # The step in train.py's memory setup (glibc's huge pages), before JAX allocates anything;
+  # GLIBC_TUNABLES=glibc.malloc.hugetlb=0 opts out.
+  host_memory.reexec_with_huge_pages()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -451,8 +464,9 @@ def table(
     "warm-up; ms per step, median (min–max)",
     f"# {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, "
     f"{os.cpu_count()} cores (load {load_before:.1f} before, {load_after:.1f} after); jax "
-    f"{jax.__version__}, torch {torch.__version__} ({args.threads} threads, Adam {args.torch_adam}, 1×1 convs "
-    f"as {args.torch_pointwise})",
+    f"{jax.__version__}, torch {torch.__version__} ({args.threads} threads, Adam "
+    f"{args.torch_adam}, 1×1 convs as {args.torch_pointwise}); glibc huge pages "
+    f"{m.huge_pages()} (both sides)",
     *(
       [
         f"# BUSY MACHINE (load {load_before:.1f} before, {load_after:.1f} after, on {cores} "
@@ -495,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     help="comma-separated presets of slicetr_jax.model.PRESETS",
   )
   parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds")
-  parser.add_argument("--steps", type=int, default=2, help="timed steps per side per round")
+  parser.add_argument("--steps", type=int, default=4, help="timed steps per side per round")
   parser.add_argument("--warmup", type=int, default=2, help="untimed steps per side first")
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")

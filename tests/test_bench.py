@@ -65,3 +65,22 @@ def test_hlo_instructions_read_opcodes_and_jax_names():
   assert "sort" in kinds and "matmul" in kinds
   phases = {profile_step.phase_of(op_name) for _, _, op_name in info.values() if op_name}
   assert "slicing" in phases
+
+
+@pytest.mark.parametrize(
+  "tunables, said",
+  [
+    (None, "off"),
+    ("glibc.malloc.hugetlb=1", "hugetlb=1"),
+    ("glibc.malloc.arena_max=2:glibc.malloc.hugetlb=0", "off"),
+    ("glibc.malloc.hugetlb=2:glibc.malloc.arena_max=2", "hugetlb=2"),
+  ],
+)
+def test_headers_name_the_huge_page_setting(monkeypatch, tunables, said):
+  import _measure
+
+  if tunables is None:
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+  else:
+    monkeypatch.setenv("GLIBC_TUNABLES", tunables)
+  assert _measure.huge_pages() == said
