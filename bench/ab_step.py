@@ -58,7 +58,7 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--rounds", type=int, default=5)
   parser.add_argument("--steps", type=int, default=4, help="timed steps per variant per round")
-  parser.add_argument("--sort", default="xla", choices=ts.SORTS)
+  parser.add_argument("--sort", default="auto", choices=ts.SORTS)  # the recipes'
   parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
   args = parser.parse_args()
   variants = [v.strip() for v in args.variants.split(";") if v.strip()]

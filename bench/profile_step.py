@@ -144,7 +144,7 @@ def main() -> int:
   parser.add_argument("--task", default="pretext", choices=("pretext", "localize"))
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--steps", type=int, default=5)
-  parser.add_argument("--sort", default="xla", choices=ts.SORTS)
+  parser.add_argument("--sort", default="auto", choices=ts.SORTS)  # the recipes'
   parser.add_argument(
     "--variant",
     default="base",

@@ -1,7 +1,7 @@
 """Train-step throughput, forward throughput, latency and MFU of every model preset, one table.
 
     python bench/train_step.py [--presets=tiny,small,paper] [--batch=8] [--steps=10]
-        [--warmup=2] [--task=pretext|localize] [--dtype=float32|bfloat16] [--sort=xla]
+        [--warmup=2] [--task=pretext|localize] [--dtype=float32|bfloat16] [--sort=auto]
         [--variants='base;remat=blocks;dtype=bfloat16'] [--max_points=N] [--max_rss_gb=G]
         [--out=results.json]
 
@@ -207,7 +207,7 @@ def build_run(
   task: str = "pretext",
   batch_size: int = 8,
   dtype: str = "float32",
-  sort: str = "xla",
+  sort: str = "auto",
   max_points: int = 0,
   donate: bool = True,
   overrides: dict[str, Any] | None = None,
@@ -558,7 +558,11 @@ def main() -> int:
     help="the model's compute dtype and the matmul peak's dtype",
   )
   parser.add_argument(
-    "--sort", default="xla", help="slicing sort, one of SliceConfig.sort's: " + "|".join(SORTS)
+    "--sort",
+    default="auto",
+    help="slicing sort, one of SliceConfig.sort's: "
+    + "|".join(SORTS)
+    + " (auto, every recipe's: the CPU kernel on the CPU, lax.sort elsewhere)",
   )
   parser.add_argument(
     "--variants",
