@@ -43,9 +43,9 @@ def cpu_name() -> str:
 
 
 def huge_pages() -> str:
-  """glibc's huge-page tunable as this process started: ``hugetlb=1`` (what ``train.py`` and
-  the step benchmarks re-execute themselves with, slicetr_jax/training/host_memory.py) or
-  ``off``."""
+  """glibc's huge-page tunable in this process's environment, which glibc read at start-up:
+  ``hugetlb=1`` (what ``train.py`` and the step benchmarks re-execute themselves with,
+  slicetr_jax/training/host_memory.py) or ``off``."""
   for item in os.environ.get("GLIBC_TUNABLES", "").split(":"):
     name, _, value = item.partition("=")
     if name == "glibc.malloc.hugetlb":
