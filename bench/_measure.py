@@ -53,6 +53,31 @@ def huge_pages() -> str:
   return "off"
 
 
+def _cpu_jiffies(stat: str) -> tuple[int, int]:
+  """(busy, total) jiffies of all CPUs from a /proc/stat file: idle and iowait are idle."""
+  with open(stat) as f:
+    fields = [int(v) for v in f.readline().split()[1:]]
+  idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+  # guest and guest_nice (fields 8, 9) are already counted in user and nice.
+  total = sum(fields[:8])
+  return total - idle, total
+
+
+def busy_cores(seconds: float = 1.0, stat: str = "/proc/stat") -> float | None:
+  """How many cores' worth of CPU the machine used over the next ``seconds`` while this process
+  sleeps: what else is running, now. The load average says what ran in the last minutes,
+  so a benchmark started right after another one reads it as busy. None where ``stat`` is
+  unreadable (not Linux)."""
+  try:
+    busy0, total0 = _cpu_jiffies(stat)
+    time.sleep(seconds)
+    busy1, total1 = _cpu_jiffies(stat)
+  except (OSError, ValueError, IndexError):
+    return None
+  cores = os.cpu_count() or 1
+  return cores * (busy1 - busy0) / max(total1 - total0, 1)
+
+
 def physical_memory_bytes() -> int:
   return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 

@@ -38,8 +38,9 @@ Progress goes to stderr, the table to stdout.
 
 Measure on a quiet machine: under load (more runnable threads than cores) torch's OpenMP
 threads wait on each other at every operation, and its step slows several times more than
-XLA's, which inflates the ratio. The header gives the load before and after, and says so when
-the machine was busy.
+XLA's, which inflates the ratio. The header gives the load before and after and the cores
+busy in the second before the run (``/proc/stat``), and says so when the machine was busy. A
+host's load on a virtual machine shows in neither: compare runs of one hour.
 
 Both sides run in the memory setup ``train.py`` gives itself: the script re-executes itself with
 glibc's huge-page tunable (``slicetr_jax/training/host_memory.py``), which one process's two
@@ -453,17 +454,25 @@ def table(
   args: argparse.Namespace,
   load_before: float,
   peaks: dict[str, float],
+  others_before: float | None = None,
 ) -> str:
   load_after, cores = os.getloadavg()[0], os.cpu_count() or 1
   # This run's own threads add about `cores` to the load after it, none to the load before.
-  busy = load_before > 0.5 * cores or load_after > 1.5 * cores
+  # What else ran in the second before the run, where it could be read, says more than the
+  # load average before it, which still counts a benchmark that ended a minute ago.
+  busy_before = others_before > 0.5 if others_before is not None else load_before > 0.5 * cores
+  busy = busy_before or load_after > 1.5 * cores
   cell = lambda r: f"{r['median_s'] * 1e3:.1f} ({r['min_s'] * 1e3:.1f}–{r['max_s'] * 1e3:.1f})"
   lines = [
     f"# Pretext train step (forward + backward + Adam), batch {args.batch}, pre-sliced input: "
     f"{args.rounds} interleaved rounds × {args.steps} steps per side after {args.warmup} "
     "warm-up; ms per step, median (min–max)",
     f"# {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; {m.cpu_name()}, "
-    f"{os.cpu_count()} cores (load {load_before:.1f} before, {load_after:.1f} after); jax "
+    f"{os.cpu_count()} cores (load {load_before:.1f} before, {load_after:.1f} after"
+    + (
+      f"; {others_before:.1f} cores busy in the second before" if others_before is not None else ""
+    )
+    + "); jax "
     f"{jax.__version__}, torch {torch.__version__} ({args.threads} threads, Adam "
     f"{args.torch_adam}, 1×1 convs as {args.torch_pointwise}); glibc huge pages "
     f"{m.huge_pages()} (both sides)",
@@ -543,11 +552,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.error(f"--presets: unknown {unknown}; expected some of {', '.join(PRESET_NAMES)}")
   torch.set_num_threads(args.threads)
   POINTWISE["matmul"] = args.torch_pointwise == "matmul"
-  load_before = os.getloadavg()[0]
+  load_before, others_before = os.getloadavg()[0], m.busy_cores()
   results = {name: measure(name, args) for name in presets}
   peaks = matmul_peaks()  # after the steps, so that the load line before them is the machine's
   results = {name: with_floor(r, peaks["peak"]) for name, r in results.items()}
-  text = table(results, args, load_before, peaks)
+  text = table(results, args, load_before, peaks, others_before)
   print(text)
   if args.json:
     pathlib.Path(args.json).write_text(

@@ -84,3 +84,18 @@ def test_headers_name_the_huge_page_setting(monkeypatch, tunables, said):
   else:
     monkeypatch.setenv("GLIBC_TUNABLES", tunables)
   assert _measure.huge_pages() == said
+
+
+def test_busy_cores_reads_what_ran_between_two_reads_of_proc_stat(tmp_path, monkeypatch):
+  import _measure
+
+  stat = tmp_path / "stat"
+  # user nice system idle iowait irq softirq steal guest guest_nice
+  stat.write_text("cpu  100 0 50 800 50 0 0 0 0 0\ncpu0 50 0 25 400 25 0 0 0 0 0\n")
+  assert _measure._cpu_jiffies(str(stat)) == (150, 1000)
+  assert _measure.busy_cores(0.0, str(stat)) == 0.0  # nothing changed in between
+  assert _measure.busy_cores(0.0, str(tmp_path / "missing")) is None
+  reads = iter([(150, 1000), (200, 1100)])  # half of the 100 jiffies in between were busy
+  monkeypatch.setattr(_measure, "_cpu_jiffies", lambda _: next(reads))
+  monkeypatch.setattr(_measure.os, "cpu_count", lambda: 2)
+  assert _measure.busy_cores(0.0) == 1.0
