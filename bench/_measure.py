@@ -13,6 +13,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from slicetr_jax.training import host_memory
+
 GIB = 2**30
 
 # Substrings by which an out-of-memory failure shows, whichever layer reports it: XLA's
@@ -48,7 +50,7 @@ def huge_pages() -> str:
   slicetr_jax/training/host_memory.py) or ``off``."""
   for item in os.environ.get("GLIBC_TUNABLES", "").split(":"):
     name, _, value = item.partition("=")
-    if name == "glibc.malloc.hugetlb":
+    if name == host_memory.TUNABLE:
       return "off" if value == "0" else f"hugetlb={value}"
   return "off"
 
