@@ -13,8 +13,9 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
 
 - **slicetr_jax**: ``slicetr_jax.tasks``'s cross-entropy update (the pretext step of
   ``train.py`` after its slicing and shuffle) on a ``TrainState`` from ``model.init``, which
-  calls ``model.apply``; jitted with the state donated, as ``train.py`` jits it. Its optimizer
-  is ``training.optim.make_optimizer`` (plain Adam without clipping or decay).
+  calls ``model.apply``; jitted with the state donated and ``loop.train_step_compiler_options``,
+  as ``train.py`` jits it. Its optimizer is ``training.optim.make_optimizer`` (plain Adam
+  without clipping or decay).
 - **PyTorch**: :class:`TorchSliceTransformer` below, the network of ``slicetr_jax/model`` layer
   for layer in ``torch.nn`` idioms: the 1×1 convs with slices as channels are ``Conv1d`` /
   ``Conv2d`` (the paper's), attention is ``F.scaled_dot_product_attention``, BatchNorm and
@@ -77,7 +78,7 @@ import numpy as np  # noqa: E402
 
 import _measure as m  # noqa: E402
 from slicetr_jax import model as model_lib, tasks  # noqa: E402
-from slicetr_jax.training import optim, state as state_lib  # noqa: E402
+from slicetr_jax.training import loop, optim, state as state_lib  # noqa: E402
 
 try:
   import torch
@@ -316,7 +317,10 @@ def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarr
     return tasks._cross_entropy_update(state, tx, slices, labels, config, k_drop, key)
 
   x, y = jnp.asarray(slices), jnp.asarray(labels)
-  compiled = jax.jit(train_step, donate_argnums=0).lower(state, x, y).compile()
+  jitted = jax.jit(
+    train_step, donate_argnums=0, compiler_options=loop.train_step_compiler_options()
+  )
+  compiled = jitted.lower(state, x, y).compile()
   box = {"state": state}
 
   def step():

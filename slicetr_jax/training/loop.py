@@ -120,6 +120,18 @@ def _hashable(tree: Any) -> tuple:
   return treedef, tuple(map(key, leaves))
 
 
+def train_step_compiler_options() -> dict[str, Any] | None:
+  """XLA options for the train step's program on this process's backend (None: none).
+
+  On the CPU, copy insertion by region analysis: by default XLA copies every parameter that
+  the backward pass reads before the donated state is updated in place (230 copies in the tiny
+  step), 8 bytes a parameter. The steps' bits are the same (docs/performance.md).
+  """
+  if jax.default_backend() != "cpu":
+    return None
+  return {"xla_cpu_copy_insertion_use_region_analysis": True}
+
+
 def step_functions(
   task: tasks_lib.Task,
   model_config,
@@ -150,6 +162,7 @@ def step_functions(
     in_shardings=(shardings, batch_sharding),
     out_shardings=(shardings, None),
     donate_argnums=0 if donate else (),
+    compiler_options=train_step_compiler_options(),
   )
   eval_step = jax.jit(
     functools.partial(task.eval_step, **args), in_shardings=(shardings, batch_sharding, None)
