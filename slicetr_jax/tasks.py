@@ -34,7 +34,6 @@ from slicetr_jax import model as model_lib
 from slicetr_jax.evaluation import metrics, report
 from slicetr_jax.slicing import SliceConfig, keep_mask, normalize_objects, slice_frames
 from slicetr_jax.training import mesh as mesh_lib
-from slicetr_jax.training import optim
 from slicetr_jax.training.state import TrainState
 
 Metrics = dict[str, jax.Array]
@@ -89,7 +88,7 @@ def _cross_entropy_update(
   metrics_ = {
     "loss": loss,
     "accuracy": losses.accuracy(outputs["logits"], labels),
-    "grad_norm": optim.global_norm(grads),
+    "grad_norm": optax.tree.norm(grads),
   }
   return apply_gradients(state, tx, grads, batch_stats, key), metrics_
 
@@ -483,7 +482,7 @@ class Localize(Task):
     metrics_ = {
       "loss": loss,
       **aux,
-      "grad_norm": optim.global_norm(grads),
+      "grad_norm": optax.tree.norm(grads),
       "translation_error_m": errors["translation_error_m"],
       "rotation_error_deg": errors["rotation_error_deg"],
     }

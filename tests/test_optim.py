@@ -1,7 +1,6 @@
 """The recipes' optimizer: per-epoch exponential decay and torch-style L2 weight decay; the
-global gradient norm the steps log, and the train step's XLA options."""
+train step's XLA options."""
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,35 +46,6 @@ def test_weight_decay_is_added_to_the_gradient_before_adam():
 def test_bad_optimizer_settings_are_refused(config, message):
   with pytest.raises(ValueError, match=message):
     optim.make_optimizer(config, steps_per_epoch=1)
-
-
-class GlobalNormTest(chex.TestCase):
-  """``optim.global_norm`` is ``optax.tree.norm``, computed without writing the squares out."""
-
-  @chex.variants(with_jit=True, without_jit=True)
-  def test_it_is_the_norm_of_all_leaves_together(self):
-    rng = np.random.default_rng(0)
-    tree = {
-      "kernel": rng.normal(size=(64, 32)).astype(np.float32),
-      "bias": rng.normal(size=(32,)).astype(np.float32),
-      "nested": [rng.normal(size=(3, 4, 5)).astype(np.float32), np.float32(2.5)],
-    }
-    got = self.variant(optim.global_norm)(tree)
-    chex.assert_shape(got, ())
-    assert got.dtype == jnp.float32
-    np.testing.assert_allclose(got, optax.tree.norm(tree), rtol=1e-6)
-    flat = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(tree)]).astype(np.float64)
-    np.testing.assert_allclose(got, np.sqrt(np.sum(flat**2)), rtol=1e-5)
-
-  @chex.variants(with_jit=True, without_jit=True)
-  def test_bfloat16_leaves_sum_in_float32(self):
-    tree = [jnp.full((4096,), 3.0, jnp.bfloat16), jnp.full((2,), 4.0, jnp.bfloat16)]
-    got = self.variant(optim.global_norm)(tree)
-    assert got.dtype == jnp.float32
-    np.testing.assert_allclose(got, np.sqrt(4096 * 9.0 + 2 * 16.0), rtol=1e-6)
-
-  def test_an_empty_tree_has_norm_zero(self):
-    assert float(optim.global_norm({})) == 0.0
 
 
 def test_the_train_steps_compiler_options_keep_the_donated_parameters_uncopied():

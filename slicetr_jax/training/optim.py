@@ -13,8 +13,6 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-import jax
-import jax.numpy as jnp
 import optax
 
 
@@ -53,18 +51,3 @@ def make_optimizer(config: Mapping[str, Any], steps_per_epoch: int) -> optax.Gra
   if weight_decay:
     parts.append(optax.add_decayed_weights(weight_decay))
   return optax.chain(*parts, adam) if parts else adam
-
-
-def global_norm(tree: Any) -> jax.Array:
-  """() float32: the L2 norm of all of ``tree``'s leaves together, as ``optax.tree.norm``.
-
-  Each leaf's sum of squares is one dot product of the leaf with itself. ``optax.tree.norm``
-  squares each leaf first, and on the CPU XLA writes those squares out before it sums them:
-  on the paper preset that is 8 bytes a parameter of extra memory traffic, 2-3% of the train
-  step (docs/performance.md).
-  """
-  leaves = jax.tree_util.tree_leaves(tree)
-  if not leaves:
-    return jnp.zeros((), jnp.float32)
-  flat = [x.ravel() for x in leaves]
-  return jnp.sqrt(sum(jnp.dot(x, x, preferred_element_type=jnp.float32) for x in flat))
