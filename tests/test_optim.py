@@ -61,8 +61,8 @@ def test_the_train_steps_compiler_options_keep_the_donated_parameters_uncopied()
   ws, x = [jnp.ones((16, 16)), jnp.ones((16, 16))], jnp.ones((8, 16))
 
   def copies(options):
-    text = jax.jit(step, donate_argnums=0, compiler_options=options).lower(ws, x).compile()
-    text = text.as_text()
+    compiled = jax.jit(step, donate_argnums=0, compiler_options=options).lower(ws, x).compile()
+    text = compiled.as_text()
     return sum(" copy(" in line for line in text[text.index("ENTRY") :].splitlines())
 
   options = loop.train_step_compiler_options()
