@@ -43,8 +43,8 @@ def train_py_fps(recipe: str, steps: int, prefetch: int, workdir: pathlib.Path) 
     "--config.log_every=10",
     "--config.tensorboard=False",
   ]
-  env = dict(os.environ, PYTHONPATH=str(ROOT))
-  subprocess.run(command, check=True, capture_output=True, text=True, env=env)
+  # train.py sits in ROOT, which Python puts first on its path: the checkout's package runs.
+  subprocess.run(command, check=True, capture_output=True, text=True)
   records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
   fps = [r["frames_per_s"] for r in records if "frames_per_s" in r][1:]
   return statistics.median(fps)
@@ -70,7 +70,6 @@ def bare_step_fps(preset: str, sort: str, task: str) -> float:
       check=True,
       capture_output=True,
       text=True,
-      env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
     return json.loads(out.read_text())["presets"][preset]["derived"]["train_fps"]
 
