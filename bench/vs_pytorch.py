@@ -30,7 +30,9 @@ The parameter counts of both sides are printed and must agree. The table also gi
 of a jitted ``jnp.dot`` and ``torch.mm`` of (n, n) matrices (n = 2048), measured in the same
 run. No implementation of the same FLOPs on the same cores runs faster than the floor (the
 peak is the one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
-that any faster JAX step could reach without fewer FLOPs. Timing: per round, ``--steps``
+that any faster JAX step could reach without fewer FLOPs. The last column is the project's
+target ratio for the preset (docs/performance.md, "The targets") and the MFU at which the JAX
+step would reach it in this run: ``floor × target / PyTorch ms``. Timing: per round, ``--steps``
 steps of one side and then of the other, the side that goes first alternating between rounds,
 so that a drift of the machine's speed hits both alike; each step is synchronized (JAX's
 ``block_until_ready``, torch's ``.item()``). The table gives the median and the range of the
@@ -361,6 +363,7 @@ def torch_side(
 # --- the run ---------------------------------------------------------------------------------
 
 PEAK_SIZE = 2048  # the (n, n) matmul of the peak: n = 2048 and 4096 agree within 1% on CPUs
+TARGET_RATIOS = {"tiny": 2.0, "small": 2.0, "paper": 1.6}  # docs/performance.md, "The targets"
 
 
 def torch_matmul_rate(n: int, reps: int = 5) -> float:
@@ -380,17 +383,20 @@ def matmul_peaks() -> dict[str, float]:
   return {**rates, "peak": max(rates.values())}
 
 
-def with_floor(result: dict[str, Any], peak: float) -> dict[str, Any]:
-  """``result`` plus its floor (XLA's FLOPs at ``peak`` FLOP/s) and the ratio the floor bounds."""
+def with_floor(result: dict[str, Any], peak: float, target: float | None = None) -> dict[str, Any]:
+  """``result`` plus its floor (XLA's FLOPs at ``peak`` FLOP/s), the ratio the floor bounds and,
+  for a ``target`` ratio, the MFU a JAX step would need to reach it against this PyTorch time."""
   flops = result["xla_flops_per_step"]
   if not flops:
     return result
   floor = flops / peak
+  torch_s = result["torch"]["median_s"]
   return {
     **result,
     "floor_s": floor,
-    "ratio_bound": result["torch"]["median_s"] / floor,
+    "ratio_bound": torch_s / floor,
     "mfu": {k: flops / result[k]["median_s"] / peak for k in ("slicetr_jax", "torch")},
+    **({"target": target, "target_mfu": floor * target / torch_s} if target else {}),
   }
 
 
@@ -492,11 +498,13 @@ def table(
     f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}, best of 5): slicetr_jax (XLA) "
     f"{peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} GFLOP/s. Floor: XLA's "
     "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
-    "of these FLOPs could reach; MFU: each side's FLOP/s over that peak",
+    "of these FLOPs could reach; MFU: each side's FLOP/s over that peak; target: the "
+    "project's ratio target and the MFU at which the JAX step would reach it (floor × target / "
+    "PyTorch ms)",
     "",
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
-    "MFU jax / torch | floor ms | ratio bound |",
-    "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    "MFU jax / torch | floor ms | ratio bound | target: the jax MFU it needs |",
+    "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   for name, r in results.items():
     floor = (
@@ -507,9 +515,10 @@ def table(
       if "floor_s" in r
       else "n/a | n/a | n/a | n/a"
     )
+    need = f"{r['target']:.1f}×: {r['target_mfu']:.0%}" if "target" in r else "n/a"
     lines.append(
       f"| {name} | {r['params']:,} | {cell(r['slicetr_jax'])} | {cell(r['torch'])} | "
-      f"{r['ratio']:.2f}× | {floor} |"
+      f"{r['ratio']:.2f}× | {floor} | {need} |"
     )
   return "\n".join(lines)
 
@@ -559,7 +568,9 @@ def main(argv: list[str] | None = None) -> int:
   load_before, others_before = os.getloadavg()[0], m.busy_cores()
   results = {name: measure(name, args) for name in presets}
   peaks = matmul_peaks()  # after the steps, so that the load line before them is the machine's
-  results = {name: with_floor(r, peaks["peak"]) for name, r in results.items()}
+  results = {
+    name: with_floor(r, peaks["peak"], TARGET_RATIOS.get(name)) for name, r in results.items()
+  }
   text = table(results, args, load_before, peaks, others_before)
   print(text)
   if args.json:

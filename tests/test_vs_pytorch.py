@@ -61,7 +61,7 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   out = capsys.readouterr().out
   assert (
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | "
-    "GFLOP/step | MFU jax / torch | floor ms | ratio bound |"
+    "GFLOP/step | MFU jax / torch | floor ms | ratio bound | target: the jax MFU it needs |"
   ) in out
   row = next(line for line in out.splitlines() if line.startswith("| tiny |"))
   cells = [c.strip() for c in row.strip("| \n").split("|")]
@@ -77,3 +77,8 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   assert 3 < gflop < 8, row
   jax_ms = float(cells[2].split()[0])
   assert 0 < floor < jax_ms and bound > ratio, row
+  # tiny's target is 2×: the MFU it needs is the floor over half of PyTorch's time.
+  target, need = cells[9].split(": ")
+  torch_ms = float(cells[3].split()[0])
+  assert target == "2.0×", row
+  assert abs(float(need[:-1]) - 100 * floor * 2 / torch_ms) < 1.5, row
