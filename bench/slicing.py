@@ -1,11 +1,16 @@
 """Slicing throughput on the real KITTI scans: jitted JAX against the per-slice NumPy loop.
 
-    python bench/slicing.py [--repeats 10] [--nmax 131072]
+    python bench/slicing.py [--rounds 7] [--repeats 10] [--nmax 131072]
 
 Every frame is padded to ``--nmax`` rows with a validity mask, as the input pipeline does.
-All rows come from one run on one machine; the last column is the speed-up over the NumPy
-loop in the same mode. Needs the KITTI fixtures (``$SLICETR_DATA_DIR``, default
-``../shared/data``).
+Both sides are timed interleaved, in one process: each round times the NumPy loop once per mode
+(all 4 scans) and every JAX row (the median of ``--repeats`` calls), in an order that reverses
+from one round to the next, so that a drift of the machine's speed hits both sides alike. The
+speed-up over the NumPy loop is taken per round, against the NumPy loop of the same mode and
+round; the table gives the median over rounds and its range, and the ms/frame medians.
+Like ``train.py``, the script re-executes itself with glibc's huge-page tunable
+(``GLIBC_TUNABLES=glibc.malloc.hugetlb=0`` opts out; the header says which). Needs the KITTI
+fixtures (``$SLICETR_DATA_DIR``, default ``../shared/data``).
 """
 
 from __future__ import annotations
@@ -17,24 +22,33 @@ import pathlib
 import statistics
 import sys
 import time
+from typing import Callable
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE.parent), str(HERE), str(HERE.parent / "tests")]
 
-from slicetr_jax import geometry, sort_kernel
-from slicetr_jax.data.real import kitti
-from slicetr_jax.slicing import SliceConfig, slice_frames, sort_keys
+from slicetr_jax.training import host_memory  # noqa: E402 (imports nothing heavy)
+
+if __name__ == "__main__":
+  # Slicing in train.py's memory setup, before anything allocates.
+  host_memory.reexec_with_huge_pages()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 # The data-path helper and the NumPy slicer are test code in tests/, not in the package.
-sys.path.append(str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-
 import data_paths  # noqa: E402
-from _measure import cpu_name  # noqa: E402  (bench/ is on sys.path when a script of it runs)
+from _measure import cpu_name, huge_pages  # noqa: E402
 from slicing_numpy import slice_frame_numpy  # noqa: E402
 
+from slicetr_jax import geometry, sort_kernel  # noqa: E402
+from slicetr_jax.data.real import kitti  # noqa: E402
+from slicetr_jax.slicing import SliceConfig, slice_frame, slice_frames, sort_keys  # noqa: E402
 
-def median_seconds(fn, repeats: int) -> float:
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+  """The median wall time of ``repeats`` calls of ``fn``, after one untimed call."""
   fn()  # compile / warm caches
   times = []
   for _ in range(repeats):
@@ -44,8 +58,66 @@ def median_seconds(fn, repeats: int) -> float:
   return statistics.median(times)
 
 
+def once_seconds(fn: Callable[[], object]) -> float:
+  start = time.perf_counter()
+  fn()
+  return time.perf_counter() - start
+
+
+def interleaved_rounds(
+  timers: dict[str, Callable[[], float]], rounds: int
+) -> dict[str, list[float]]:
+  """{name: [seconds of each round]}: every timer once a round, the order reversed every round."""
+  names = list(timers)
+  out: dict[str, list[float]] = {name: [] for name in names}
+  for r in range(rounds):
+    for name in names if r % 2 == 0 else names[::-1]:
+      out[name].append(timers[name]())
+    print(f"round {r + 1}/{rounds} done", file=sys.stderr)
+  return out
+
+
+def speedups(numpy_seconds: list[float], seconds: list[float]) -> tuple[float, float, float]:
+  """(median, min, max) over rounds of the NumPy loop's time over the row's, round by round."""
+  if len(numpy_seconds) != len(seconds) or not seconds:
+    raise ValueError(
+      f"need one time a round on both sides, got {len(numpy_seconds)} and {len(seconds)}"
+    )
+  ratios = [a / b for a, b in zip(numpy_seconds, seconds)]
+  return statistics.median(ratios), min(ratios), max(ratios)
+
+
+def table(
+  rows: list[tuple[str, str, int]], seconds: dict[tuple[str, str, int], list[float]]
+) -> str:
+  """The markdown table. ``rows``: (implementation, mode, batch), the NumPy loop's rows named
+  ``NUMPY``; ``seconds``: per row, seconds a frame in each round."""
+  lines = [
+    "| implementation | mode | batch | ms/frame | frames/s | × NumPy (range over rounds) |",
+    "| --- | --- | ---: | ---: | ---: | ---: |",
+  ]
+  for row in rows:
+    name, mode, batch = row
+    ms = statistics.median(seconds[row]) * 1e3
+    mid, lo, hi = speedups(seconds[NUMPY, mode, 1], seconds[row])
+    lines.append(
+      f"| {name} | {mode} | {batch} | {ms:.2f} | {1e3 / ms:.1f} | {mid:.1f} ({lo:.1f}-{hi:.1f}) |"
+    )
+  return "\n".join(lines)
+
+
+NUMPY = "NumPy loop (per slice)"
+LABELS = {
+  "native": "JAX jit, sort=native (the FFI kernel, auto's choice on CPU)",
+  "host": "JAX jit, sort=host (NumPy sort via pure_callback)",
+  "xla": "JAX jit, sort=xla",
+}
+ONE_FRAME = "JAX jit, slice_frame (one unbatched frame), sort=auto"
+
+
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--rounds", type=int, default=7)
   parser.add_argument("--repeats", type=int, default=10)
   parser.add_argument("--nmax", type=int, default=131072)
   args = parser.parse_args()
@@ -68,24 +140,19 @@ def main() -> int:
   key = jax.random.key(0)
   u = np.asarray(jax.random.uniform(key, (config.num_slices, config.points_per_slice)))
 
-  rows = []
-  numpy_fps = {}
+  rows: list[tuple[str, str, int]] = []
+  timers: dict[tuple[str, str, int], Callable[[], float]] = {}
   for mode in ("eval", "train"):
 
-    def loop():
+    def loop(mode=mode):
       for i in range(len(frames)):
         slice_frame_numpy(points[i], valid[i], config, u=u if mode == "train" else None)
 
-    seconds = median_seconds(loop, max(3, args.repeats // 3)) / len(frames)
-    numpy_fps[mode] = 1.0 / seconds
-    rows.append(("NumPy loop (per slice)", mode, 1, seconds))
+    loop()  # warm, as the JAX rows' first call is
+    rows.append((NUMPY, mode, 1))
+    timers[rows[-1]] = lambda loop=loop: once_seconds(loop) / len(frames)
 
   device_points, device_valid = jax.device_put(points), jax.device_put(valid)
-  labels = {
-    "native": "JAX jit, sort=native (the FFI kernel, auto's choice on CPU)",
-    "host": "JAX jit, sort=host (NumPy sort via pure_callback)",
-    "xla": "JAX jit, sort=xla",
-  }
   sorts = ("native", "host", "xla") if sort_kernel.available() else ("host", "xla")
   for sort in sorts:
     cfg = dataclasses.replace(config, sort=sort)
@@ -94,28 +161,34 @@ def main() -> int:
       for batch in (1, 8):
         p, v = device_points[:batch], device_valid[:batch]
         k = key if mode == "train" else None
-        seconds = (
-          median_seconds(lambda: jax.block_until_ready(fn(p, v, config=cfg, key=k)), args.repeats)
-          / batch
+        call = lambda fn=fn, p=p, v=v, cfg=cfg, k=k: jax.block_until_ready(
+          fn(p, v, config=cfg, key=k)
         )
-        rows.append((labels[sort], mode, batch, seconds))
+        call()  # compile before the rounds
+        rows.append((LABELS[sort], mode, batch))
+        timers[rows[-1]] = lambda call=call, batch=batch: median_seconds(call, args.repeats) / batch
 
+  # The one-frame API (a notebook's call), with the default sort.
+  frame_points, frame_valid = jax.device_put(points[0]), jax.device_put(valid[0])
+  for mode in ("eval", "train"):
+    k = key if mode == "train" else None
+    call = lambda k=k: jax.block_until_ready(slice_frame(frame_points, frame_valid, config, k))
+    call()
+    rows.append((ONE_FRAME, mode, 1))
+    timers[rows[-1]] = lambda call=call: median_seconds(call, args.repeats)
+
+  seconds = interleaved_rounds(timers, args.rounds)
   print(
     f"# Slicing: {len(frames)} KITTI scans ({', '.join(p.stem for p in scans)}), "
     f"padded to Nmax={args.nmax}, S={config.num_slices}, D={config.points_per_slice}"
   )
   print(
     f"# {cpu_name()}, {os.cpu_count()} cores; jax {jax.__version__} on "
-    f"{jax.devices()[0].platform}; numpy {np.__version__}; median of {args.repeats}\n"
+    f"{jax.devices()[0].platform}; numpy {np.__version__}; huge pages {huge_pages()}; "
+    f"{args.rounds} interleaved rounds (NumPy: the 4 scans once a round; JAX: the median of "
+    f"{args.repeats} calls a round)\n"
   )
-  print("| implementation | mode | batch | ms/frame | frames/s | × NumPy |")
-  print("| --- | --- | ---: | ---: | ---: | ---: |")
-  for name, mode, batch, seconds in rows:
-    fps = 1.0 / seconds
-    print(
-      f"| {name} | {mode} | {batch} | {seconds * 1e3:.2f} | {fps:.1f} | "
-      f"{fps / numpy_fps[mode]:.1f} |"
-    )
+  print(table(rows, seconds))
 
   # Why this algorithm: the pieces it replaced, timed on frame 0 in the same run.
   x, y, z = (device_points[0, :, c] for c in range(3))

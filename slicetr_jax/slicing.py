@@ -247,6 +247,20 @@ def slice_frame(
   if valid is not None:
     valid = jnp.asarray(valid)
   _check_points(points, valid, batched=False, name="slice_frame")
+  # As a batch of one: unbatched, XLA's CPU backend fuses the picks' row lookup into the final
+  # gather and computes it again for every coordinate; batched it is a loop of its own, and the
+  # frame slices 3× faster (docs/slicing.md). The same bits either way.
+  one = lambda a: None if a is None else a[None]
+  slices, counts = jax.vmap(functools.partial(_slice_one, config=config))(
+    points[None], one(valid), one(key)
+  )
+  return slices[0], counts[0]
+
+
+def _slice_one(
+  points: jax.Array, valid: jax.Array | None, key: jax.Array | None, config: SliceConfig
+) -> tuple[jax.Array, jax.Array]:
+  """:func:`slice_frame`'s computation on checked inputs, to be vmapped."""
   points = points.astype(jnp.float32)
   n = points.shape[0]
   S, D = config.num_slices, config.points_per_slice
@@ -332,10 +346,8 @@ def slice_frames(
     valid = jnp.ones(points.shape[:-1], bool)
   valid = jnp.asarray(valid)
   _check_points(points, valid, batched=True, name="slice_frames")
-  if key is None:
-    return jax.vmap(lambda p, v: slice_frame(p, v, config))(points, valid)
-  keys = jax.random.split(key, points.shape[0])
-  return jax.vmap(lambda p, v, k: slice_frame(p, v, config, k))(points, valid, keys)
+  keys = None if key is None else jax.random.split(key, points.shape[0])
+  return jax.vmap(functools.partial(_slice_one, config=config))(points, valid, keys)
 
 
 # The network's input channels: an interpretation (docs/results.md measures them). The paper
