@@ -27,8 +27,9 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
 
 The parameter counts of both sides are printed and must agree. The table also gives each step's
 **floor**: XLA's FLOP count of the JAX step over this machine's float32 matmul peak, the best
-of a jitted ``jnp.dot`` and ``torch.mm`` of (n, n) matrices (n = 2048), measured in the same
-run. No implementation of the same FLOPs on the same cores runs faster than the floor (the
+of a jitted ``jnp.dot`` and ``torch.mm`` of (n, n) matrices (n = 2048), measured after every
+round of the run and taken at its best: the host's speed drifts within a run, and a peak measured
+once, in a slow moment, would put the floor above what the steps reached. No implementation of the same FLOPs on the same cores runs faster than the floor (the
 peak is the one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
 that any faster JAX step could reach without fewer FLOPs. The last column is the project's
 target ratio for the preset (docs/performance.md, "The targets") and the MFU at which the JAX
@@ -383,6 +384,20 @@ def matmul_peaks() -> dict[str, float]:
   return {**rates, "peak": max(rates.values())}
 
 
+def best_peaks(samples: list[dict[str, float]]) -> dict[str, float]:
+  """The run's peaks from :func:`matmul_peaks` samples: each library's best, the better of the
+  two (``peak``), the number of samples and the lowest sample's ``peak``."""
+  if not samples:
+    raise ValueError("best_peaks: no matmul_peaks() samples")
+  best = {k: max(s[k] for s in samples) for k in ("slicetr_jax", "torch")}
+  return {
+    **best,
+    "peak": max(best.values()),
+    "samples": len(samples),
+    "lowest": min(s["peak"] for s in samples),
+  }
+
+
 def with_floor(result: dict[str, Any], peak: float, target: float | None = None) -> dict[str, Any]:
   """``result`` plus its floor (XLA's FLOPs at ``peak`` FLOP/s), the ratio the floor bounds and,
   for a ``target`` ratio, the MFU a JAX step would need to reach it against this PyTorch time."""
@@ -400,7 +415,11 @@ def with_floor(result: dict[str, Any], peak: float, target: float | None = None)
   }
 
 
-def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
+def measure(
+  name: str, args: argparse.Namespace, peak_samples: list[dict[str, float]]
+) -> dict[str, Any]:
+  """One preset's interleaved rounds; a :func:`matmul_peaks` sample is appended to
+  ``peak_samples`` after every round."""
   config = model_lib.get_preset(name)
   slices, labels = inputs(config, args.batch)
   jax_params, torch_params = model_lib.param_count(config), torch_param_count(config)
@@ -438,9 +457,11 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
         t0 = time.perf_counter()
         losses[k].append(sides[k]())
         times[k].append(time.perf_counter() - t0)
+    peak_samples.append(matmul_peaks())
     print(
       f"[{name}] round {r + 1}/{args.rounds}: "
-      + ", ".join(f"{k} {statistics.median(v) * 1e3:.1f} ms" for k, v in times.items()),
+      + ", ".join(f"{k} {statistics.median(v) * 1e3:.1f} ms" for k, v in times.items())
+      + f"; matmul peak {peak_samples[-1]['peak'] / 1e9:.1f} GFLOP/s",
       file=sys.stderr,
       flush=True,
     )
@@ -495,8 +516,10 @@ def table(
       if busy
       else []
     ),
-    f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}, best of 5): slicetr_jax (XLA) "
-    f"{peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} GFLOP/s. Floor: XLA's "
+    f"# float32 matmul peak ({PEAK_SIZE}×{PEAK_SIZE}), the best of {peaks['samples']} "
+    f"measurements, one after every round (the lowest: {peaks['lowest'] / 1e9:.1f}): "
+    f"slicetr_jax (XLA) {peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} "
+    "GFLOP/s. Floor: XLA's "
     "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
     "of these FLOPs could reach; MFU: each side's FLOP/s over that peak; target: the "
     "project's ratio target and the MFU at which the JAX step would reach it (floor × target / "
@@ -566,8 +589,9 @@ def main(argv: list[str] | None = None) -> int:
   torch.set_num_threads(args.threads)
   POINTWISE["matmul"] = args.torch_pointwise == "matmul"
   load_before, others_before = os.getloadavg()[0], m.busy_cores()
-  results = {name: measure(name, args) for name in presets}
-  peaks = matmul_peaks()  # after the steps, so that the load line before them is the machine's
+  samples: list[dict[str, float]] = []  # after the steps, so the load before is the machine's
+  results = {name: measure(name, args, samples) for name in presets}
+  peaks = best_peaks(samples)
   results = {
     name: with_floor(r, peaks["peak"], TARGET_RATIOS.get(name)) for name, r in results.items()
   }
@@ -582,6 +606,7 @@ def main(argv: list[str] | None = None) -> int:
           "cores": os.cpu_count(),
           "versions": {"jax": jax.__version__, "torch": torch.__version__},
           "matmul_peaks": peaks,
+          "matmul_peak_samples": samples,
           "presets": results,
           "table": text,
         },

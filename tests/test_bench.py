@@ -132,3 +132,23 @@ def test_slicing_bench_takes_the_speed_up_round_by_round():
   assert lines[0].startswith("| implementation | mode | batch | ms/frame |")
   assert lines[2] == f"| {bench.NUMPY} | eval | 1 | 20000.00 | 0.1 | 1.0 (1.0-1.0) |"
   assert lines[3] == "| JAX | eval | 8 | 1000.00 | 1.0 | 10.0 (10.0-20.0) |"
+
+
+def test_vs_pytorch_takes_the_run_s_best_matmul_peak():
+  # Importable without PyTorch (its --help and the missing-torch line need no torch).
+  import vs_pytorch
+
+  samples = [
+    {"slicetr_jax": 200e9, "torch": 110e9, "peak": 200e9},
+    {"slicetr_jax": 340e9, "torch": 100e9, "peak": 340e9},
+    {"slicetr_jax": 250e9, "torch": 160e9, "peak": 250e9},
+  ]
+  assert vs_pytorch.best_peaks(samples) == {
+    "slicetr_jax": 340e9,
+    "torch": 160e9,
+    "peak": 340e9,
+    "samples": 3,
+    "lowest": 200e9,
+  }
+  with pytest.raises(ValueError, match="no matmul_peaks"):
+    vs_pytorch.best_peaks([])
