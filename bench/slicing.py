@@ -22,7 +22,7 @@ import pathlib
 import statistics
 import sys
 import time
-from typing import Callable
+from typing import Callable, Hashable
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE), str(HERE.parent / "tests")]
@@ -65,11 +65,11 @@ def once_seconds(fn: Callable[[], object]) -> float:
 
 
 def interleaved_rounds(
-  timers: dict[str, Callable[[], float]], rounds: int
-) -> dict[str, list[float]]:
+  timers: dict[Hashable, Callable[[], float]], rounds: int
+) -> dict[Hashable, list[float]]:
   """{name: [seconds of each round]}: every timer once a round, the order reversed every round."""
   names = list(timers)
-  out: dict[str, list[float]] = {name: [] for name in names}
+  out: dict[Hashable, list[float]] = {name: [] for name in names}
   for r in range(rounds):
     for name in names if r % 2 == 0 else names[::-1]:
       out[name].append(timers[name]())
@@ -185,7 +185,8 @@ def main() -> int:
   print(
     f"# {cpu_name()}, {os.cpu_count()} cores; jax {jax.__version__} on "
     f"{jax.devices()[0].platform}; numpy {np.__version__}; huge pages {huge_pages()}; "
-    f"{args.rounds} interleaved rounds (NumPy: the 4 scans once a round; JAX: the median of "
+    f"{args.rounds} interleaved rounds (NumPy: the {len(frames)} scans once a round; JAX: the "
+    f"median of "
     f"{args.repeats} calls a round)\n"
   )
   print(table(rows, seconds))

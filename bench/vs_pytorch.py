@@ -28,9 +28,10 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
 The parameter counts of both sides are printed and must agree. The table also gives each step's
 **floor**: XLA's FLOP count of the JAX step over this machine's float32 matmul peak, the best
 of a jitted ``jnp.dot`` and ``torch.mm`` of (n, n) matrices (n = 2048), measured after every
-round of the run and taken at its best: the host's speed drifts within a run, and a peak measured
-once, in a slow moment, would put the floor above what the steps reached. No implementation of the same FLOPs on the same cores runs faster than the floor (the
-peak is the one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
+round of the run and taken at its best: the host's speed drifts within a run, and a peak
+measured once, in a slow moment, would put the floor above what the steps reached. No
+implementation of the same FLOPs on the same cores runs faster than the floor (the peak is the
+one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
 that any faster JAX step could reach without fewer FLOPs. The last column is the project's
 target ratio for the preset (docs/performance.md, "The targets") and the MFU at which the JAX
 step would reach it in this run: ``floor × target / PyTorch ms``. Timing: per round, ``--steps``
@@ -589,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
   torch.set_num_threads(args.threads)
   POINTWISE["matmul"] = args.torch_pointwise == "matmul"
   load_before, others_before = os.getloadavg()[0], m.busy_cores()
-  samples: list[dict[str, float]] = []  # after the steps, so the load before is the machine's
+  samples: list[dict[str, float]] = []  # one after every round, all after the load read above
   results = {name: measure(name, args, samples) for name in presets}
   peaks = best_peaks(samples)
   results = {

@@ -248,8 +248,8 @@ def slice_frame(
     valid = jnp.asarray(valid)
   _check_points(points, valid, batched=False, name="slice_frame")
   # As a batch of one: unbatched, XLA's CPU backend fuses the picks' row lookup into the final
-  # gather and computes it again for every coordinate; batched it is a loop of its own, and the
-  # frame slices 3× faster (docs/slicing.md). The same bits either way.
+  # gather and computes it again for every coordinate; batched it is a loop of its own, and a
+  # KITTI frame slices 2-3× faster (docs/slicing.md). The same bits either way.
   one = lambda a: None if a is None else a[None]
   slices, counts = jax.vmap(functools.partial(_slice_one, config=config))(
     points[None], one(valid), one(key)
