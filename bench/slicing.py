@@ -3,9 +3,11 @@
     python bench/slicing.py [--rounds 7] [--repeats 10] [--nmax 131072]
 
 Every frame is padded to ``--nmax`` rows with a validity mask, as the input pipeline does.
+Batch-1 rows slice the 4 scans one call each, batch-8 rows the 4 scans twice in one call.
 Both sides are timed interleaved, in one process: each round times the NumPy loop once per mode
 (all 4 scans) and every JAX row (the median of ``--repeats`` calls), in an order that reverses
-from one round to the next, so that a drift of the machine's speed hits both sides alike. The
+from one round to the next, so that a steady drift of the machine's speed hits both sides alike
+over each pair of rounds (every row's mean place in the order is the same). The
 speed-up over the NumPy loop is taken per round, against the NumPy loop of the same mode and
 round; the table gives the median over rounds and its range, and the ms/frame medians.
 Like ``train.py``, the script re-executes itself with glibc's huge-page tunable
@@ -153,29 +155,35 @@ def main() -> int:
     timers[rows[-1]] = lambda loop=loop: once_seconds(loop) / len(frames)
 
   device_points, device_valid = jax.device_put(points), jax.device_put(valid)
+  singles = [
+    (jax.device_put(points[i : i + 1]), jax.device_put(valid[i : i + 1]))
+    for i in range(len(frames))
+  ]
   sorts = ("native", "host", "xla") if sort_kernel.available() else ("host", "xla")
   for sort in sorts:
     cfg = dataclasses.replace(config, sort=sort)
     fn = jax.jit(slice_frames, static_argnames="config")
     for mode in ("eval", "train"):
       for batch in (1, 8):
-        p, v = device_points[:batch], device_valid[:batch]
         k = key if mode == "train" else None
-        call = lambda fn=fn, p=p, v=v, cfg=cfg, k=k: jax.block_until_ready(
-          fn(p, v, config=cfg, key=k)
-        )
+        # Batch 1 slices the 4 scans one call each, so that both sides slice the same frames.
+        groups = singles if batch == 1 else [(device_points, device_valid)]
+        call = lambda fn=fn, groups=groups, cfg=cfg, k=k: [
+          jax.block_until_ready(fn(p, v, config=cfg, key=k)) for p, v in groups
+        ]
         call()  # compile before the rounds
+        frames_a_call = len(frames) if batch == 1 else batch
         rows.append((LABELS[sort], mode, batch))
-        timers[rows[-1]] = lambda call=call, batch=batch: median_seconds(call, args.repeats) / batch
+        timers[rows[-1]] = lambda call=call, n=frames_a_call: median_seconds(call, args.repeats) / n
 
-  # The one-frame API (a notebook's call), with the default sort.
-  frame_points, frame_valid = jax.device_put(points[0]), jax.device_put(valid[0])
+  # The one-frame API (a notebook's call), with the default sort, on each of the 4 scans.
+  unbatched = [(jax.device_put(points[i]), jax.device_put(valid[i])) for i in range(len(frames))]
   for mode in ("eval", "train"):
     k = key if mode == "train" else None
-    call = lambda k=k: jax.block_until_ready(slice_frame(frame_points, frame_valid, config, k))
+    call = lambda k=k: [jax.block_until_ready(slice_frame(p, v, config, k)) for p, v in unbatched]
     call()
     rows.append((ONE_FRAME, mode, 1))
-    timers[rows[-1]] = lambda call=call: median_seconds(call, args.repeats)
+    timers[rows[-1]] = lambda call=call: median_seconds(call, args.repeats) / len(frames)
 
   seconds = interleaved_rounds(timers, args.rounds)
   print(

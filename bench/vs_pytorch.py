@@ -407,13 +407,25 @@ def with_floor(result: dict[str, Any], peak: float, target: float | None = None)
     return result
   floor = flops / peak
   torch_s = result["torch"]["median_s"]
-  return {
+  sides = ("slicetr_jax", "torch")
+  out = {
     **result,
     "floor_s": floor,
     "ratio_bound": torch_s / floor,
-    "mfu": {k: flops / result[k]["median_s"] / peak for k in ("slicetr_jax", "torch")},
+    "mfu": {k: flops / result[k]["median_s"] / peak for k in sides},
     **({"target": target, "target_mfu": floor * target / torch_s} if target else {}),
   }
+  peaks, n = result.get("round_peaks"), result.get("steps_per_round")
+  if peaks and n:
+    # Each round's steps against the peak measured right after them: the MFU of the moment.
+    out["mfu_per_round"] = {
+      k: statistics.median(
+        flops / statistics.median(result[k]["times_s"][r * n : (r + 1) * n]) / p
+        for r, p in enumerate(peaks)
+      )
+      for k in sides
+    }
+  return out
 
 
 def measure(
@@ -473,6 +485,8 @@ def measure(
   return {
     "params": jax_params,
     "torch_params": torch_params,
+    "round_peaks": [sample["peak"] for sample in peak_samples[-args.rounds :]],
+    "steps_per_round": args.steps,
     "compile_s": compile_s,
     "xla_flops_per_step": m.xla_flops(compiled),
     "losses": losses,
@@ -495,6 +509,10 @@ def table(
   busy_before = others_before > 0.5 if others_before is not None else load_before > 0.5 * cores
   busy = busy_before or load_after > 1.5 * cores
   cell = lambda r: f"{r['median_s'] * 1e3:.1f} ({r['min_s'] * 1e3:.1f}–{r['max_s'] * 1e3:.1f})"
+  pair = lambda d: f"{d['slicetr_jax']:.0%} / {d['torch']:.0%}"
+  mfu = lambda r: (
+    pair(r["mfu"]) + (f" ({pair(r['mfu_per_round'])})" if "mfu_per_round" in r else "")
+  )
   lines = [
     f"# Pretext train step (forward + backward + Adam), batch {args.batch}, pre-sliced input: "
     f"{args.rounds} interleaved rounds × {args.steps} steps per side after {args.warmup} "
@@ -522,19 +540,21 @@ def table(
     f"slicetr_jax (XLA) {peaks['slicetr_jax'] / 1e9:.1f}, torch {peaks['torch'] / 1e9:.1f} "
     "GFLOP/s. Floor: XLA's "
     "FLOPs of the step at the better peak; bound: PyTorch ms / floor, the most any JAX step "
-    "of these FLOPs could reach; MFU: each side's FLOP/s over that peak; target: the "
+    "of these FLOPs could reach; MFU: each side's FLOP/s over that peak, and in parentheses "
+    "the median over rounds of each round's steps against the peak measured right after them; "
+    "target: the "
     "project's ratio target and the MFU at which the JAX step would reach it (floor × target / "
     "PyTorch ms)",
     "",
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
-    "MFU jax / torch | floor ms | ratio bound | target: the jax MFU it needs |",
+    "MFU jax / torch (per round) | floor ms | ratio bound | target: the jax MFU it needs |",
     "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   for name, r in results.items():
     floor = (
       (
-        f"{r['xla_flops_per_step'] / 1e9:.2f} | {r['mfu']['slicetr_jax']:.0%} / "
-        f"{r['mfu']['torch']:.0%} | {r['floor_s'] * 1e3:.1f} | {r['ratio_bound']:.2f}×"
+        f"{r['xla_flops_per_step'] / 1e9:.2f} | {mfu(r)} | {r['floor_s'] * 1e3:.1f} | "
+        f"{r['ratio_bound']:.2f}×"
       )
       if "floor_s" in r
       else "n/a | n/a | n/a | n/a"

@@ -330,7 +330,7 @@ def slice_frames(
   config: SliceConfig = SliceConfig(),
   key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-  """Slices a batch of padded frames: ``vmap`` of :func:`slice_frame`.
+  """Slices a batch of padded frames: :func:`slice_frame`'s computation, vmapped.
 
   Args:
     points: (B, N, 3|4) float, frames padded to a common N.

@@ -152,3 +152,21 @@ def test_vs_pytorch_takes_the_run_s_best_matmul_peak():
   }
   with pytest.raises(ValueError, match="no matmul_peaks"):
     vs_pytorch.best_peaks([])
+
+
+def test_vs_pytorch_mfu_per_round_uses_each_round_s_own_peak():
+  import vs_pytorch
+
+  # 2 rounds of 2 steps; 100 GFLOP a step. Round 1: jax 1 s, torch 2 s, peak 200 GFLOP/s;
+  # round 2: jax 2 s, torch 4 s, peak 100 GFLOP/s (a slow moment slows everything alike).
+  result = {
+    "xla_flops_per_step": 100e9,
+    "slicetr_jax": {"median_s": 1.5, "times_s": [1.0, 1.0, 2.0, 2.0]},
+    "torch": {"median_s": 3.0, "times_s": [2.0, 2.0, 4.0, 4.0]},
+    "round_peaks": [200e9, 100e9],
+    "steps_per_round": 2,
+  }
+  out = vs_pytorch.with_floor(result, peak=200e9, target=2.0)
+  assert out["mfu"] == pytest.approx({"slicetr_jax": 1 / 3, "torch": 1 / 6})  # the best peak's
+  assert out["mfu_per_round"] == pytest.approx({"slicetr_jax": 0.5, "torch": 0.25})
+  assert out["floor_s"] == pytest.approx(0.5) and out["target_mfu"] == pytest.approx(1 / 3)

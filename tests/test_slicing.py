@@ -183,6 +183,16 @@ def test_shapes_dtypes_and_static_under_jit_and_vmap():
   np.testing.assert_array_equal(t_slices[0], slice_jit(points, valid, config=CFG, key=k0)[0])
 
 
+def test_a_legacy_uint32_key_draws_what_its_typed_key_draws():
+  """slice_frame batches its frame (and its key) as a batch of one; a legacy (2,) uint32 key
+  must batch as one key, not as two, and give the typed key's picks."""
+  points, valid = pad(random_frame(5, 400))
+  typed = slice_frame(points, valid, CFG, jax.random.key(11))
+  legacy = slice_frame(points, valid, CFG, jax.random.PRNGKey(11))
+  chex.assert_trees_all_equal(legacy, typed)
+  assert not np.array_equal(typed[0], slice_frame(points, valid, CFG)[0])  # the draws moved it
+
+
 def test_calls_outside_jit_compile_one_program_each_and_equal_the_calls_inside_one():
   """The slicer's functions and the pretext shuffle, called outside jit (a notebook, eval.py's
   point counts), compile one program per shape, and give the bits of the same call traced

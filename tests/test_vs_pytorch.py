@@ -61,8 +61,11 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   out = capsys.readouterr().out
   assert (
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | "
-    "GFLOP/step | MFU jax / torch | floor ms | ratio bound | target: the jax MFU it needs |"
+    "GFLOP/step | MFU jax / torch (per round) | floor ms | ratio bound | "
+    "target: the jax MFU it needs |"
   ) in out
+  # --quick runs 2 rounds: the peak is the best of the 2 measurements taken after them.
+  assert "the best of 2 measurements, one after every round" in out
   row = next(line for line in out.splitlines() if line.startswith("| tiny |"))
   cells = [c.strip() for c in row.strip("| \n").split("|")]
   assert cells[1] == f"{model_lib.param_count(model_lib.get_preset('tiny')):,}"
@@ -76,6 +79,9 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   # (docs/performance.md), and no step runs faster than its floor.
   assert 3 < gflop < 8, row
   jax_ms = float(cells[2].split()[0])
+  # The MFU against the run's best peak, then per round against each round's own.
+  best, per_round = cells[6].split(" (")
+  assert best.count("%") == 2 and per_round.endswith("%)"), row
   assert 0 < floor < jax_ms and bound > ratio, row
   # tiny's target is 2×: the MFU it needs is the floor over half of PyTorch's time.
   target, need = cells[9].split(": ")
