@@ -23,7 +23,6 @@ import os
 import pathlib
 import statistics
 import sys
-import time
 from typing import Callable, Hashable
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -41,29 +40,12 @@ import numpy as np  # noqa: E402
 
 # The data-path helper and the NumPy slicer are test code in tests/, not in the package.
 import data_paths  # noqa: E402
-from _measure import cpu_name, huge_pages  # noqa: E402
+import _measure as m  # noqa: E402
 from slicing_numpy import slice_frame_numpy  # noqa: E402
 
 from slicetr_jax import geometry, sort_kernel  # noqa: E402
 from slicetr_jax.data.real import kitti  # noqa: E402
 from slicetr_jax.slicing import SliceConfig, slice_frame, slice_frames, sort_keys  # noqa: E402
-
-
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-  """The median wall time of ``repeats`` calls of ``fn``, after one untimed call."""
-  fn()  # compile / warm caches
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return statistics.median(times)
-
-
-def once_seconds(fn: Callable[[], object]) -> float:
-  start = time.perf_counter()
-  fn()
-  return time.perf_counter() - start
 
 
 def interleaved_rounds(
@@ -152,9 +134,17 @@ def main() -> int:
 
     loop()  # warm, as the JAX rows' first call is
     rows.append((NUMPY, mode, 1))
-    timers[rows[-1]] = lambda loop=loop: once_seconds(loop) / len(frames)
+    timers[rows[-1]] = lambda loop=loop: m.median_call_seconds(loop, 1, warmup=0) / len(frames)
+
+  def add_row(label, mode, batch, fn, groups, cfg, frames_a_call):
+    k = key if mode == "train" else None
+    call = lambda: [jax.block_until_ready(fn(p, v, config=cfg, key=k)) for p, v in groups]
+    call()  # compile before the rounds
+    rows.append((label, mode, batch))
+    timers[rows[-1]] = lambda: m.median_call_seconds(call, args.repeats, warmup=1) / frames_a_call
 
   device_points, device_valid = jax.device_put(points), jax.device_put(valid)
+  # Batch 1 slices the 4 scans one call each, so that both sides slice the same frames.
   singles = [
     (jax.device_put(points[i : i + 1]), jax.device_put(valid[i : i + 1]))
     for i in range(len(frames))
@@ -164,26 +154,13 @@ def main() -> int:
     cfg = dataclasses.replace(config, sort=sort)
     fn = jax.jit(slice_frames, static_argnames="config")
     for mode in ("eval", "train"):
-      for batch in (1, 8):
-        k = key if mode == "train" else None
-        # Batch 1 slices the 4 scans one call each, so that both sides slice the same frames.
-        groups = singles if batch == 1 else [(device_points, device_valid)]
-        call = lambda fn=fn, groups=groups, cfg=cfg, k=k: [
-          jax.block_until_ready(fn(p, v, config=cfg, key=k)) for p, v in groups
-        ]
-        call()  # compile before the rounds
-        frames_a_call = len(frames) if batch == 1 else batch
-        rows.append((LABELS[sort], mode, batch))
-        timers[rows[-1]] = lambda call=call, n=frames_a_call: median_seconds(call, args.repeats) / n
+      add_row(LABELS[sort], mode, 1, fn, singles, cfg, len(frames))
+      add_row(LABELS[sort], mode, 8, fn, [(device_points, device_valid)], cfg, 8)
 
   # The one-frame API (a notebook's call), with the default sort, on each of the 4 scans.
   unbatched = [(jax.device_put(points[i]), jax.device_put(valid[i])) for i in range(len(frames))]
   for mode in ("eval", "train"):
-    k = key if mode == "train" else None
-    call = lambda k=k: [jax.block_until_ready(slice_frame(p, v, config, k)) for p, v in unbatched]
-    call()
-    rows.append((ONE_FRAME, mode, 1))
-    timers[rows[-1]] = lambda call=call: median_seconds(call, args.repeats) / len(frames)
+    add_row(ONE_FRAME, mode, 1, slice_frame, unbatched, config, len(frames))
 
   seconds = interleaved_rounds(timers, args.rounds)
   print(
@@ -191,11 +168,10 @@ def main() -> int:
     f"padded to Nmax={args.nmax}, S={config.num_slices}, D={config.points_per_slice}"
   )
   print(
-    f"# {cpu_name()}, {os.cpu_count()} cores; jax {jax.__version__} on "
-    f"{jax.devices()[0].platform}; numpy {np.__version__}; huge pages {huge_pages()}; "
+    f"# {m.cpu_name()}, {os.cpu_count()} cores; jax {jax.__version__} on "
+    f"{jax.devices()[0].platform}; numpy {np.__version__}; huge pages {m.huge_pages()}; "
     f"{args.rounds} interleaved rounds (NumPy: the {len(frames)} scans once a round; JAX: the "
-    f"median of "
-    f"{args.repeats} calls a round)\n"
+    f"median of {args.repeats} calls a round)\n"
   )
   print(table(rows, seconds))
 
@@ -248,7 +224,9 @@ def main() -> int:
   print(f"\n| piece (one frame, N={args.nmax}) | ms |")
   print("| --- | ---: |")
   for name, fn, inputs in pieces:
-    seconds = median_seconds(lambda: jax.block_until_ready(fn(*inputs)), args.repeats)
+    seconds = m.median_call_seconds(
+      lambda: jax.block_until_ready(fn(*inputs)), args.repeats, warmup=1
+    )
     print(f"| {name} | {seconds * 1e3:.2f} |")
   return 0
 

@@ -415,9 +415,10 @@ def with_floor(result: dict[str, Any], peak: float, target: float | None = None)
     "mfu": {k: flops / result[k]["median_s"] / peak for k in sides},
     **({"target": target, "target_mfu": floor * target / torch_s} if target else {}),
   }
-  peaks, n = result.get("round_peaks"), result.get("steps_per_round")
-  if peaks and n:
+  peaks = [sample["peak"] for sample in result.get("peak_samples", [])]
+  if peaks:
     # Each round's steps against the peak measured right after them: the MFU of the moment.
+    n = len(result["slicetr_jax"]["times_s"]) // len(peaks)  # steps a side a round
     out["mfu_per_round"] = {
       k: statistics.median(
         flops / statistics.median(result[k]["times_s"][r * n : (r + 1) * n]) / p
@@ -428,11 +429,9 @@ def with_floor(result: dict[str, Any], peak: float, target: float | None = None)
   return out
 
 
-def measure(
-  name: str, args: argparse.Namespace, peak_samples: list[dict[str, float]]
-) -> dict[str, Any]:
-  """One preset's interleaved rounds; a :func:`matmul_peaks` sample is appended to
-  ``peak_samples`` after every round."""
+def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
+  """One preset's interleaved rounds, with a :func:`matmul_peaks` sample after every round
+  (``peak_samples``)."""
   config = model_lib.get_preset(name)
   slices, labels = inputs(config, args.batch)
   jax_params, torch_params = model_lib.param_count(config), torch_param_count(config)
@@ -464,6 +463,7 @@ def measure(
     flush=True,
   )
   order = list(sides)
+  peak_samples = []
   for r in range(args.rounds):
     for k in order if r % 2 == 0 else order[::-1]:
       for _ in range(args.steps):
@@ -485,8 +485,7 @@ def measure(
   return {
     "params": jax_params,
     "torch_params": torch_params,
-    "round_peaks": [sample["peak"] for sample in peak_samples[-args.rounds :]],
-    "steps_per_round": args.steps,
+    "peak_samples": peak_samples,
     "compile_s": compile_s,
     "xla_flops_per_step": m.xla_flops(compiled),
     "losses": losses,
@@ -610,9 +609,8 @@ def main(argv: list[str] | None = None) -> int:
   torch.set_num_threads(args.threads)
   POINTWISE["matmul"] = args.torch_pointwise == "matmul"
   load_before, others_before = os.getloadavg()[0], m.busy_cores()
-  samples: list[dict[str, float]] = []  # one after every round, all after the load read above
-  results = {name: measure(name, args, samples) for name in presets}
-  peaks = best_peaks(samples)
+  results = {name: measure(name, args) for name in presets}
+  peaks = best_peaks([sample for r in results.values() for sample in r["peak_samples"]])
   results = {
     name: with_floor(r, peaks["peak"], TARGET_RATIOS.get(name)) for name, r in results.items()
   }
@@ -627,7 +625,6 @@ def main(argv: list[str] | None = None) -> int:
           "cores": os.cpu_count(),
           "versions": {"jax": jax.__version__, "torch": torch.__version__},
           "matmul_peaks": peaks,
-          "matmul_peak_samples": samples,
           "presets": results,
           "table": text,
         },

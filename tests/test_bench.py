@@ -163,8 +163,7 @@ def test_vs_pytorch_mfu_per_round_uses_each_round_s_own_peak():
     "xla_flops_per_step": 100e9,
     "slicetr_jax": {"median_s": 1.5, "times_s": [1.0, 1.0, 2.0, 2.0]},
     "torch": {"median_s": 3.0, "times_s": [2.0, 2.0, 4.0, 4.0]},
-    "round_peaks": [200e9, 100e9],
-    "steps_per_round": 2,
+    "peak_samples": [{"peak": 200e9}, {"peak": 100e9}],
   }
   out = vs_pytorch.with_floor(result, peak=200e9, target=2.0)
   assert out["mfu"] == pytest.approx({"slicetr_jax": 1 / 3, "torch": 1 / 6})  # the best peak's
