@@ -277,7 +277,9 @@ def test_a_run_logs_checkpoints_and_summarizes(straight):
   assert steps_saved(workdir) == [10, 20]
   logged = metrics(workdir)
   assert [m["step"] for m in logged] == [5, 10, 15, 20]
-  assert all(m["frames_per_s"] > 0 and m["loss"] > 0 and 0 <= m["accuracy"] <= 1 for m in logged)
+  assert all(m["loss"] > 0 and 0 <= m["accuracy"] <= 1 for m in logged)
+  # Steps 1-5 are one call (steps_per_call), which compiled: frames/s leaves compiles out.
+  assert "frames_per_s" not in logged[0] and all(m["frames_per_s"] > 0 for m in logged[1:])
   assert "eval_accuracy" in logged[1] and "eval_loss" in logged[3]
   text = monitor.format_summary(summary)
   assert "slicetr_jax train: pretext (tiny)" in text
@@ -324,10 +326,25 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
   assert a["crc32"].keys() == a["shape"].keys()  # every array has its CRC
   assert len(a["crc32"]) == len(jax.tree_util.tree_leaves(_abstract_state()[0]))
   assert a == b
-  assert metrics(tmp_path)[-2:] == [
-    dict(m, frames_per_s=n["frames_per_s"])
-    for m, n in zip(metrics(workdir)[-2:], metrics(tmp_path)[-2:])
-  ]
+  untimed = lambda rows: [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
+  assert untimed(metrics(tmp_path)[-2:]) == untimed(metrics(workdir)[-2:])
+
+
+def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path):
+  """K steps a call (one scanned program) log and save what one step a call does, to the bit.
+  12 steps of 4 a call with logs every 5, evals and checkpoints every 10: calls of 4, 1, 4, 1,
+  1, 1 steps (a call never passes a log step), so the two programs take turns."""
+  one, four = tmp_path / "one", tmp_path / "four"
+  runs = {
+    k: train("pretext:tiny", tfds_dir, w, num_steps=12, steps_per_call=k)
+    for k, w in ((1, one), (4, four))
+  }
+  assert runs[1]["steps"] == runs[4]["steps"] == 12
+  untimed = lambda rows: [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
+  assert [m["step"] for m in metrics(four)] == [5, 10, 12]
+  assert untimed(metrics(four)) == untimed(metrics(one))
+  assert steps_saved(four) == steps_saved(one) == [10, 12]
+  assert _sums(four, 10) == _sums(one, 10) and _sums(four, 12) == _sums(one, 12)
 
 
 def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
@@ -336,7 +353,8 @@ def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
   steps (the optimizer, the pose statistics, donation) gets its own."""
   c = config("pretext:tiny", tfds_dir)
   a, b = [loop.build(c, None, show=False, task_meta={}) for _ in range(2)]
-  assert b.train_step is a.train_step and b.eval_step is a.eval_step and b.tx is a.tx
+  assert b.train_step is a.train_step and b.train_steps is a.train_steps and b.tx is a.tx
+  assert b.eval_step is a.eval_step
 
   pose = model.get_preset("tiny", head="pose")
   _, shardings = state_lib.state_shardings(pose, a.tx, a.mesh)
@@ -363,8 +381,8 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
 ):
   """The straight run's step-10 checkpoint, resumed into the parameters an absurd update
   leaves (each one times 1e30: finite, but the forward pass overflows), with a checkpoint
-  every step: step 11's loss is non-finite, and the run stops naming step 11, without saving
-  over step 10. The quickstart's own steps, which the straight run compiled: a learning rate
+  every 5 steps: steps 11-15 run as one call, step 11's loss is non-finite, and the run stops
+  naming step 11, without saving over step 10 or at step 15. The quickstart's own steps, which the straight run compiled: a learning rate
   that overflows would be a constant of a step that compiles for it alone (16 s)."""
   workdir, _ = straight
   shutil.copytree(workdir / "checkpoints", tmp_path / "checkpoints")
@@ -379,7 +397,7 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
 
   monkeypatch.setattr(checkpoint, "resume", overflowed)
   with pytest.raises(interrupts.Diverged, match=r"non-finite.*at step 11\b") as e:
-    train("pretext:tiny", tfds_dir, tmp_path, {**QUICKSTART_RUN, "checkpoint_every": 1})
+    train("pretext:tiny", tfds_dir, tmp_path, {**QUICKSTART_RUN, "checkpoint_every": 5})
   assert "last good checkpoint is step 10" in str(e.value)
   assert steps_saved(tmp_path) == [10]
   assert _sums(tmp_path, 10) == _sums(workdir, 10)  # step 10 as it was saved
@@ -418,7 +436,7 @@ def test_kill_9_resumes_from_the_last_complete_checkpoint_and_sigterm_saves(
     "--config.num_pairs=1",
     f"--compilation_cache={cache}",
   ]
-  train_steps = lambda: sorted(p.name for p in cache.glob("jit_train_step-*-cache"))
+  train_steps = lambda: sorted(p.name for p in cache.glob("jit_train_step*-cache"))
   env = process_env(compilation_cache)
   proc = subprocess.Popen(
     command(tfds_dir, "pretext:tiny", tmp_path, *flags, settings={}),

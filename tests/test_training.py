@@ -71,8 +71,8 @@ SCRIPT = textwrap.dedent('''
       else:
         state = jax.device_put(start, shardings)
       sharding = mesh_lib.batch_sharding(mesh)
-      _, step, _ = loop.step_functions(run.task, run.model_config, run.slice_config, sgd, {},
-                                       config, shardings, sharding)
+      step = loop.step_functions(run.task, run.model_config, run.slice_config, sgd, {},
+                                 config, shardings, sharding).train_step
       return step(state, mesh_lib.global_batch(batch, sharding)), start
 
     (single, m1), start = one_step(mesh_lib.make_mesh(1, 1, devices=jax.devices()[:1]))

@@ -14,9 +14,10 @@ import json
 import pathlib
 import sys
 import time
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
@@ -55,6 +56,8 @@ class Run:
     meta: what the checkpoints keep beside the state (task, model, config, statistics).
     train_fn: the train step with its arguments bound, not jitted.
     train_step: ``(state, batch) -> (state, metrics)``, jitted, the state donated.
+    train_steps: ``(state, (batch, ...)) -> (state, metrics)``: K steps in one jitted call
+      (:func:`scan_steps`), metrics with a leading (K,) axis; the state donated.
     eval_step: ``(state, batch, key) -> metrics``, jitted.
     batches: the prefetching iterator of global training batches (None without data).
     eval_batches: a function returning a fresh iterator of local eval batches.
@@ -73,6 +76,7 @@ class Run:
   meta: dict[str, Any]
   train_fn: functools.partial
   train_step: Callable
+  train_steps: Callable
   eval_step: Callable
   batches: Any
   eval_batches: Callable[[], Iterator[dict[str, np.ndarray]]]
@@ -132,6 +136,29 @@ def train_step_compiler_options() -> dict[str, Any] | None:
   return {"xla_cpu_copy_insertion_use_region_analysis": True}
 
 
+class Steps(NamedTuple):
+  """A run's compiled steps (see :class:`Run`)."""
+
+  train_fn: functools.partial
+  train_step: Callable
+  train_steps: Callable
+  eval_step: Callable
+
+
+def scan_steps(
+  train_fn: Callable, state: TrainState, batches: tuple[dict[str, jax.Array], ...]
+) -> tuple[TrainState, dict[str, jax.Array]]:
+  """K train steps in one program: ``train_fn`` scanned over K batches, in their order.
+
+  ``(state, (batch_1, ..., batch_K)) -> (state, metrics)``, each batch a dict of (B, ...)
+  arrays and each metric of shape (K,). One call per K steps saves K - 1 dispatches of the
+  whole state and lets XLA reuse the step's buffers; on the tiny step (1,459 state arrays) that
+  is 1.16-1.35× on 2 CPU cores, with the same bits as K calls (docs/performance.md).
+  """
+  stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *batches)
+  return jax.lax.scan(train_fn, state, stacked)
+
+
 def step_functions(
   task: tasks_lib.Task,
   model_config,
@@ -142,11 +169,11 @@ def step_functions(
   shardings: TrainState,
   batch_sharding: jax.sharding.Sharding,
   donate: bool = True,
-) -> tuple[functools.partial, Callable, Callable]:
-  """(train step with its arguments bound, the same jitted, eval step jitted) of ``task``, with
-  the run's shardings.
+) -> Steps:
+  """The train step of ``task`` with its arguments bound, the same jitted one step a call and
+  K steps a call (:func:`scan_steps`), and its eval step jitted, with the run's shardings.
 
-  The train step donates its state (unless ``donate`` is False) and returns metrics averaged
+  The train steps donate their state (unless ``donate`` is False) and return metrics averaged
   over the global batch. The same arguments (``tx`` the same object) return the same
   functions, already compiled for what they ran on.
   """
@@ -157,20 +184,23 @@ def step_functions(
     _STEPS.move_to_end(key)
     return _STEPS[key]
   train = functools.partial(task.train_step, tx=tx, **args, **train_args)
-  train_step = jax.jit(
-    train,
+  jit_train = functools.partial(
+    jax.jit,
     in_shardings=(shardings, batch_sharding),
     out_shardings=(shardings, None),
     donate_argnums=0 if donate else (),
     compiler_options=train_step_compiler_options(),
   )
+  train_steps = functools.partial(scan_steps, train)
+  train_steps.__name__ = "train_steps"  # jit's name for the program (and its cache entry)
   eval_step = jax.jit(
     functools.partial(task.eval_step, **args), in_shardings=(shardings, batch_sharding, None)
   )
-  _STEPS[key] = train, train_step, eval_step
+  steps = Steps(train, jit_train(train), jit_train(train_steps), eval_step)
+  _STEPS[key] = steps
   if len(_STEPS) > _STEPS_KEPT:
     _STEPS.popitem(last=False)
-  return train, train_step, eval_step
+  return steps
 
 
 @functools.lru_cache(maxsize=_STEPS_KEPT)
@@ -233,7 +263,14 @@ def build(
         f"{name}={size} must be a positive multiple of the "
         f"{mesh.shape['data']} data shards and {jax.process_count()} processes"
       )
-  for name in ("max_points", "log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
+  for name in (
+    "max_points",
+    "log_every",
+    "eval_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "steps_per_call",
+  ):
     if not config[name] >= 1:
       raise ConfigError(f"{name}={config[name]} must be a positive integer")
   for name in ("num_steps", "num_epochs", "prefetch"):
@@ -344,7 +381,7 @@ def build(
 
   # --- Steps ----------------------------------------------------------------------------------
   try:
-    train_fn, train_step, eval_step = step_functions(
+    steps = step_functions(
       task, model_config, slice_config, tx, meta, config, shardings, batch_sharding, donate
     )
   except ValueError as e:
@@ -364,9 +401,10 @@ def build(
     tx=tx,
     state=state,
     meta=meta,
-    train_fn=train_fn,
-    train_step=train_step,
-    eval_step=eval_step,
+    train_fn=steps.train_fn,
+    train_step=steps.train_step,
+    train_steps=steps.train_steps,
+    eval_step=steps.eval_step,
     batches=batches,
     eval_batches=eval_batches,
     num_steps=num_steps,
@@ -443,30 +481,50 @@ def train_and_evaluate(
   )
   window, unchecked, timed, tick = [], [], 0, time.perf_counter()
   last_train, last_eval, frames_per_s, stopped_by = {}, {}, [], None
+  compiled = set()  # the call sizes run so far: the first call of each compiles its program
+
+  def call_size(done: int) -> int:
+    """Steps in the next call: ``steps_per_call`` where no log, eval, checkpoint or the end
+    falls before its last step, else 1 (so that those land on the steps they name)."""
+    events = (config.log_every, config.eval_every, config.checkpoint_every)
+    upto = min(num_steps, *(done // every * every + every for every in events))
+    return config.steps_per_call if upto - done >= config.steps_per_call else 1
 
   def check_finite():
-    bad = interrupts.first_non_finite(*zip(*jax.device_get(unchecked))) if unchecked else None
+    if not unchecked:
+      return
+    losses = jax.device_get([loss for _, loss in unchecked])
+    steps = [first + i for (first, _), loss in zip(unchecked, losses) for i in range(loss.size)]
     unchecked.clear()
+    bad = interrupts.first_non_finite(steps, np.concatenate([np.ravel(x) for x in losses]))
     if bad:
       raise interrupts.Diverged(*bad)
 
   try:
     with mesh_lib.activate(run.mesh, run.rules), interrupts.StopRequest() as stop:
-      for step in range(first + 1, num_steps + 1):
-        state, metrics = run.train_step(state, next(batches))
-        window.append(metrics)
-        unchecked.append((step, metrics["loss"]))
-        if step == first + 1:  # frames/s leaves out compilation
-          jax.block_until_ready(metrics)
-          tick = time.perf_counter()
+      step = first
+      while step < num_steps:
+        n = call_size(step)
+        if n == 1:
+          state, metrics = run.train_step(state, next(batches))
         else:
-          timed += 1
-        bar.update(1)
+          state, metrics = run.train_steps(state, tuple(next(batches) for _ in range(n)))
+        window.append(metrics)
+        unchecked.append((step + 1, metrics["loss"]))
+        step += n
+        if n not in compiled:  # frames/s leaves out compilation
+          compiled.add(n)
+          jax.block_until_ready(metrics)
+          timed, tick = 0, time.perf_counter()
+        else:
+          timed += n
+        bar.update(n)
         record = {}
         if step % config.log_every == 0 or step == num_steps:
           check_finite()
+          logged = jax.device_get(window)
           last_train = {
-            k: float(np.mean(jax.device_get([m[k] for m in window]))) for k in window[0]
+            k: float(np.mean(np.concatenate([np.ravel(m[k]) for m in logged]))) for k in logged[0]
           }
           if timed:
             last_train["frames_per_s"] = timed * config.batch_size / (time.perf_counter() - tick)

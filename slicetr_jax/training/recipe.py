@@ -109,6 +109,10 @@ def base(task: str, variant: str) -> ml_collections.ConfigDict:
   c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1, rules=mesh.DEFAULT_RULES))
 
   c.log_every = 5 if tiny else 100
+  # Train steps per jitted call (one program scanning K batches): fewer dispatches of the
+  # state, the same bits. A call never passes a log, eval or checkpoint step, so where those
+  # intervals are not multiples of it the loop runs single steps up to them.
+  c.steps_per_call = 5 if tiny else 10
   c.eval_every = 150 if tiny else 5000
   c.eval_batches = -1  # -1: the whole eval split
   c.checkpoint_every = 300 if tiny else 5000
