@@ -2,7 +2,7 @@
 one process, with the speed ratio per preset: what a user choosing between the two would ask.
 
     python bench/vs_pytorch.py [--presets=tiny,small,paper] [--rounds=5] [--steps=4]
-        [--warmup=2] [--batch=8] [--quick] [--json=PATH]
+        [--warmup=2] [--batch=8] [--steps_per_call=K] [--quick] [--json=PATH]
 
 Needs PyTorch, which the library never does: ``pip install -e '.[bench]'``.
 
@@ -16,6 +16,11 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
   calls ``model.apply``; jitted with the state donated and ``loop.train_step_compiler_options``,
   as ``train.py`` jits it. Its optimizer is ``training.optim.make_optimizer`` (plain Adam
   without clipping or decay).
+- **slicetr_jax, K a call**: the same step, K of them in one jitted call
+  (``loop.scan_steps`` over K batches, here the same one), as ``train.py`` runs its
+  ``steps_per_call``: K is the pretext recipe's (5 for tiny, 10 for the others;
+  ``--steps_per_call`` sets another). Each call's time over K is a step's; a round runs about
+  ``--steps`` steps of it, at least one call. The table's last two columns.
 - **PyTorch**: :class:`TorchSliceTransformer` below, the network of ``slicetr_jax/model`` layer
   for layer in ``torch.nn`` idioms: the 1×1 convs with slices as channels are ``Conv1d`` /
   ``Conv2d`` (the paper's), attention is ``F.scaled_dot_product_attention``, BatchNorm and
@@ -32,11 +37,11 @@ round of the run and taken at its best: the host's speed drifts within a run, an
 measured once, in a slow moment, would put the floor above what the steps reached. No
 implementation of the same FLOPs on the same cores runs faster than the floor (the peak is the
 one operation the hardware does best), so ``PyTorch ms / floor`` bounds the ratio
-that any faster JAX step could reach without fewer FLOPs. The last column is the project's
+that any faster JAX step could reach without fewer FLOPs. The tenth column is the project's
 target ratio for the preset (docs/performance.md, "The targets") and the MFU at which the JAX
 step would reach it in this run: ``floor × target / PyTorch ms``. Timing: per round, ``--steps``
-steps of one side and then of the other, the side that goes first alternating between rounds,
-so that a drift of the machine's speed hits both alike; each step is synchronized (JAX's
+steps of each side in turn, the order of the sides reversed from one round to the next, so
+that a drift of the machine's speed hits them alike; each call is synchronized (JAX's
 ``block_until_ready``, torch's ``.item()``). The table gives the median and the range of the
 per-step times over all rounds, and the ratio torch / jax (above 1: slicetr_jax is faster).
 Progress goes to stderr, the table to stdout.
@@ -63,6 +68,7 @@ import os
 import pathlib
 import statistics
 import sys
+import functools
 import time
 from typing import Any
 
@@ -82,7 +88,7 @@ import numpy as np  # noqa: E402
 
 import _measure as m  # noqa: E402
 from slicetr_jax import model as model_lib, tasks  # noqa: E402
-from slicetr_jax.training import loop, optim, state as state_lib  # noqa: E402
+from slicetr_jax.training import loop, optim, recipe, state as state_lib  # noqa: E402
 
 try:
   import torch
@@ -299,9 +305,13 @@ def inputs(
   )
 
 
-def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarray):
-  """(step(), initial params, compiled step): the project's cross-entropy update, jitted with
-  the state donated; ``step()`` runs one and blocks on its metrics."""
+def jax_side(
+  config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarray, steps_per_call: int
+):
+  """(step(), steps(), initial params, compiled step): the project's cross-entropy update,
+  jitted with the state donated. ``step()`` runs one and blocks on its metrics; ``steps()``
+  runs ``steps_per_call`` in one call (``loop.scan_steps``, as ``train.py`` does) on the same
+  state and batch and blocks on theirs."""
   tx = optim.make_optimizer({"learning_rate": LEARNING_RATE}, 1)
   init_key, state_key = jax.random.split(jax.random.key(0))
   variables = model_lib.init(config, init_key)
@@ -315,23 +325,31 @@ def jax_side(config: model_lib.ModelConfig, slices: np.ndarray, labels: np.ndarr
   )
   host_params = jax.tree_util.tree_map(np.asarray, params)  # before the step donates them
 
-  def train_step(state, slices, labels):
+  def train_step(state, batch):
     # Pretext.train_step without the slicing and the quadrant shuffle: the input is given.
     key, k_drop = jax.random.split(jax.random.wrap_key_data(state.rng))
-    return tasks._cross_entropy_update(state, tx, slices, labels, config, k_drop, key)
+    return tasks._cross_entropy_update(
+      state, tx, batch["slices"], batch["labels"], config, k_drop, key
+    )
 
-  x, y = jnp.asarray(slices), jnp.asarray(labels)
-  jitted = jax.jit(
-    train_step, donate_argnums=0, compiler_options=loop.train_step_compiler_options()
+  batch = {"slices": jnp.asarray(slices), "labels": jnp.asarray(labels)}
+  jit = functools.partial(
+    jax.jit, donate_argnums=0, compiler_options=loop.train_step_compiler_options()
   )
-  compiled = jitted.lower(state, x, y).compile()
+  compiled = jit(train_step).lower(state, batch).compile()
+  batches = (batch,) * steps_per_call
+  scanned = jit(functools.partial(loop.scan_steps, train_step)).lower(state, batches).compile()
   box = {"state": state}
 
   def step():
-    box["state"], metrics = compiled(box["state"], x, y)
+    box["state"], metrics = compiled(box["state"], batch)
     return float(jax.block_until_ready(metrics)["loss"])
 
-  return step, host_params, compiled
+  def steps():
+    box["state"], metrics = scanned(box["state"], batches)
+    return float(jax.block_until_ready(metrics)["loss"][-1])
+
+  return step, steps, host_params, compiled
 
 
 def torch_side(
@@ -366,6 +384,15 @@ def torch_side(
 
 PEAK_SIZE = 2048  # the (n, n) matmul of the peak: n = 2048 and 4096 agree within 1% on CPUs
 TARGET_RATIOS = {"tiny": 2.0, "small": 2.0, "paper": 1.6}  # docs/performance.md, "The targets"
+
+
+SCANNED = "slicetr_jax, K a call"  # the side that runs train.py's steps_per_call steps a call
+
+
+def steps_per_call(preset: str) -> int:
+  """The pretext recipe's steps a call for a preset: the tiny variant's for tiny, else the
+  paper variant's (``configs/pretext.py``)."""
+  return recipe.base("pretext", "tiny" if preset == "tiny" else "paper").steps_per_call
 
 
 def torch_matmul_rate(n: int, reps: int = 5) -> float:
@@ -445,16 +472,20 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
       f"{name}: parameter counts differ ({jax_params:,} against "
       f"{torch_params:,}): the two networks are not the same architecture"
     )
+  per_call = args.steps_per_call or steps_per_call(name)
   start = time.perf_counter()
-  jax_step, host_params, compiled = jax_side(config, slices, labels)
+  jax_step, jax_steps, host_params, compiled = jax_side(config, slices, labels, per_call)
   compile_s = time.perf_counter() - start
   torch_step, _ = torch_side(config, slices, labels, host_params, args.torch_adam)
   del host_params
-  sides = {"slicetr_jax": jax_step, "torch": torch_step}
+  sides = {"slicetr_jax": jax_step, SCANNED: jax_steps, "torch": torch_step}
+  # Steps a call of each side; a round runs about --steps steps of each, at least one call.
+  size = {k: per_call if k == SCANNED else 1 for k in sides}
+  calls = lambda k, steps: max(1, round(steps / size[k]))
   times = {k: [] for k in sides}
   losses = {k: [] for k in sides}
   for k, step in sides.items():
-    for _ in range(args.warmup):
+    for _ in range(calls(k, args.warmup)):
       losses[k].append(step())
   print(
     f"[{name}] compiled in {compile_s:.1f} s; first losses: jax {losses['slicetr_jax'][0]:.4f}"
@@ -466,10 +497,10 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   peak_samples = []
   for r in range(args.rounds):
     for k in order if r % 2 == 0 else order[::-1]:
-      for _ in range(args.steps):
+      for _ in range(calls(k, args.steps)):
         t0 = time.perf_counter()
         losses[k].append(sides[k]())
-        times[k].append(time.perf_counter() - t0)
+        times[k].append((time.perf_counter() - t0) / size[k])  # seconds a step
     peak_samples.append(matmul_peaks())
     print(
       f"[{name}] round {r + 1}/{args.rounds}: "
@@ -485,12 +516,14 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   return {
     "params": jax_params,
     "torch_params": torch_params,
+    "steps_per_call": per_call,
     "peak_samples": peak_samples,
     "compile_s": compile_s,
     "xla_flops_per_step": m.xla_flops(compiled),
     "losses": losses,
     **summary,
     "ratio": summary["torch"]["median_s"] / summary["slicetr_jax"]["median_s"],
+    "ratio_scanned": summary["torch"]["median_s"] / summary[SCANNED]["median_s"],
   }
 
 
@@ -546,8 +579,9 @@ def table(
     "PyTorch ms)",
     "",
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | GFLOP/step | "
-    "MFU jax / torch (per round) | floor ms | ratio bound | target: the jax MFU it needs |",
-    "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    "MFU jax / torch (per round) | floor ms | ratio bound | target: the jax MFU it needs | "
+    "K steps a call, as train.py: slicetr_jax ms | ratio |",
+    "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
   ]
   for name, r in results.items():
     floor = (
@@ -561,7 +595,8 @@ def table(
     need = f"{r['target']:.1f}×: {r['target_mfu']:.0%}" if "target" in r else "n/a"
     lines.append(
       f"| {name} | {r['params']:,} | {cell(r['slicetr_jax'])} | {cell(r['torch'])} | "
-      f"{r['ratio']:.2f}× | {floor} | {need} |"
+      f"{r['ratio']:.2f}× | {floor} | {need} | K = {r['steps_per_call']}: "
+      f"{cell(r[SCANNED])} | {r['ratio_scanned']:.2f}× |"
     )
   return "\n".join(lines)
 
@@ -594,6 +629,12 @@ def main(argv: list[str] | None = None) -> int:
     "--quick",
     action="store_true",
     help="tiny only, 2 rounds of 1 step after 1 warm-up: a smoke test",
+  )
+  parser.add_argument(
+    "--steps_per_call",
+    type=int,
+    default=0,
+    help="steps a call of the scanned JAX side (0: the pretext recipe's, as train.py runs)",
   )
   parser.add_argument("--json", default=None, help="also write the raw numbers here")
   args = parser.parse_args(argv)

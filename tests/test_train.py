@@ -332,19 +332,19 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
 
 def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path):
   """K steps a call (one scanned program) log and save what one step a call does, to the bit.
-  12 steps of 4 a call with logs every 5, evals and checkpoints every 10: calls of 4, 1, 4, 1,
-  1, 1 steps (a call never passes a log step), so the two programs take turns."""
-  one, four = tmp_path / "one", tmp_path / "four"
-  runs = {
-    k: train("pretext:tiny", tfds_dir, w, num_steps=12, steps_per_call=k)
-    for k, w in ((1, one), (4, four))
-  }
-  assert runs[1]["steps"] == runs[4]["steps"] == 12
+  12 steps of the recipe's 5 a call, with logs every 5 and evals and checkpoints every 10:
+  calls of 5, 5, 1 and 1 steps (no call passes the end), so both programs run. The other runs
+  of this suite compile the first; the second run reuses the one-step program of the first."""
+  one, five = tmp_path / "one", tmp_path / "five"
+  assert config("pretext:tiny", tfds_dir).steps_per_call == 5
+  train("pretext:tiny", tfds_dir, one, num_steps=12, steps_per_call=1)
+  summary = train("pretext:tiny", tfds_dir, five, num_steps=12)
+  assert summary["steps"] == 12
   untimed = lambda rows: [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
-  assert [m["step"] for m in metrics(four)] == [5, 10, 12]
-  assert untimed(metrics(four)) == untimed(metrics(one))
-  assert steps_saved(four) == steps_saved(one) == [10, 12]
-  assert _sums(four, 10) == _sums(one, 10) and _sums(four, 12) == _sums(one, 12)
+  assert [m["step"] for m in metrics(five)] == [5, 10, 12]
+  assert untimed(metrics(five)) == untimed(metrics(one))
+  assert steps_saved(five) == steps_saved(one) == [10, 12]
+  assert _sums(five, 10) == _sums(one, 10) and _sums(five, 12) == _sums(one, 12)
 
 
 def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):

@@ -62,7 +62,7 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   assert (
     "| preset | params | slicetr_jax ms | PyTorch ms | speed ratio (torch / jax) | "
     "GFLOP/step | MFU jax / torch (per round) | floor ms | ratio bound | "
-    "target: the jax MFU it needs |"
+    "target: the jax MFU it needs | K steps a call, as train.py: slicetr_jax ms | ratio |"
   ) in out
   # --quick runs 2 rounds: the peak is the best of the 2 measurements taken after them.
   assert "the best of 2 measurements, one after every round" in out
@@ -88,3 +88,7 @@ def test_quick_prints_the_table(capsys, monkeypatch):
   torch_ms = float(cells[3].split()[0])
   assert target == "2.0×", row
   assert abs(float(need[:-1]) - 100 * floor * 2 / torch_ms) < 1.5, row
+  # The last two: the tiny recipe's 5 steps a call, timed a step, and PyTorch's time over it.
+  k, scanned = cells[10].split(": ")
+  assert k == "K = 5", row
+  assert abs(float(cells[11][:-1]) - torch_ms / float(scanned.split()[0])) < 0.02, row
