@@ -20,7 +20,9 @@ accuracy (the metrics the project's step logs), and one Adam update (lr 1e-4).
   (``loop.scan_steps`` over K batches, here the same one), as ``train.py`` runs its
   ``steps_per_call``: K is the pretext recipe's (5 for tiny, 10 for the others;
   ``--steps_per_call`` sets another). Each call's time over K is a step's; a round runs about
-  ``--steps`` steps of it, at least one call. The table's last two columns.
+  ``--steps`` steps of it, at least one call, after one untimed step of the one-step program
+  (the first step after another side is slow; the one-step side's median leaves it out). The
+  table's last two columns.
 - **PyTorch**: :class:`TorchSliceTransformer` below, the network of ``slicetr_jax/model`` layer
   for layer in ``torch.nn`` idioms: the 1×1 convs with slices as channels are ``Conv1d`` /
   ``Conv2d`` (the paper's), attention is ``F.scaled_dot_product_attention``, BatchNorm and
@@ -497,6 +499,10 @@ def measure(name: str, args: argparse.Namespace) -> dict[str, Any]:
   peak_samples = []
   for r in range(args.rounds):
     for k in order if r % 2 == 0 else order[::-1]:
+      if k == SCANNED:
+        # The first step after another side is slow (the huge pages found again), and the
+        # one-step side's median leaves it out: here it would be one of K steps of a call.
+        jax_step()
       for _ in range(calls(k, args.steps)):
         t0 = time.perf_counter()
         losses[k].append(sides[k]())
