@@ -494,7 +494,7 @@ def train_and_evaluate(
     if not unchecked:
       return
     losses = jax.device_get([loss for _, loss in unchecked])
-    steps = [first + i for (first, _), loss in zip(unchecked, losses) for i in range(loss.size)]
+    steps = [start + i for (start, _), loss in zip(unchecked, losses) for i in range(loss.size)]
     unchecked.clear()
     bad = interrupts.first_non_finite(steps, np.concatenate([np.ravel(x) for x in losses]))
     if bad:
