@@ -10,6 +10,7 @@ import pytest
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "bench"))
 
 import profile_step  # noqa: E402
+import slicing as bench_slicing  # noqa: E402 (bench/slicing.py)
 import train_step  # noqa: E402
 
 
@@ -101,36 +102,24 @@ def test_busy_cores_reads_what_ran_between_two_reads_of_proc_stat(tmp_path, monk
   assert _measure.busy_cores(0.0) == 1.0
 
 
-def _bench_slicing():
-  import importlib.util
-
-  path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "slicing.py"
-  spec = importlib.util.spec_from_file_location("bench_slicing", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
-
-
 def test_slicing_bench_interleaves_rounds_in_alternating_order():
-  bench = _bench_slicing()
   calls = []
   timers = {name: (lambda name=name: calls.append(name) or float(len(calls))) for name in "abc"}
-  seconds = bench.interleaved_rounds(timers, rounds=3)
+  seconds = bench_slicing.interleaved_rounds(timers, rounds=3)
   assert calls == list("abccbaabc")
   assert seconds == {"a": [1.0, 6.0, 7.0], "b": [2.0, 5.0, 8.0], "c": [3.0, 4.0, 9.0]}
 
 
 def test_slicing_bench_takes_the_speed_up_round_by_round():
-  bench = _bench_slicing()
   # Per round 10×, 10×, 20×: the median is 10×, where the ratio of the medians would be 20×.
   numpy_s, jax_s = [10.0, 40.0, 20.0], [1.0, 4.0, 1.0]
-  assert bench.speedups(numpy_s, jax_s) == (10.0, 10.0, 20.0)
+  assert bench_slicing.speedups(numpy_s, jax_s) == (10.0, 10.0, 20.0)
   with pytest.raises(ValueError, match="one time a round on both sides"):
-    bench.speedups(numpy_s, jax_s[:2])
-  rows = [(bench.NUMPY, "eval", 1), ("JAX", "eval", 8)]
-  lines = bench.table(rows, {rows[0]: numpy_s, rows[1]: jax_s}).splitlines()
+    bench_slicing.speedups(numpy_s, jax_s[:2])
+  rows = [(bench_slicing.NUMPY, "eval", 1), ("JAX", "eval", 8)]
+  lines = bench_slicing.table(rows, {rows[0]: numpy_s, rows[1]: jax_s}).splitlines()
   assert lines[0].startswith("| implementation | mode | batch | ms/frame |")
-  assert lines[2] == f"| {bench.NUMPY} | eval | 1 | 20000.00 | 0.1 | 1.0 (1.0-1.0) |"
+  assert lines[2] == f"| {bench_slicing.NUMPY} | eval | 1 | 20000.00 | 0.1 | 1.0 (1.0-1.0) |"
   assert lines[3] == "| JAX | eval | 8 | 1000.00 | 1.0 | 10.0 (10.0-20.0) |"
 
 

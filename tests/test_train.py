@@ -47,6 +47,11 @@ def _sums(workdir, step: int) -> dict:
   return json.loads((workdir / "checkpoints" / str(step) / "sums" / "metadata").read_text())
 
 
+def _untimed(rows: list[dict]) -> list[dict]:
+  """Logged rows without frames/s, the one field that depends on the machine's speed."""
+  return [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
+
+
 def restore_params(workdir):
   abstract, shardings = _abstract_state()
   mngr = checkpoint.manager(workdir)
@@ -326,8 +331,7 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
   assert a["crc32"].keys() == a["shape"].keys()  # every array has its CRC
   assert len(a["crc32"]) == len(jax.tree_util.tree_leaves(_abstract_state()[0]))
   assert a == b
-  untimed = lambda rows: [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
-  assert untimed(metrics(tmp_path)[-2:]) == untimed(metrics(workdir)[-2:])
+  assert _untimed(metrics(tmp_path)[-2:]) == _untimed(metrics(workdir)[-2:])
 
 
 def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path):
@@ -340,9 +344,8 @@ def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path)
   train("pretext:tiny", tfds_dir, one, num_steps=12, steps_per_call=1)
   summary = train("pretext:tiny", tfds_dir, five, num_steps=12)
   assert summary["steps"] == 12
-  untimed = lambda rows: [{k: v for k, v in m.items() if k != "frames_per_s"} for m in rows]
   assert [m["step"] for m in metrics(five)] == [5, 10, 12]
-  assert untimed(metrics(five)) == untimed(metrics(one))
+  assert _untimed(metrics(five)) == _untimed(metrics(one))
   assert steps_saved(five) == steps_saved(one) == [10, 12]
   assert _sums(five, 10) == _sums(one, 10) and _sums(five, 12) == _sums(one, 12)
 
