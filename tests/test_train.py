@@ -337,8 +337,9 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
 def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path):
   """K steps a call (one scanned program) log and save what one step a call does, to the bit.
   12 steps of the recipe's 5 a call, with logs every 5 and evals and checkpoints every 10:
-  calls of 5, 5, 1 and 1 steps (no call passes the end), so both programs run. The other runs
-  of this suite compile the first; the second run reuses the one-step program of the first."""
+  calls of 5, 5, 1 and 1 steps (no call passes the end), so both programs run. Both are this
+  test's own (one pair; the quickstart run's have three); the second run reuses the one-step
+  program of the first."""
   one, five = tmp_path / "one", tmp_path / "five"
   assert config("pretext:tiny", tfds_dir).steps_per_call == 5
   train("pretext:tiny", tfds_dir, one, num_steps=12, steps_per_call=1)
