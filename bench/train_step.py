@@ -30,6 +30,9 @@ For each preset (``slicetr_jax.model.PRESETS``) it measures, in a fresh subproce
 How to read MFU (model FLOP utilization): achieved FLOP/s ÷ the dense matmul rate of this
 machine, measured in the same run (best jitted ``jnp.dot`` of (n, n) matrices in ``--dtype``,
 n = 2048 and 4096, 2n³ FLOPs each; on a GPU JAX's default precision lets float32 use TF32).
+The rate is measured before the rows and again after each, and every row is divided by the
+run's best: a CPU host's speed drifts by tens of percent within minutes, and a single
+measurement taken in a slow moment would raise every MFU.
 The FLOPs are XLA's count of the compiled executable (``cost_analysis()``): it includes what
 is not matrix products (slicing, normalization, activations, Adam), so it runs a little above
 the analytic matmul-only count of ``docs/model.md`` (``slicetr_jax.model.summary``; train ≈
@@ -132,6 +135,19 @@ def child_matmul(args: argparse.Namespace) -> dict[str, Any]:
       rates[str(n)] = m.matmul_rate(n, dtype)
       _progress("matmul", f"{n}×{n} {dtype}: {rates[str(n)] / 1e9:.1f} GFLOP/s")
   return result
+
+
+def best_peaks(measurements: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+  """Per dtype, from :func:`child_matmul` measurements ({dtype: {n: FLOP/s}} each): the best
+  rate over every measurement and size (``peak``), the lowest measurement's best (``lowest``)
+  and the number of measurements (``samples``)."""
+  if not measurements:
+    raise ValueError("best_peaks: no matmul measurements")
+  out = {}
+  for dtype in measurements[0]:
+    bests = [max(sample[dtype].values()) for sample in measurements]
+    out[dtype] = {"peak": max(bests), "lowest": min(bests), "samples": len(bests)}
+  return out
 
 
 def synthetic_batch(
@@ -615,11 +631,11 @@ def main() -> int:
   if not machine or rc:
     print(f"train_step.py: measuring the matmul peak failed: {m.last_line(tail)}", file=sys.stderr)
     return 1
-  # Each row's MFU is against the matmul peak of its own compute dtype; the step and the
-  # forward pass run data-parallel over every device of the mesh.
-  peaks = {dtype: max(rates.values()) for dtype, rates in machine["matmul"].items()}
+  # The peak again after every row: the host's speed drifts within a run, and one measurement
+  # in a slow moment would inflate every MFU. The rows use the run's best.
+  measurements = [machine["matmul"]]
 
-  rows, raw = [], {}
+  raw = {}
   for name in presets:
     for variant in variants:
       label = name if variant == "base" else f"{name}, {variant}"
@@ -631,23 +647,26 @@ def main() -> int:
       )
       if error:
         print(f"[{label}] failed: {error}", file=sys.stderr)
-      dtype = settings[variant]["dtype"]
-      d = derive(result or {}, peaks[dtype] * machine["device_count"], args.batch)
-      raw[label] = {
-        "result": result,
-        "derived": d,
-        "error": error,
-        "variant": variant,
-        "settings": settings[variant],
-      }
-      rows.append(table_row(label, result, d, error))
+      raw[label] = {"result": result, "error": error, "variant": variant}
+      again, rc, _ = run_child(args, "matmul", "matmul")
+      if again and not rc:
+        measurements.append(again["matmul"])
+
+  # Each row's MFU is against the matmul peak of its own compute dtype; the step and the
+  # forward pass run data-parallel over every device of the mesh.
+  best = best_peaks(measurements)
+  peaks = {dtype: b["peak"] for dtype, b in best.items()}
+  rows = []
+  for label, entry in raw.items():
+    entry["settings"] = settings[entry["variant"]]
+    peak = peaks[entry["settings"]["dtype"]] * machine["device_count"]
+    entry["derived"] = derive(entry["result"] or {}, peak, args.batch)
+    rows.append(table_row(label, entry["result"], entry["derived"], entry["error"]))
 
   load = os.getloadavg()
   sizes = "; ".join(
-    f"{dtype} "
-    + ", ".join(f"{n}: {v / 1e9:,.1f}" for n, v in rates.items())
-    + f" → {peaks[dtype] / 1e9:,.1f}"
-    for dtype, rates in machine["matmul"].items()
+    f"{dtype} {b['peak'] / 1e9:,.1f} (the lowest measurement's best: {b['lowest'] / 1e9:,.1f})"
+    for dtype, b in best.items()
   )
   header = [
     f"# Train step ({args.task}), forward and latency per preset: batch {args.batch}, "
@@ -657,8 +676,9 @@ def main() -> int:
     f"{load[0]:.1f} at the end); {machine['device_count']} × {machine['platform']} "
     f"({machine['device_kind']}); jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
     f"flax {flax.__version__}, optax {optax.__version__}; glibc huge pages {m.huge_pages()}",
-    f"# matmul peak (jit jnp.dot, n×n, best of 5), GFLOP/s: {sizes}; each row's MFU "
-    "denominator is the peak of its compute dtype"
+    f"# matmul peak (jit jnp.dot, n×n for n in {', '.join(map(str, MATMUL_SIZES))}, best of 5 "
+    f"timings each), the best of {len(measurements)} measurements, one before the rows and one "
+    f"after each, GFLOP/s: {sizes}; each row's MFU denominator is the peak of its compute dtype"
     + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),
     "# GFLOP/frame: XLA's count of the compiled executable (analytic matmul count of "
     "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic); with remat, "
@@ -692,6 +712,7 @@ def main() -> int:
           "cpu": m.cpu_name(),
           "cores": os.cpu_count(),
           "matmul_peak_flops": peaks,
+          "matmul_measurements": measurements,
           "versions": {
             "jax": jax.__version__,
             "jaxlib": jaxlib.__version__,

@@ -158,3 +158,18 @@ def test_vs_pytorch_mfu_per_round_uses_each_round_s_own_peak():
   assert out["mfu"] == pytest.approx({"slicetr_jax": 1 / 3, "torch": 1 / 6})  # the best peak's
   assert out["mfu_per_round"] == pytest.approx({"slicetr_jax": 0.5, "torch": 0.25})
   assert out["floor_s"] == pytest.approx(0.5) and out["target_mfu"] == pytest.approx(1 / 3)
+
+
+def test_train_step_takes_the_run_s_best_matmul_peak_per_dtype():
+  # Three measurements ({dtype: {n: FLOP/s}}), the second the fastest, the first the slowest.
+  measurements = [
+    {"float32": {"2048": 200e9, "4096": 190e9}, "bfloat16": {"2048": 20e9, "4096": 30e9}},
+    {"float32": {"2048": 300e9, "4096": 340e9}, "bfloat16": {"2048": 25e9, "4096": 26e9}},
+    {"float32": {"2048": 250e9, "4096": 260e9}, "bfloat16": {"2048": 40e9, "4096": 10e9}},
+  ]
+  assert train_step.best_peaks(measurements) == {
+    "float32": {"peak": 340e9, "lowest": 200e9, "samples": 3},
+    "bfloat16": {"peak": 40e9, "lowest": 26e9, "samples": 3},
+  }
+  with pytest.raises(ValueError, match="no matmul measurements"):
+    train_step.best_peaks([])
