@@ -161,7 +161,8 @@ def test_vs_pytorch_mfu_per_round_uses_each_round_s_own_peak():
 
 
 def test_train_step_takes_the_run_s_best_matmul_peak_per_dtype():
-  # Three measurements ({dtype: {n: FLOP/s}}), the second the fastest, the first the slowest.
+  # Three measurements ({dtype: {n: FLOP/s}}). float32: the second the fastest, the first the
+  # slowest; bfloat16: the best single rate in the third, the lowest best in the second.
   measurements = [
     {"float32": {"2048": 200e9, "4096": 190e9}, "bfloat16": {"2048": 20e9, "4096": 30e9}},
     {"float32": {"2048": 300e9, "4096": 340e9}, "bfloat16": {"2048": 25e9, "4096": 26e9}},
