@@ -648,9 +648,11 @@ def main() -> int:
       if error:
         print(f"[{label}] failed: {error}", file=sys.stderr)
       raw[label] = {"result": result, "error": error, "variant": variant}
-      again, rc, _ = run_child(args, "matmul", "matmul")
+      again, rc, tail = run_child(args, "matmul", "matmul")
       if again and not rc:
         measurements.append(again["matmul"])
+      else:
+        print(f"[matmul] after {label}: failed, not counted: {m.last_line(tail)}", file=sys.stderr)
 
   # Each row's MFU is against the matmul peak of its own compute dtype; the step and the
   # forward pass run data-parallel over every device of the mesh.
