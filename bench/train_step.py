@@ -647,7 +647,12 @@ def main() -> int:
       )
       if error:
         print(f"[{label}] failed: {error}", file=sys.stderr)
-      raw[label] = {"result": result, "error": error, "variant": variant}
+      raw[label] = {
+        "result": result,
+        "error": error,
+        "variant": variant,
+        "settings": settings[variant],
+      }
       again, rc, tail = run_child(args, "matmul", "matmul")
       if again and not rc:
         measurements.append(again["matmul"])
@@ -660,13 +665,12 @@ def main() -> int:
   peaks = {dtype: b["peak"] for dtype, b in best.items()}
   rows = []
   for label, entry in raw.items():
-    entry["settings"] = settings[entry["variant"]]
     peak = peaks[entry["settings"]["dtype"]] * machine["device_count"]
     entry["derived"] = derive(entry["result"] or {}, peak, args.batch)
     rows.append(table_row(label, entry["result"], entry["derived"], entry["error"]))
 
   load = os.getloadavg()
-  sizes = "; ".join(
+  peak_text = "; ".join(
     f"{dtype} {b['peak'] / 1e9:,.1f} (the lowest measurement's best: {b['lowest'] / 1e9:,.1f})"
     for dtype, b in best.items()
   )
@@ -680,7 +684,7 @@ def main() -> int:
     f"flax {flax.__version__}, optax {optax.__version__}; glibc huge pages {m.huge_pages()}",
     f"# matmul peak (jit jnp.dot, n×n for n in {', '.join(map(str, MATMUL_SIZES))}, best of 5 "
     f"timings each), the best of {len(measurements)} measurements, one before the rows and one "
-    f"after each, GFLOP/s: {sizes}; each row's MFU denominator is the peak of its compute dtype"
+    f"after each, GFLOP/s: {peak_text}; each row's MFU denominator is the peak of its compute dtype"
     + (f" × {machine['device_count']} devices" if machine["device_count"] > 1 else ""),
     "# GFLOP/frame: XLA's count of the compiled executable (analytic matmul count of "
     "docs/model.md; train = 3 × forward); MFU uses XLA's (†: the analytic); with remat, "
