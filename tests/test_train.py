@@ -334,21 +334,24 @@ def test_ten_steps_then_a_restart_then_ten_more_equal_twenty_straight(
   assert _untimed(metrics(tmp_path)[-2:]) == _untimed(metrics(workdir)[-2:])
 
 
-def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, tmp_path):
+def test_steps_per_call_runs_the_same_steps_as_one_call_each(tfds_dir, straight, tmp_path):
   """K steps a call (one scanned program) log and save what one step a call does, to the bit.
   12 steps of the recipe's 5 a call, with logs every 5 and evals and checkpoints every 10:
-  calls of 5, 5, 1 and 1 steps (no call passes the end), so both programs run. Both are this
-  test's own (one pair; the quickstart run's have three); the second run reuses the one-step
-  program of the first."""
+  calls of 5, 5, 1 and 1 steps (no call passes the end), so both programs run. The settings are
+  the straight run's but for the step count, which the schedule does not depend on: the K-step
+  program and the eval step are the straight run's, already compiled, and the one-step program
+  (which no other test of the file runs) compiles once for both runs. Their states at step 10
+  are also the straight run's."""
   one, five = tmp_path / "one", tmp_path / "five"
-  assert config("pretext:tiny", tfds_dir).steps_per_call == 5
-  train("pretext:tiny", tfds_dir, one, num_steps=12, steps_per_call=1)
-  summary = train("pretext:tiny", tfds_dir, five, num_steps=12)
+  assert config("pretext:tiny", tfds_dir, QUICKSTART_RUN).steps_per_call == 5
+  summary = train("pretext:tiny", tfds_dir, five, QUICKSTART_RUN, num_steps=12)
+  train("pretext:tiny", tfds_dir, one, QUICKSTART_RUN, num_steps=12, steps_per_call=1)
   assert summary["steps"] == 12
   assert [m["step"] for m in metrics(five)] == [5, 10, 12]
   assert _untimed(metrics(five)) == _untimed(metrics(one))
   assert steps_saved(five) == steps_saved(one) == [10, 12]
-  assert _sums(five, 10) == _sums(one, 10) and _sums(five, 12) == _sums(one, 12)
+  assert _sums(five, 10) == _sums(one, 10) == _sums(straight[0], 10)
+  assert _sums(five, 12) == _sums(one, 12)
 
 
 def test_a_second_build_of_the_same_run_reuses_its_jitted_steps(tfds_dir):
