@@ -118,6 +118,8 @@ def _output(proc) -> tuple[np.ndarray, dict]:
   """(the losses, the RESUME record) a worker printed."""
   out, err = proc.communicate(timeout=600)
   assert proc.returncode == 0, err[-4000:]
+  # Nothing raised at exit either: the worker still holds its Prefetchers then.
+  assert "Exception ignored" not in err, err[-4000:]
   lines = {
     line.split(" ", 1)[0]: line.split(" ", 1)[1]
     for line in out.splitlines()

@@ -17,6 +17,7 @@ What is ours is the parent it runs: ``transform`` (train.py's device transfer,
 
 from __future__ import annotations
 
+import sys
 from typing import Any, Callable, Iterator
 
 import grain
@@ -52,3 +53,11 @@ class Prefetcher(grain.experimental.ThreadPrefetchDatasetIterator):
     if depth < 0:
       raise ValueError(f"prefetch depth must be >= 0, got {depth}")
     super().__init__(_Mapped(iterator, transform), prefetch_buffer_size=depth)
+
+  def __del__(self, _finalizing: Callable[[], bool] = sys.is_finalizing) -> None:
+    # Grain's close() reads module globals, which are gone once the interpreter is exiting
+    # (this module's too, hence the default argument): a Prefetcher still referenced then (a
+    # script's `run = loop.build(...)`) printed a traceback. Its thread is a daemon, so not
+    # closing it then leaves nothing running.
+    if not _finalizing():
+      super().__del__()
