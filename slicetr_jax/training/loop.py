@@ -106,7 +106,7 @@ def _loader(config, source, batch_size: int, seed: int, epochs: int | None, shuf
 # The jitted steps of the latest runs built in this process, by everything that defines them:
 # a second build of the same run (a resume, a notebook cell run again, a sweep's repeats, the
 # tests' short runs) reuses their traces and compiled programs instead of tracing again and
-# reading the persistent cache, which costs an eighth to a third of a compile on the CPU, more
+# reading the persistent cache, which costs a tenth to a third of a compile on the CPU, more
 # for larger programs (docs/training.md, "Start-up: the compilation cache").
 _STEPS: collections.OrderedDict = collections.OrderedDict()
 _STEPS_KEPT = 8
