@@ -80,6 +80,7 @@ flags.mark_flags_as_required(["workdir"])
 
 def main(argv: list[str]) -> None:
   del argv
+  host_memory.freeze_gc()  # everything is imported
   logging.set_verbosity(logging.WARNING)
   started = time.perf_counter()
   if FLAGS.batch_size is not None and FLAGS.batch_size < 1:

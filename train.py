@@ -51,6 +51,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 def main(argv: list[str]) -> None:
   del argv
+  host_memory.freeze_gc()  # everything is imported
   logging.set_verbosity(logging.WARNING)  # Orbax logs every file it writes at INFO
   try:
     plan = distributed.plan(FLAGS.coordinator_address, FLAGS.num_processes, FLAGS.process_id)

@@ -13,6 +13,7 @@ import jax
 import pytest
 
 from data_paths import ENV_VAR, data_dir
+from slicetr_jax.training import host_memory
 
 KITTI_SCANS = ("000000", "000001", "000005", "000015")
 
@@ -97,6 +98,10 @@ def pytest_configure(config):
   # unless told not to: that order, not SLOW_FIRST's, ran until 2026-12-18.
   if hasattr(config.option, "loadscopereorder"):
     config.option.loadscopereorder = False
+
+
+def pytest_collection_finish(session):
+  host_memory.freeze_gc()  # the test modules are imported, and with them JAX, Flax, TFDS...
 
 
 def pytest_collection_modifyitems(items):

@@ -1,7 +1,9 @@
 """The entry points' re-execution with glibc's huge-page tunable (slicetr_jax/training/host_memory.py)."""
 
+import gc
 import os
 import sys
+import weakref
 
 import pytest
 
@@ -104,3 +106,25 @@ def test_a_failed_exec_runs_on_without_huge_pages(monkeypatch):
   monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
   hm.reexec_with_huge_pages()  # returns: the entry point goes on as it is
   assert "GLIBC_TUNABLES" not in os.environ
+
+
+def test_freeze_gc_freezes_what_is_alive_and_still_collects_new_cycles():
+  class Node:
+    pass
+
+  threshold = gc.get_threshold()
+  before = Node()  # tracked by the GC, alive at the call
+  try:
+    frozen = gc.get_freeze_count()
+    hm.freeze_gc(young=12_345)
+    assert gc.get_freeze_count() > frozen
+    assert not any(o is before for o in gc.get_objects())  # out of every generation's walk
+    assert gc.get_threshold() == (12_345, *threshold[1:])
+    after = Node()
+    after.self = after  # a cycle: only the GC frees it
+    ref = weakref.ref(after)
+    del after
+    gc.collect()
+    assert ref() is None
+  finally:
+    gc.set_threshold(*threshold)

@@ -13,10 +13,13 @@ point sets it and re-executes itself before importing JAX. Nothing happens where
 help: outside Linux with glibc >= 2.35, when the kernel's THP mode is ``never``, or when
 ``GLIBC_TUNABLES`` already names ``glibc.malloc.hugetlb`` (set ``glibc.malloc.hugetlb=0`` to
 opt out). Imports nothing heavy, so that the first process is cheap.
+
+The entry points and the test suite also call :func:`freeze_gc` once their imports are done.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import pathlib
 import re
@@ -82,3 +85,20 @@ def reexec_with_huge_pages() -> None:
     os.execve(sys.executable, [sys.executable, *argv[1:]], env)
   except OSError:  # an interpreter that cannot be re-executed: run on without huge pages
     return
+
+
+def freeze_gc(young: int = 10_000) -> None:
+  """Leaves every object alive now out of the cyclic GC's full collections, and collects its
+  youngest generation every ``young`` allocations instead of Python's 700.
+
+  Why: a full collection walks every object the process holds, over a million once JAX, Flax,
+  TFDS and Orbax are imported, and tracing a step allocates enough to start one every few
+  seconds. A 10-step ``train.py`` run spent 1.7-2.2 s of its 30 s of CPU in the GC with
+  Python's defaults, 0.8-0.9 s with these; the test suite's two workers 31 s, then 11 s
+  (docs/performance.md). Call it once the imports are done: what they made (modules, classes,
+  functions) is never garbage. Frozen objects are still freed by reference counting; only
+  cycles among them would be kept.
+  """
+  gc.collect()
+  gc.freeze()
+  gc.set_threshold(young, *gc.get_threshold()[1:])
