@@ -94,7 +94,7 @@ def freeze_gc(young: int = 10_000) -> None:
   Why: a full collection walks every object the process holds, over a million once JAX, Flax,
   TFDS and Orbax are imported, and tracing a step allocates enough to start one every few
   seconds. A 10-step ``train.py`` run spent 1.7-2.2 s of its 30 s of CPU in the GC with
-  Python's defaults, 0.8-0.9 s with these; the test suite's two workers 31 s, then 11 s
+  Python's defaults, 0.8-0.9 s with these; the test suite's two workers 31 s, then 13 s
   (docs/performance.md). Call it once the imports are done: what they made (modules, classes,
   functions) is never garbage. Frozen objects are still freed by reference counting; only
   cycles among them would be kept.
