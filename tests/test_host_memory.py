@@ -1,4 +1,5 @@
-"""The entry points' re-execution with glibc's huge-page tunable (slicetr_jax/training/host_memory.py)."""
+"""The entry points' process settings (slicetr_jax/training/host_memory.py): the re-execution with
+glibc's huge-page tunable, and the GC's frozen imports."""
 
 import gc
 import os
